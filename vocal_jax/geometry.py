@@ -1,0 +1,184 @@
+"""The 6-DoF camera-state convention of SPEC §2 and the SE(3) helpers built on it.
+
+A pose is a 4×4 world-from-camera matrix ``T_w←c`` (KITTI: world = camera 0; camera frame x
+right, y down, z forward). The label of the pair (i, i+1) is the relative motion
+``T_rel = inv(T_i) · T_{i+1}`` in camera i's frame, written as six numbers in this order:
+
+    x, y, z, roll, pitch, yaw        (metres, radians)
+
+with ``R = Rz(yaw) · Ry(pitch) · Rx(roll)`` (scipy's extrinsic ``"xyz"`` Euler sequence).
+Angles are returned in (−π, π], pitch in [−π/2, π/2].
+
+Gimbal lock: at pitch = ±π/2 only ``roll ∓ yaw`` is defined. Where ``cos(pitch)`` is below
+``_GIMBAL_EPS`` the extraction sets roll = 0 and puts the whole in-plane angle into yaw, so
+``se3_from_6dof(relative_6dof(...))`` still reproduces the matrix exactly; away from the
+singularity the angles themselves round-trip (their error grows like 1e-16 / cos(pitch)).
+
+All functions take and return float64 numpy arrays and accept any leading batch shape.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+# Below this |cos(pitch)| the roll/yaw split is numerically meaningless (errors ~1e-16/cos).
+_GIMBAL_EPS = 1e-9
+
+
+def rotation_from_euler(angles: np.ndarray) -> np.ndarray:
+    """Rotation matrices ``Rz(yaw) · Ry(pitch) · Rx(roll)``.
+
+    Args:
+      angles: (..., 3) rows ``roll, pitch, yaw`` in radians.
+
+    Returns:
+      (..., 3, 3) rotation matrices.
+    """
+    angles = np.asarray(angles, dtype=np.float64)
+    roll, pitch, yaw = angles[..., 0], angles[..., 1], angles[..., 2]
+    cr, sr = np.cos(roll), np.sin(roll)
+    cp, sp = np.cos(pitch), np.sin(pitch)
+    cy, sy = np.cos(yaw), np.sin(yaw)
+    r = np.empty(angles.shape[:-1] + (3, 3), dtype=np.float64)
+    r[..., 0, 0] = cy * cp
+    r[..., 0, 1] = cy * sp * sr - sy * cr
+    r[..., 0, 2] = cy * sp * cr + sy * sr
+    r[..., 1, 0] = sy * cp
+    r[..., 1, 1] = sy * sp * sr + cy * cr
+    r[..., 1, 2] = sy * sp * cr - cy * sr
+    r[..., 2, 0] = -sp
+    r[..., 2, 1] = cp * sr
+    r[..., 2, 2] = cp * cr
+    return r
+
+
+def euler_from_rotation(r: np.ndarray) -> np.ndarray:
+    """Inverse of :func:`rotation_from_euler`.
+
+    Args:
+      r: (..., 3, 3) rotation matrices.
+
+    Returns:
+      (..., 3) rows ``roll, pitch, yaw``; at gimbal lock roll is 0 (see the module docstring).
+    """
+    r = np.asarray(r, dtype=np.float64)
+    cos_pitch = np.hypot(r[..., 0, 0], r[..., 1, 0])
+    pitch = np.arctan2(-r[..., 2, 0], cos_pitch)
+    locked = cos_pitch < _GIMBAL_EPS
+    roll = np.where(locked, 0.0, np.arctan2(r[..., 2, 1], r[..., 2, 2]))
+    yaw = np.where(
+        locked,
+        np.arctan2(-r[..., 0, 1], r[..., 1, 1]),
+        np.arctan2(r[..., 1, 0], r[..., 0, 0]),
+    )
+    return np.stack([roll, pitch, yaw], axis=-1)
+
+
+def se3_from_6dof(v: np.ndarray) -> np.ndarray:
+    """SE(3) matrices from six-number rows.
+
+    Args:
+      v: (..., 6) rows ``x, y, z, roll, pitch, yaw``.
+
+    Returns:
+      (..., 4, 4) homogeneous transforms.
+
+    >>> import numpy as np
+    >>> t = se3_from_6dof(np.array([0.0, 0.0, 1.0, 0.0, 0.1, 0.0]))
+    >>> bool(np.allclose(relative_6dof(np.stack([np.eye(4), t]))[0], [0, 0, 1, 0, 0.1, 0]))
+    True
+    """
+    v = np.asarray(v, dtype=np.float64)
+    if v.shape[-1] != 6:
+        raise ValueError(f"se3_from_6dof expects (..., 6) rows x, y, z, roll, pitch, yaw; got shape {v.shape}")
+    t = np.zeros(v.shape[:-1] + (4, 4), dtype=np.float64)
+    t[..., :3, :3] = rotation_from_euler(v[..., 3:])
+    t[..., :3, 3] = v[..., :3]
+    t[..., 3, 3] = 1.0
+    return t
+
+
+def sixdof_from_se3(t: np.ndarray) -> np.ndarray:
+    """Six-number rows from SE(3) matrices (the inverse of :func:`se3_from_6dof`).
+
+    Args:
+      t: (..., 4, 4) transforms (only the top 3×4 is read).
+
+    Returns:
+      (..., 6) rows ``x, y, z, roll, pitch, yaw``.
+    """
+    t = np.asarray(t, dtype=np.float64)
+    return np.concatenate([t[..., :3, 3], euler_from_rotation(t[..., :3, :3])], axis=-1)
+
+
+def invert_se3(t: np.ndarray) -> np.ndarray:
+    """Exact rigid inverse ``[Rᵀ, −Rᵀt]`` of (..., 4, 4) transforms."""
+    t = np.asarray(t, dtype=np.float64)
+    rt = np.swapaxes(t[..., :3, :3], -1, -2)
+    out = np.zeros_like(t)
+    out[..., :3, :3] = rt
+    out[..., :3, 3] = -np.einsum("...ij,...j->...i", rt, t[..., :3, 3])
+    out[..., 3, 3] = 1.0
+    return out
+
+
+def relative_motions(poses: np.ndarray) -> np.ndarray:
+    """Relative motions ``inv(T_i) · T_{i+1}`` of consecutive poses.
+
+    Args:
+      poses: (n, 4, 4) world-from-camera poses.
+
+    Returns:
+      (n−1, 4, 4) motions, each in the earlier camera's frame.
+    """
+    poses = np.asarray(poses, dtype=np.float64)
+    if poses.ndim != 3 or poses.shape[1:] != (4, 4):
+        raise ValueError(f"poses must have shape (n, 4, 4); got {poses.shape}")
+    return invert_se3(poses[:-1]) @ poses[1:]
+
+
+def relative_6dof(poses: np.ndarray) -> np.ndarray:
+    """The labels of SPEC §2: six numbers per consecutive pair.
+
+    Args:
+      poses: (n, 4, 4) world-from-camera poses.
+
+    Returns:
+      (n−1, 6) rows ``x, y, z, roll, pitch, yaw`` of ``inv(T_i) · T_{i+1}``.
+    """
+    return sixdof_from_se3(relative_motions(poses))
+
+
+def chain(relative: np.ndarray) -> np.ndarray:
+    """Compose relative motions into a trajectory that starts at the identity.
+
+    Args:
+      relative: (m, 4, 4) motions, motion k taking camera k to camera k+1.
+
+    Returns:
+      (m+1, 4, 4) world-from-camera poses, ``poses[0] = I``.
+    """
+    relative = np.asarray(relative, dtype=np.float64)
+    if relative.ndim != 3 or relative.shape[1:] != (4, 4):
+        raise ValueError(f"relative must have shape (m, 4, 4); got {relative.shape}")
+    poses = np.empty((relative.shape[0] + 1, 4, 4), dtype=np.float64)
+    poses[0] = np.eye(4)
+    for k in range(relative.shape[0]):
+        poses[k + 1] = poses[k] @ relative[k]
+    return poses
+
+
+def wrap_angle(a: np.ndarray) -> np.ndarray:
+    """Angles wrapped into (−π, π]."""
+    a = np.asarray(a, dtype=np.float64)
+    return np.pi - np.mod(np.pi - a, 2.0 * np.pi)
+
+
+def rotation_angle(r: np.ndarray) -> np.ndarray:
+    """Geodesic angle (radians) of (..., 3, 3) rotations, stable near 0 and π."""
+    r = np.asarray(r, dtype=np.float64)
+    # atan2 of |axis·sinθ| and cosθ keeps precision at small angles, where arccos loses it.
+    skew = np.stack([r[..., 2, 1] - r[..., 1, 2], r[..., 0, 2] - r[..., 2, 0], r[..., 1, 0] - r[..., 0, 1]], -1)
+    sin_t = 0.5 * np.linalg.norm(skew, axis=-1)
+    cos_t = 0.5 * (np.trace(r, axis1=-2, axis2=-1) - 1.0)
+    return np.arctan2(sin_t, cos_t)
