@@ -1,0 +1,54 @@
+"""Shared fixtures: a tiny KITTI-layout dataset of translated noise textures."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from vocal_jax import geometry
+from vocal_jax.data import kitti
+
+TOY_K = np.array([[200.0, 0, 120.0], [0, 200.0, 60.0], [0, 0, 1.0]])
+
+
+def smooth_texture(rng: np.random.Generator, height: int, width: int) -> np.ndarray:
+    """Multi-scale noise, so Farneback has structure at every scale."""
+    out = np.zeros((height, width), np.float32)
+    for scale in (2, 4, 8, 16):
+        small = rng.normal(size=(height // scale + 2, width // scale + 2)).astype(np.float32)
+        out += cv2.resize(small, (width + 2 * scale, height + 2 * scale), interpolation=cv2.INTER_CUBIC)[scale : scale + height, scale : scale + width] * scale**0.5
+    out = (out - out.min()) / (out.max() - out.min())
+    return (out * 255).astype(np.uint8)
+
+
+def make_toy_sequence(root: Path, name: str = "00", *, frames: int = 6, width: int = 240, height: int = 120, seed: int = 0) -> Path:
+    """Frames of a texture translated by a known sub-pixel shift per frame; poses move forward.
+
+    The images are not physically tied to the poses (the renderer's tests do that); they give
+    the cache and pipeline real PNGs, real flow and real labels to carry.
+    """
+    rng = np.random.default_rng(seed)
+    big = smooth_texture(rng, height + 64, width + 64)
+    seq = root / "sequences" / name
+    for i in range(frames):
+        shift = np.array([[1, 0, -32 + 1.5 * i], [0, 1, -32 - 0.5 * i]], np.float32)
+        img = cv2.warpAffine(big, shift, (width, height), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+        kitti.write_image(seq / "image_0" / f"{i:06d}.png", img)
+    rel = np.zeros((frames - 1, 6))
+    rel[:, 2] = rng.uniform(0.2, 1.4, frames - 1)
+    rel[:, 4] = rng.normal(scale=0.03, size=frames - 1)
+    kitti.write_poses(root / "poses" / f"{name}.txt", geometry.chain(geometry.se3_from_6dof(rel)))
+    kitti.write_calib(seq / "calib.txt", TOY_K)
+    kitti.write_times(seq / "times.txt", frames)
+    return seq
+
+
+@pytest.fixture
+def toy_root(tmp_path: Path) -> Path:
+    root = tmp_path / "data"
+    for k, name in enumerate(("00", "01")):
+        make_toy_sequence(root, name, frames=9 + 4 * k, seed=k)
+    return root

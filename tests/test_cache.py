@@ -1,0 +1,123 @@
+"""The flow cache: contents, reuse, invalidation, crash-safe resume, parallel workers, errors."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from vocal_jax import geometry
+from vocal_jax.data import cache, kitti
+from vocal_jax.flow import FlowWindow, pair_flow
+
+SMALL = FlowWindow("crop_resize", crop=96, size=32)
+
+
+def test_prepare_and_load(toy_root, tmp_path):
+    out = tmp_path / "cache"
+    assert cache.prepare(toy_root, out, ["00", "01"], spec=SMALL, chunk=3, progress=False) == {"00": "computed", "01": "computed"}
+    flows, labels = cache.load_sequence(out, "00")
+    seq = kitti.open_sequence(toy_root, "00")
+    assert flows.shape == (8, 32, 32, 2) and flows.dtype == np.float16 and isinstance(flows, np.memmap)
+    np.testing.assert_allclose(labels, geometry.relative_6dof(seq.poses))
+    direct = pair_flow(kitti.read_image(seq.images[4]), kitti.read_image(seq.images[5]), SMALL)
+    np.testing.assert_allclose(flows[4].astype(np.float32), direct, atol=2e-3 * (1 + np.abs(direct).max()))
+    assert not list((out / "00").glob(".work-*")), "work folder left behind"
+    manifest = json.loads((out / "00" / "manifest.json").read_text())
+    assert manifest["farneback"]["winsize"] == 15 and manifest["window"]["size"] == 32
+
+
+def test_reuse_and_invalidation(toy_root, tmp_path):
+    out = tmp_path / "cache"
+    cache.prepare(toy_root, out, ["00"], spec=SMALL, progress=False)
+    stamp = (out / "00" / "flows.npy").stat().st_mtime_ns
+    assert cache.prepare(toy_root, out, ["00"], spec=SMALL, progress=False) == {"00": "cached"}
+    assert (out / "00" / "flows.npy").stat().st_mtime_ns == stamp
+    # A changed parameter recomputes.
+    assert cache.prepare(toy_root, out, ["00"], spec=FlowWindow("crop_resize", crop=96, size=24), progress=False) == {"00": "computed"}
+    assert cache.load_sequence(out, "00")[0].shape[1] == 24
+    # A changed source file recomputes.
+    img = toy_root / "sequences" / "00" / "image_0" / "000003.png"
+    kitti.write_image(img, 255 - kitti.read_image(img))
+    assert cache.prepare(toy_root, out, ["00"], spec=FlowWindow("crop_resize", crop=96, size=24), progress=False) == {"00": "computed"}
+    # A changed pose file too.
+    poses_path = toy_root / "poses" / "00.txt"
+    poses = kitti.read_poses(poses_path)
+    poses[3:, 0, 3] += 1.0
+    kitti.write_poses(poses_path, poses)
+    assert cache.prepare(toy_root, out, ["00"], spec=FlowWindow("crop_resize", crop=96, size=24), progress=False) == {"00": "computed"}
+    np.testing.assert_allclose(cache.load_sequence(out, "00")[1], geometry.relative_6dof(kitti.read_poses(poses_path)))
+
+
+_KILL_SCRIPT = """
+import sys, time
+from vocal_jax.data import cache
+from vocal_jax.flow import FlowWindow
+real = cache._compute_chunk
+def slow(*a):
+    n = real(*a)
+    time.sleep(0.3)
+    return n
+cache._compute_chunk = slow
+cache.prepare(sys.argv[1], sys.argv[2], ["00", "01"], spec=FlowWindow("crop_resize", crop=96, size=32), chunk=2, progress=False)
+"""
+
+
+def test_resume_after_kill_9(toy_root, tmp_path, monkeypatch):
+    out = tmp_path / "cache"
+    env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1]))
+    proc = subprocess.Popen([sys.executable, "-c", _KILL_SCRIPT, str(toy_root), str(out)], env=env)
+    deadline = time.time() + 60
+    while time.time() < deadline and len(list(out.glob("00/.work-*/chunk_*.npy"))) < 2:
+        time.sleep(0.05)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    finished = sorted(p.name for p in out.glob("00/.work-*/chunk_*.npy"))
+    assert len(finished) >= 2, "the run was killed before finishing any chunk"
+    assert not (out / "00" / "manifest.json").exists()
+    with pytest.raises(cache.CacheError, match="no complete flow cache for sequence 00"):
+        cache.load_sequence(out, "00")
+
+    computed = []
+    real = cache._compute_chunk
+
+    def recording(images, spec, params, out_path):
+        computed.append(Path(out_path).name)
+        return real(images, spec, params, out_path)
+
+    monkeypatch.setattr(cache, "_compute_chunk", recording)
+    cache.prepare(toy_root, out, ["00", "01"], spec=SMALL, chunk=2, progress=False)
+    assert not set(finished) & set(computed[: len(finished)]), "finished chunks were recomputed"
+    assert len(computed) == (4 - len(finished)) + 6  # 8 pairs of 00 in 4 chunks; 12 pairs of 01 in 6
+    fresh = tmp_path / "fresh"
+    monkeypatch.setattr(cache, "_compute_chunk", real)
+    cache.prepare(toy_root, fresh, ["00", "01"], spec=SMALL, chunk=2, progress=False)
+    for name in ("00", "01"):
+        np.testing.assert_array_equal(cache.load_sequence(out, name)[0], cache.load_sequence(fresh, name)[0])
+
+
+def test_two_workers_equal_one(toy_root, tmp_path):
+    cache.prepare(toy_root, tmp_path / "a", ["00", "01"], spec=SMALL, chunk=3, workers=1, progress=False)
+    cache.prepare(toy_root, tmp_path / "b", ["00", "01"], spec=SMALL, chunk=3, workers=2, progress=False)
+    for name in ("00", "01"):
+        np.testing.assert_array_equal(cache.load_sequence(tmp_path / "a", name)[0], cache.load_sequence(tmp_path / "b", name)[0])
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_corrupt_frame_is_named(toy_root, tmp_path, workers):
+    bad = toy_root / "sequences" / "01" / "image_0" / "000007.png"
+    bad.write_bytes(bad.read_bytes()[:100])
+    with pytest.raises(kitti.KittiFormatError, match=r"01/image_0/000007\.png: truncated PNG"):
+        cache.prepare(toy_root, tmp_path / "c", ["00", "01"], spec=SMALL, workers=workers, progress=False)
+
+
+def test_validation_happens_before_work(toy_root, tmp_path):
+    (toy_root / "poses" / "01.txt").write_text("1 0 0\n")
+    with pytest.raises(kitti.KittiFormatError, match=r"01\.txt:1: expected 12 numbers"):
+        cache.prepare(toy_root, tmp_path / "c", ["00", "01"], spec=SMALL, progress=False)
+    assert not (tmp_path / "c").exists()

@@ -1,0 +1,100 @@
+"""The grain pipeline: determinism, epochs, process shards, nested fractions, resumable state."""
+
+import numpy as np
+import pytest
+
+from vocal_jax.data import cache, pipeline
+from vocal_jax.flow import FlowWindow
+
+SMALL = FlowWindow("crop_resize", crop=96, size=16)
+N_PAIRS = 8 + 12  # toy sequences 00 and 01
+
+
+@pytest.fixture
+def cache_dir(toy_root, tmp_path):
+    out = tmp_path / "cache"
+    cache.prepare(toy_root, out, ["00", "01"], spec=SMALL, progress=False)
+    return out
+
+
+def _indices(ds, n):
+    return [ds[k]["index"].tolist() for k in range(n)]
+
+
+def test_batches_are_fixed_shape_numpy(cache_dir):
+    ds = pipeline.train_dataset(cache_dir, ["00", "01"], batch_size=4, seed=0)
+    b = ds[0]
+    assert b["flow"].shape == (4, 16, 16, 2) and b["flow"].dtype == np.float32
+    assert b["label"].shape == (4, 6) and b["label"].dtype == np.float32
+    flows, labels = cache.load_sequence(cache_dir, "01")
+    row = int(np.argmax(b["index"]))
+    if b["index"][row] >= 8:  # a pair of sequence 01
+        k = b["index"][row] - 8
+        np.testing.assert_array_equal(b["flow"][row], flows[k].astype(np.float32))
+        np.testing.assert_allclose(b["label"][row], labels[k], rtol=1e-6)
+
+
+def test_seeded_and_reshuffled_per_epoch(cache_dir):
+    a = pipeline.train_dataset(cache_dir, ["00", "01"], batch_size=4, seed=3)
+    b = pipeline.train_dataset(cache_dir, ["00", "01"], batch_size=4, seed=3)
+    c = pipeline.train_dataset(cache_dir, ["00", "01"], batch_size=4, seed=4)
+    assert _indices(a, 10) == _indices(b, 10) != _indices(c, 10)
+    epoch0 = sum(_indices(a, 5), [])
+    epoch1 = sum(_indices(a, 10)[5:], [])
+    assert sorted(epoch0) == sorted(epoch1) == list(range(N_PAIRS))
+    assert epoch0 != epoch1
+
+
+def test_finite_epochs_drop_the_remainder(cache_dir):
+    ds = pipeline.train_dataset(cache_dir, ["00", "01"], batch_size=6, seed=0, num_epochs=1)
+    assert len(ds) == N_PAIRS // 6
+    assert all(len(ds[k]["index"]) == 6 for k in range(len(ds)))
+
+
+def test_process_shards_are_disjoint_and_cover_the_global_batch(cache_dir):
+    whole = pipeline.train_dataset(cache_dir, ["00", "01"], batch_size=4, seed=1)
+    shards = [pipeline.train_dataset(cache_dir, ["00", "01"], batch_size=4, seed=1, process_index=p, process_count=2) for p in range(2)]
+    for k in range(10):
+        parts = [s[k]["index"].tolist() for s in shards]
+        assert len(parts[0]) == len(parts[1]) == 2
+        assert not set(parts[0]) & set(parts[1])
+        assert parts[0] + parts[1] == whole[k]["index"].tolist()
+    with pytest.raises(ValueError, match="not divisible by the 3 processes"):
+        pipeline.train_dataset(cache_dir, ["00", "01"], batch_size=4, seed=1, process_count=3)
+
+
+def test_nested_fractions(cache_dir):
+    subsets = [set(pipeline.nested_subset(1000, f).tolist()) for f in (0.2, 0.4, 0.6, 0.8, 1.0)]
+    assert [len(s) for s in subsets] == [200, 400, 600, 800, 1000]
+    assert all(a < b for a, b in zip(subsets, subsets[1:]))
+    ds = pipeline.train_dataset(cache_dir, ["00", "01"], batch_size=2, seed=0, fraction=0.5)
+    seen = set(sum(_indices(ds, 10), []))
+    assert seen == set(pipeline.nested_subset(N_PAIRS, 0.5).tolist())
+    with pytest.raises(ValueError, match=r"train_fraction must be in \(0, 1\]"):
+        pipeline.nested_subset(10, 0.0)
+    with pytest.raises(ValueError, match="cannot fill one batch"):
+        pipeline.train_dataset(cache_dir, ["00", "01"], batch_size=16, seed=0, fraction=0.5)
+
+
+@pytest.mark.parametrize("workers", [0, 2])
+def test_iterator_state_round_trip(cache_dir, workers):
+    ds = pipeline.train_dataset(cache_dir, ["00", "01"], batch_size=4, seed=2)
+    it = pipeline.train_iterator(ds, workers=workers)
+    first = [next(it)["index"].tolist() for _ in range(3)]
+    state = it.get_state()
+    rest = [next(it)["index"].tolist() for _ in range(4)]
+    assert first + rest == _indices(ds, 7)
+    again = pipeline.train_iterator(ds, workers=workers)
+    again.set_state(state)
+    assert [next(again)["index"].tolist() for _ in range(4)] == rest
+    for i in (it, again):
+        if hasattr(i, "close"):
+            i.close()
+
+
+def test_eval_batches_cover_the_sequence_in_order(cache_dir):
+    batches = list(pipeline.eval_batches(cache_dir, "01", batch_size=5))
+    assert [v for _, v in batches] == [5, 5, 2]
+    order = np.concatenate([b["index"][:v] for b, v in batches])
+    np.testing.assert_array_equal(order, np.arange(12))
+    assert all(b["flow"].shape == (5, 16, 16, 2) for b, _ in batches)

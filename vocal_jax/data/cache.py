@@ -1,0 +1,242 @@
+"""The flow cache: every consecutive pair's network-ready flow and its 6-DoF label, on disk.
+
+Layout, one folder per sequence::
+
+    CACHE/NN/manifest.json   parameters + source fingerprints; written last, so its presence
+                             means the folder is complete
+    CACHE/NN/flows.npy       (n−1, S, S, 2) float16, memory-mapped on load
+    CACHE/NN/labels.npy      (n−1, 6) float64, SPEC §2 order x, y, z, roll, pitch, yaw
+    CACHE/NN/.work-<key>/    chunk files while a preparation is running
+
+Every file is written to a temporary name and renamed, so a run killed at any moment (even by
+SIGKILL) leaves nothing that reads as valid; the next run keeps the finished chunks of the same
+key and computes the rest. A changed Farneback parameter, window, or source file (size or
+mtime of any image, the poses or the calibration) changes the key and forces a recompute.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import dataclasses
+import hashlib
+import json
+import multiprocessing
+import os
+import shutil
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+
+import cv2
+import numpy as np
+from tqdm.auto import tqdm
+
+from vocal_jax import geometry
+from vocal_jax.data import kitti
+from vocal_jax.flow import FarnebackParams, FlowWindow, pair_flow
+
+CACHE_VERSION = 1
+FLOW_DTYPE = np.float16
+# Pairs per work item: large enough to amortise process hand-off, small enough that an
+# interrupted run loses little and progress moves smoothly.
+CHUNK_PAIRS = 32
+
+
+class CacheError(RuntimeError):
+    """The cache for a sequence is missing, incomplete or inconsistent."""
+
+
+def _fingerprint(path: Path) -> list[int]:
+    st = path.stat()
+    return [st.st_size, st.st_mtime_ns]
+
+
+def build_manifest(seq: kitti.KittiSequence, spec: FlowWindow, params: FarnebackParams) -> dict:
+    """The manifest that a cache of ``seq`` made with these settings must carry."""
+    seq_dir = seq.root / "sequences" / seq.name
+    return {
+        "version": CACHE_VERSION,
+        "sequence": seq.name,
+        "pairs": len(seq) - 1,
+        "dtype": np.dtype(FLOW_DTYPE).name,
+        "farneback": dataclasses.asdict(params),
+        "window": dataclasses.asdict(spec),
+        "sources": {
+            "images": [_fingerprint(p) for p in seq.images],
+            "poses": _fingerprint(seq.root / "poses" / f"{seq.name}.txt"),
+            "calib": _fingerprint(seq_dir / "calib.txt"),
+        },
+    }
+
+
+def _key(manifest: dict) -> str:
+    return hashlib.sha256(json.dumps(manifest, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def is_current(cache_dir: Path, manifest: dict) -> bool:
+    """True when ``cache_dir/NN`` holds a complete cache made from exactly this manifest."""
+    path = Path(cache_dir) / manifest["sequence"] / "manifest.json"
+    try:
+        return json.loads(path.read_text()) == manifest
+    except (OSError, json.JSONDecodeError):
+        return False
+
+
+def _chunks(n_pairs: int, chunk: int) -> list[tuple[int, int]]:
+    return [(s, min(s + chunk, n_pairs)) for s in range(0, n_pairs, chunk)]
+
+
+def _compute_chunk(images: Sequence[str], spec: FlowWindow, params: FarnebackParams, out: str) -> int:
+    """Worker: flows of pairs (images[k], images[k+1]) into ``out`` (atomic). Returns pairs done."""
+    prev = kitti.read_image(images[0])
+    flows = np.empty((len(images) - 1, spec.size, spec.size, 2), FLOW_DTYPE)
+    for k, path in enumerate(images[1:]):
+        nxt = kitti.read_image(path)
+        if nxt.shape != prev.shape:
+            raise kitti.KittiFormatError(f"{path}: frame size {nxt.shape[::-1]} differs from the previous frame's {prev.shape[::-1]}")
+        flows[k] = pair_flow(prev, nxt, spec, params)
+        prev = nxt
+    tmp = f"{out}.tmp{os.getpid()}.npy"
+    np.save(tmp, flows)
+    os.replace(tmp, out)
+    return len(flows)
+
+
+def _init_worker() -> None:
+    # Each worker is one process on one core; OpenCV's own pool would oversubscribe them.
+    cv2.setNumThreads(1)
+
+
+def prepare(
+    data_root: str | os.PathLike,
+    cache_dir: str | os.PathLike,
+    sequences: Sequence[str],
+    *,
+    spec: FlowWindow = FlowWindow(),
+    params: FarnebackParams = FarnebackParams(),
+    workers: int = 1,
+    chunk: int = CHUNK_PAIRS,
+    progress: bool = True,
+) -> dict[str, str]:
+    """Compute (or reuse) the flow cache of ``sequences``.
+
+    All sequences are validated (:func:`vocal_jax.data.kitti.open_sequence`) before any flow is
+    computed, so a bad file fails in seconds, not after an hour.
+
+    Args:
+      data_root: KITTI-layout root.
+      cache_dir: where the cache lives.
+      sequences: names such as ``["00", "02"]``.
+      spec: the network window (crop / resize) of SPEC §3.
+      params: the Farneback settings.
+      workers: worker processes (1 computes in this process).
+      chunk: pairs per work item.
+      progress: show a progress bar.
+
+    Returns:
+      ``{name: "cached" | "computed"}``.
+    """
+    data_root, cache_dir = Path(data_root), Path(cache_dir)
+    opened = [kitti.open_sequence(data_root, name) for name in sequences]
+    manifests = [build_manifest(seq, spec, params) for seq in opened]
+    status = {seq.name: "cached" for seq, m in zip(opened, manifests) if is_current(cache_dir, m)}
+    todo = [(seq, m) for seq, m in zip(opened, manifests) if seq.name not in status]
+    jobs = []  # (sequence, chunk index, image paths, output path)
+    for seq, manifest in todo:
+        seq_cache = cache_dir / seq.name
+        work = seq_cache / f".work-{_key(manifest)}"
+        if (seq_cache / "manifest.json").exists():
+            (seq_cache / "manifest.json").unlink()  # stale: it must not vouch for what follows
+        for stale in seq_cache.glob(".work-*"):
+            if stale != work:
+                shutil.rmtree(stale)
+        work.mkdir(parents=True, exist_ok=True)
+        for c, (start, stop) in enumerate(_chunks(len(seq) - 1, chunk)):
+            out = work / f"chunk_{c:06d}.npy"
+            if not out.exists():
+                jobs.append((seq.name, [str(p) for p in seq.images[start : stop + 1]], str(out)))
+    total = sum(len(seq) - 1 for seq, _ in todo)
+    done_already = total - sum(len(images) - 1 for _, images, _ in jobs)
+    with tqdm(total=total, initial=done_already, unit="pair", desc="flow", disable=not progress or not total) as bar:
+        for pairs in _run_jobs(jobs, spec, params, workers):
+            bar.update(pairs)
+    for seq, manifest in todo:
+        _assemble(seq, manifest, cache_dir / seq.name, chunk)
+        status[seq.name] = "computed"
+    return {name: status[name] for name in sequences}
+
+
+def _run_jobs(jobs: list, spec: FlowWindow, params: FarnebackParams, workers: int) -> Iterator[int]:
+    if not jobs:
+        return
+    if workers <= 1:
+        threads = cv2.getNumThreads()
+        _init_worker()
+        try:
+            for _, images, out in jobs:
+                yield _compute_chunk(images, spec, params, out)
+        finally:
+            cv2.setNumThreads(threads)
+        return
+    # spawn, not fork: the parent may already hold JAX's threads, which fork would corrupt.
+    ctx = multiprocessing.get_context("spawn")
+    with cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker) as pool:
+        futures = [pool.submit(_compute_chunk, images, spec, params, out) for _, images, out in jobs]
+        try:
+            for fut in cf.as_completed(futures):
+                yield fut.result()
+        except BaseException:
+            for fut in futures:
+                fut.cancel()
+            raise
+
+
+def _assemble(seq: kitti.KittiSequence, manifest: dict, seq_cache: Path, chunk: int) -> None:
+    work = seq_cache / f".work-{_key(manifest)}"
+    n_pairs = len(seq) - 1
+    size = manifest["window"]["size"]
+    tmp = seq_cache / f".flows.tmp{os.getpid()}.npy"
+    out = np.lib.format.open_memmap(tmp, mode="w+", dtype=FLOW_DTYPE, shape=(n_pairs, size, size, 2))
+    for c, (start, stop) in enumerate(_chunks(n_pairs, chunk)):
+        out[start:stop] = np.load(work / f"chunk_{c:06d}.npy")
+    out.flush()
+    del out
+    os.replace(tmp, seq_cache / "flows.npy")
+    labels = geometry.relative_6dof(seq.poses)
+    tmp_labels = seq_cache / f".labels.tmp{os.getpid()}.npy"
+    np.save(tmp_labels, labels)
+    os.replace(tmp_labels, seq_cache / "labels.npy")
+    tmp_manifest = seq_cache / f".manifest.tmp{os.getpid()}"
+    tmp_manifest.write_text(json.dumps(manifest, sort_keys=True))
+    os.replace(tmp_manifest, seq_cache / "manifest.json")
+    shutil.rmtree(work)
+
+
+def read_manifest(cache_dir: str | os.PathLike, name: str) -> dict:
+    """The manifest of a complete sequence cache; :class:`CacheError` when there is none."""
+    path = Path(cache_dir) / name / "manifest.json"
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError:
+        raise CacheError(f"{path}: no complete flow cache for sequence {name} (run `vocal-jax prepare`)") from None
+    except json.JSONDecodeError as e:
+        raise CacheError(f"{path}: unreadable manifest ({e})") from None
+
+
+def load_sequence(cache_dir: str | os.PathLike, name: str) -> tuple[np.ndarray, np.ndarray]:
+    """A prepared sequence.
+
+    Returns:
+      ``(flows, labels)``: flows (n−1, S, S, 2) float16, memory-mapped read-only; labels
+      (n−1, 6) float64 in SPEC §2 order.
+
+    Raises:
+      CacheError: when the sequence has no complete cache or its files disagree.
+    """
+    manifest = read_manifest(cache_dir, name)
+    folder = Path(cache_dir) / name
+    flows = np.load(folder / "flows.npy", mmap_mode="r")
+    labels = np.load(folder / "labels.npy")
+    size = manifest["window"]["size"]
+    if flows.shape != (manifest["pairs"], size, size, 2) or labels.shape != (manifest["pairs"], 6):
+        raise CacheError(f"{folder}: flows {flows.shape} / labels {labels.shape} disagree with the manifest ({manifest['pairs']} pairs of {size}×{size})")
+    return flows, labels

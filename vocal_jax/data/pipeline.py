@@ -1,0 +1,162 @@
+"""The grain input pipeline over the flow cache (the only module that imports grain).
+
+Training batches are built as GLOBAL batches first: one seeded shuffle of all training pairs
+per epoch, cut into global batches of ``batch_size``; JAX process ``p`` of ``P`` then reads
+rows ``[p·B/P, (p+1)·B/P)`` of every global batch. So the shards are disjoint, together
+cover every global batch, and a run on P processes sees exactly the batches of a run on one
+process: multi-host training is the same computation, not merely a similar one.
+
+Batches are dicts of fixed-shape numpy arrays::
+
+    {"flow": (B, S, S, 2) float32, "label": (B, 6) float32, "index": (B,) int64}
+
+``index`` numbers the pairs of the concatenated training sequences (for tests and logging).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+import os
+from collections.abc import Iterator, Sequence
+from typing import Any
+
+import grain
+import numpy as np
+
+from vocal_jax.data.cache import load_sequence
+
+# The nested subsets of the data-scale study are drawn with this fixed seed, independent of
+# the training seed, so that fraction 0.4 contains fraction 0.2 in every experiment.
+FRACTION_SEED = 20260
+Batch = dict[str, np.ndarray]
+
+
+def nested_subset(n: int, fraction: float, *, seed: int = FRACTION_SEED) -> np.ndarray:
+    """Sorted indices of the first ⌈fraction·n⌉ items of a fixed permutation of range(n).
+
+    Subsets for increasing fractions are nested: ``nested_subset(n, 0.2) ⊂ nested_subset(n, 0.4)``.
+    """
+    if not 0.0 < fraction <= 1.0:
+        raise ValueError(f"train_fraction must be in (0, 1]; got {fraction}")
+    order = np.random.default_rng(seed).permutation(n)
+    return np.sort(order[: math.ceil(fraction * n)])
+
+
+@dataclasses.dataclass
+class PairReader:
+    """Reads rows of the concatenated sequences' caches; picklable for grain's worker processes.
+
+    Attributes:
+      cache_dir: the flow cache folder.
+      sequences: names of the sequences, concatenated in this order.
+    """
+
+    cache_dir: str
+    sequences: tuple[str, ...]
+
+    def __post_init__(self) -> None:
+        self._arrays: list[tuple[np.ndarray, np.ndarray]] | None = None
+        self.lengths = np.array([len(load_sequence(self.cache_dir, s)[1]) for s in self.sequences])
+        self.offsets = np.concatenate([[0], np.cumsum(self.lengths)])
+
+    def __len__(self) -> int:
+        return int(self.offsets[-1])
+
+    def __getstate__(self) -> dict[str, Any]:
+        # Memory maps are reopened in each worker rather than pickled.
+        return {"cache_dir": self.cache_dir, "sequences": self.sequences}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.cache_dir, self.sequences = state["cache_dir"], state["sequences"]
+        self.__post_init__()
+
+    def __call__(self, indices: np.ndarray) -> Batch:
+        if self._arrays is None:
+            self._arrays = [load_sequence(self.cache_dir, s) for s in self.sequences]
+        indices = np.asarray(indices, dtype=np.int64)
+        seq = np.searchsorted(self.offsets, indices, side="right") - 1
+        local = indices - self.offsets[seq]
+        size = self._arrays[0][0].shape[1]
+        flow = np.empty((len(indices), size, size, 2), np.float32)
+        label = np.empty((len(indices), 6), np.float32)
+        for row, (s, k) in enumerate(zip(seq, local)):
+            flows, labels = self._arrays[s]
+            flow[row] = flows[k]
+            label[row] = labels[k]
+        return {"flow": flow, "label": label, "index": indices}
+
+
+def _local_rows(batch: np.ndarray, process_index: int, process_count: int) -> np.ndarray:
+    local = len(batch) // process_count
+    return batch[process_index * local : (process_index + 1) * local]
+
+
+def train_dataset(
+    cache_dir: str | os.PathLike,
+    sequences: Sequence[str],
+    *,
+    batch_size: int,
+    seed: int,
+    fraction: float = 1.0,
+    num_epochs: int | None = None,
+    process_index: int = 0,
+    process_count: int = 1,
+) -> grain.MapDataset:
+    """Shuffled training batches as a random-access grain ``MapDataset``.
+
+    Args:
+      cache_dir: the flow cache.
+      sequences: training sequences.
+      batch_size: the GLOBAL batch size (divisible by ``process_count``).
+      seed: shuffle seed; each epoch gets its own permutation.
+      fraction: the nested data-scale subset (1.0: all pairs).
+      num_epochs: None repeats forever; otherwise the final partial batch is dropped.
+      process_index: this JAX process.
+      process_count: the number of JAX processes.
+
+    Returns:
+      A MapDataset whose item k is the process's share of global batch k.
+    """
+    if batch_size % process_count:
+        raise ValueError(f"batch size {batch_size} is not divisible by the {process_count} processes")
+    reader = PairReader(str(cache_dir), tuple(sequences))
+    subset = nested_subset(len(reader), fraction)
+    if len(subset) < batch_size:
+        raise ValueError(f"{len(subset)} training pairs (fraction {fraction}) cannot fill one batch of {batch_size}")
+    return (
+        grain.MapDataset.source(subset)
+        .shuffle(seed=seed)
+        .repeat(num_epochs)
+        .batch(batch_size, drop_remainder=True)
+        .map(functools.partial(_local_rows, process_index=process_index, process_count=process_count))
+        .map(reader)
+    )
+
+
+def train_iterator(dataset: grain.MapDataset, *, workers: int = 0, buffer: int = 4) -> grain.DatasetIterator:
+    """An iterator over ``dataset`` with ``workers`` prefetching processes (0: in this process).
+
+    Its ``get_state()`` / ``set_state()`` (a small JSON-able dict) save and restore the position,
+    so a resumed run continues with exactly the next batch.
+    """
+    ds = dataset.to_iter_dataset()
+    if workers > 0:
+        ds = ds.mp_prefetch(grain.MultiprocessingOptions(num_workers=workers, per_worker_buffer_size=buffer))
+    return iter(ds)
+
+
+def eval_batches(cache_dir: str | os.PathLike, name: str, *, batch_size: int) -> Iterator[tuple[Batch, int]]:
+    """Every pair of one sequence in order, in fixed-shape batches (the last one padded).
+
+    Yields:
+      ``(batch, valid)``: a batch of ``batch_size`` rows of which the first ``valid`` are real.
+    """
+    reader = PairReader(str(cache_dir), (name,))
+    n = len(reader)
+    for start in range(0, n, batch_size):
+        idx = np.arange(start, min(start + batch_size, n))
+        valid = len(idx)
+        padded = np.concatenate([idx, np.full(batch_size - valid, idx[-1])])
+        yield reader(padded), valid

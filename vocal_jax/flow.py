@@ -1,0 +1,142 @@
+"""Optical flow: Farneback between consecutive frames, the 224×224 window, the noise view.
+
+SPEC §3: OpenCV Gunnar–Farneback with the paper's values, two channels (dx, dy) in pixels of
+the source image; then the centre 224×224 window (top-left at row (H − 224) // 2, column
+(W − 224) // 2), or a resize that scales the vectors with the image. The second view for the
+contrastive loss is the flow plus N(0, σ²) noise in the units the network sees, drawn on device.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Literal
+
+import cv2
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+CROP_SIZE = 224
+AUGMENT_SIGMA = 0.05
+FlowMode = Literal["crop", "resize", "crop_resize"]
+
+
+@dataclasses.dataclass(frozen=True)
+class FarnebackParams:
+    """``cv2.calcOpticalFlowFarneback`` settings; the defaults are SPEC §3 (the paper's)."""
+
+    pyr_scale: float = 0.5
+    levels: int = 3
+    winsize: int = 15
+    iterations: int = 3
+    poly_n: int = 5
+    poly_sigma: float = 1.2
+    flags: int = 0
+
+
+@dataclasses.dataclass(frozen=True)
+class FlowWindow:
+    """How full-resolution flow becomes the network input.
+
+    Attributes:
+      mode: ``"crop"``: the centre ``crop``×``crop`` window (SPEC default); ``"resize"``: the whole
+        flow field resized to ``size``×``size`` (vectors scaled by the resize factors);
+        ``"crop_resize"``: the centre crop, then resized to ``size`` (small CPU models).
+      crop: side of the centre window in source pixels.
+      size: side of the output; equals ``crop`` in ``"crop"`` mode.
+    """
+
+    mode: FlowMode = "crop"
+    crop: int = CROP_SIZE
+    size: int = CROP_SIZE
+
+    def __post_init__(self) -> None:
+        if self.mode not in ("crop", "resize", "crop_resize"):
+            raise ValueError(f"flow mode must be 'crop', 'resize' or 'crop_resize'; got {self.mode!r}")
+        if self.mode == "crop" and self.size != self.crop:
+            raise ValueError(f"in 'crop' mode the output size ({self.size}) must equal the crop ({self.crop})")
+        if self.crop <= 0 or self.size <= 0:
+            raise ValueError(f"crop and size must be positive; got crop={self.crop}, size={self.size}")
+
+
+def farneback(prev: np.ndarray, nxt: np.ndarray, params: FarnebackParams = FarnebackParams()) -> np.ndarray:
+    """Dense Farneback flow from frame ``prev`` to frame ``nxt``.
+
+    Args:
+      prev: (H, W) uint8 grey frame i.
+      nxt: (H, W) uint8 grey frame i+1.
+      params: the Farneback settings (SPEC §3 by default).
+
+    Returns:
+      (H, W, 2) float32 flow (dx, dy) in pixels: pixel (u, v) of ``prev`` moves to
+      (u + dx, v + dy) in ``nxt``.
+
+    >>> import numpy as np
+    >>> a = np.random.default_rng(0).integers(0, 255, (64, 64), dtype=np.uint8)
+    >>> farneback(a, a).shape
+    (64, 64, 2)
+    """
+    if prev.shape != nxt.shape or prev.ndim != 2:
+        raise ValueError(f"farneback needs two grey frames of the same (H, W) shape; got {prev.shape} and {nxt.shape}")
+    return cv2.calcOpticalFlowFarneback(
+        prev, nxt, None, params.pyr_scale, params.levels, params.winsize, params.iterations, params.poly_n, params.poly_sigma, params.flags
+    )
+
+
+def center_crop(flow: np.ndarray, size: int = CROP_SIZE) -> np.ndarray:
+    """The centre ``size``×``size`` window of an (H, W, C) field (SPEC §3's anchor).
+
+    Raises:
+      ValueError: when the field is smaller than the window.
+    """
+    h, w = flow.shape[:2]
+    if h < size or w < size:
+        raise ValueError(f"cannot crop {size}×{size} from a {w}×{h} flow field (frames too small for this crop)")
+    top, left = (h - size) // 2, (w - size) // 2
+    return flow[top : top + size, left : left + size]
+
+
+def resize_flow(flow: np.ndarray, width: int, height: int) -> np.ndarray:
+    """Resize an (H, W, 2) flow field, scaling dx by width/W and dy by height/H."""
+    h, w = flow.shape[:2]
+    # INTER_AREA averages when shrinking, the flow analogue of a camera's pixel integration.
+    interp = cv2.INTER_AREA if width < w and height < h else cv2.INTER_LINEAR
+    out = cv2.resize(flow, (width, height), interpolation=interp)
+    out[..., 0] *= width / w
+    out[..., 1] *= height / h
+    return out
+
+
+def window(flow: np.ndarray, spec: FlowWindow = FlowWindow()) -> np.ndarray:
+    """Apply a :class:`FlowWindow`: full-resolution (H, W, 2) → (size, size, 2) float32."""
+    if spec.mode == "crop":
+        out = center_crop(flow, spec.crop)
+    elif spec.mode == "resize":
+        out = resize_flow(flow, spec.size, spec.size)
+    else:
+        out = resize_flow(np.ascontiguousarray(center_crop(flow, spec.crop)), spec.size, spec.size)
+    return np.ascontiguousarray(out, dtype=np.float32)
+
+
+def pair_flow(prev: np.ndarray, nxt: np.ndarray, spec: FlowWindow = FlowWindow(), params: FarnebackParams = FarnebackParams()) -> np.ndarray:
+    """Farneback on the full frames, then the network window: (size, size, 2) float32."""
+    return window(farneback(prev, nxt, params), spec)
+
+
+def augment(key: jax.Array, flow: jax.Array, sigma: float = AUGMENT_SIGMA) -> jax.Array:
+    """The second contrastive view: ``flow + N(0, sigma²)``, drawn on device.
+
+    Args:
+      key: a PRNG key.
+      flow: (..., H, W, 2) flow in the units the network sees.
+      sigma: the noise standard deviation (SPEC §3: 0.05).
+
+    Returns:
+      An array of the same shape and dtype.
+
+    >>> import jax, jax.numpy as jnp
+    >>> augment(jax.random.key(0), jnp.zeros((2, 8, 8, 2))).shape
+    (2, 8, 8, 2)
+    """
+    noise = jax.random.normal(key, flow.shape, dtype=jnp.float32) * sigma
+    return (flow.astype(jnp.float32) + noise).astype(flow.dtype)
