@@ -1,0 +1,1 @@
+"""Experiment configs, one per experiment (installed as ``vocal_jax.configs``)."""

@@ -1,0 +1,69 @@
+"""The built-in default: VOCAL on rendered KITTI-layout sequences, small enough for a CPU.
+
+On first use it renders the sequences below into the user cache folder
+(``~/.cache/vocal-jax/<data.synthetic.name>/``), computes their Farneback flow (SPEC §3, centre
+crop then resize to ``model.input_size``) and trains six narrow ResNet-18 heads. Everything
+downstream (labels, loss, checkpoints, evaluation) is the code path that real KITTI takes.
+
+Run::
+
+    vocal-jax train --out runs/synthetic          # this config is the default
+    vocal-jax eval runs/synthetic
+
+Expected on our 2-core CPU: rendering + flow about 3 minutes on first use, training under 10
+minutes; on the held-out sequences the mean |error| of z and of pitch is at most half that of
+predicting the training mean (the validation log in ``runs/synthetic/metrics.jsonl`` shows it).
+
+``--config synthetic:runlocal``: a seconds-long smoke variant (tiny data and network).
+"""
+
+import ml_collections
+
+
+def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
+    c = ml_collections.ConfigDict()
+    c.seed = 0
+    c.data = ml_collections.ConfigDict(
+        dict(
+            root="",
+            cache="",
+            train_sequences=("00", "01", "02", "03"),
+            test_sequences=("04", "05"),
+            val_sequences=("04", "05"),
+            train_fraction=1.0,
+            flow_mode="crop_resize",
+            crop=224,
+            prepare_workers=2,
+            loader_workers=0,
+            synthetic=ml_collections.ConfigDict(dict(enabled=True, name="synthetic-v1", frames=400, size="1241x376", seed=0)),
+        )
+    )
+    c.model = ml_collections.ConfigDict(dict(width=16, input_size=64, decoder=(64, 32), dtype="float32", bn_momentum=0.9))
+    c.loss = ml_collections.ConfigDict(dict(temperature=2.0, weight=2.0, augment_sigma=0.05))
+    c.train = ml_collections.ConfigDict(
+        dict(
+            steps=1_500,
+            batch_size=32,
+            learning_rate=2e-3,
+            warmup_steps=100,
+            weight_decay=1e-4,
+            grad_clip=1.0,
+            checkpoint_every=250,
+            log_every=25,
+            eval_every=250,
+            keep_checkpoints=2,
+            val_pairs=512,
+            pca_fit_pairs=512,
+        )
+    )
+    c.eval = ml_collections.ConfigDict(dict(batch_size=64))
+    if arg == "runlocal":
+        c.data.synthetic.update(name="synthetic-runlocal", frames=40, size="621x188")
+        c.data.train_sequences, c.data.test_sequences, c.data.val_sequences = ("00", "01"), ("02",), ("02",)
+        c.data.crop, c.data.prepare_workers = 112, 1
+        c.model.update(width=8, input_size=32, decoder=(16, 8))
+        c.train.update(steps=6, batch_size=8, warmup_steps=1, checkpoint_every=3, log_every=1, eval_every=3, val_pairs=32, pca_fit_pairs=32)
+        c.eval.batch_size = 8
+    elif arg:
+        raise ValueError(f"unknown variant {arg!r} (known: runlocal)")
+    return c

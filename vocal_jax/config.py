@@ -1,0 +1,166 @@
+"""Experiment configuration: configs as code, ``--set`` overrides, validation before any work.
+
+A config is a Python file with ``get_config() -> ml_collections.ConfigDict`` (``configs/*.py``;
+installed as ``vocal_jax.configs``). It is read ONCE, at the top of a command: the training and
+evaluation code receive plain values, never the config object.
+
+Overrides ``KEY=VALUE`` use dotted keys (``train.steps=500``). VALUE is a Python literal
+(``3``, ``1e-3``, ``'00'``, ``('00', '02')``); anything that is not a literal is a string, and a
+comma-separated string sets a sequence (``data.train_sequences=00,02``). Unknown keys and values
+of the wrong type are refused with a message naming the key and the expected type.
+"""
+
+from __future__ import annotations
+
+import ast
+import importlib
+import importlib.util
+import json
+import os
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import ml_collections
+
+DEFAULT_CONFIG = "synthetic"
+DTYPES = ("float32", "bfloat16")
+FLOW_MODES = ("crop", "resize", "crop_resize")
+
+
+class ConfigError(ValueError):
+    """A configuration file, override or value is invalid; the message names it."""
+
+
+def load_config(spec: str | os.PathLike | None = None) -> ml_collections.ConfigDict:
+    """Load a config by file path or by built-in name (``"synthetic"``, ``"kitti"``).
+
+    ``NAME_OR_PATH:ARG`` passes ARG to ``get_config(ARG)`` (big_vision style), e.g.
+    ``kitti:runlocal`` for the small smoke-test variant.
+
+    Returns:
+      The locked ConfigDict (unknown keys cannot be added).
+    """
+    spec = str(spec or DEFAULT_CONFIG)
+    spec, _, arg = spec.partition(":")
+    path = Path(spec)
+    if path.suffix == ".py" or path.exists():
+        if not path.is_file():
+            raise ConfigError(f"{path}: config file not found")
+        module_spec = importlib.util.spec_from_file_location(f"vocal_config_{path.stem}", path)
+        module = importlib.util.module_from_spec(module_spec)
+        try:
+            module_spec.loader.exec_module(module)
+        except Exception as e:
+            raise ConfigError(f"{path}: failed to load: {type(e).__name__}: {e}") from e
+    else:
+        try:
+            module = importlib.import_module(f"vocal_jax.configs.{spec}")
+        except ModuleNotFoundError:
+            raise ConfigError(f"no built-in config named {spec!r} (built-in: synthetic, kitti; or give a path to a .py file)") from None
+    if not hasattr(module, "get_config"):
+        raise ConfigError(f"{spec}: a config file must define get_config()")
+    try:
+        config = module.get_config(arg) if arg else module.get_config()
+    except (TypeError, ValueError) as e:
+        raise ConfigError(f"{spec}: get_config({arg!r}) failed: {e}") from None
+    config.lock()
+    return config
+
+
+def _parse_value(text: str) -> Any:
+    try:
+        return ast.literal_eval(text)
+    except (ValueError, SyntaxError):
+        return text
+
+
+def apply_overrides(config: ml_collections.ConfigDict, overrides: Sequence[str]) -> ml_collections.ConfigDict:
+    """Apply ``KEY=VALUE`` overrides in place (see the module docstring for the syntax)."""
+    for item in overrides:
+        key, sep, text = item.partition("=")
+        if not sep or not key:
+            raise ConfigError(f"--set {item!r}: expected KEY=VALUE, e.g. train.steps=500")
+        *parents, leaf = key.split(".")
+        node = config
+        for i, part in enumerate(parents):
+            if not isinstance(node, ml_collections.ConfigDict) or part not in node:
+                raise ConfigError(f"--set {item!r}: unknown key {'.'.join(parents[: i + 1])!r}")
+            node = node[part]
+        if not isinstance(node, ml_collections.ConfigDict) or leaf not in node:
+            options = ", ".join(sorted(node.keys())) if isinstance(node, ml_collections.ConfigDict) else ""
+            raise ConfigError(f"--set {item!r}: unknown key {key!r}" + (f" (known here: {options})" if options else ""))
+        current = node[leaf]
+        value = _parse_value(text)
+        if isinstance(current, (tuple, list)):
+            if isinstance(value, str):
+                value = [v.strip() for v in value.split(",") if v.strip()]
+            elif not isinstance(value, (tuple, list)):
+                value = [value]
+            value = type(current)(value)
+            if current and not all(isinstance(v, type(current[0])) for v in value):
+                raise ConfigError(f"--set {item!r}: {key} expects a sequence of {type(current[0]).__name__}, got {value!r}")
+        elif isinstance(current, str) and not isinstance(value, str):
+            value = text  # '00' or '2' meant as text
+        elif isinstance(current, bool) and not isinstance(value, bool):
+            raise ConfigError(f"--set {item!r}: {key} expects True or False, got {text!r}")
+        try:
+            node[leaf] = value
+        except TypeError:
+            raise ConfigError(f"--set {item!r}: {key} expects {type(current).__name__}, got {text!r}") from None
+    return config
+
+
+def validate(config: ml_collections.ConfigDict, *, device_count: int) -> None:
+    """Check values and their consistency; raise :class:`ConfigError` naming the key."""
+    c = config
+    names = list(c.data.train_sequences) + list(c.data.test_sequences) + list(c.data.val_sequences)
+    for name in names:
+        if not (isinstance(name, str) and name.isdigit()):
+            raise ConfigError(f"data: sequence names are digit strings like '00'; got {name!r}")
+    if not c.data.train_sequences:
+        raise ConfigError("data.train_sequences is empty")
+    if not 0.0 < c.data.train_fraction <= 1.0:
+        raise ConfigError(f"data.train_fraction must be in (0, 1]; got {c.data.train_fraction}")
+    if c.data.flow_mode not in FLOW_MODES:
+        raise ConfigError(f"data.flow_mode must be one of {FLOW_MODES}; got {c.data.flow_mode!r}")
+    if c.data.flow_mode == "crop" and c.model.input_size != c.data.crop:
+        raise ConfigError(f"model.input_size ({c.model.input_size}) must equal data.crop ({c.data.crop}) when data.flow_mode is 'crop'")
+    if c.model.dtype not in DTYPES:
+        raise ConfigError(f"model.dtype must be one of {DTYPES}; got {c.model.dtype!r}")
+    for key in ("model.width", "model.input_size", "train.steps", "train.batch_size", "train.checkpoint_every", "train.log_every", "train.eval_every", "eval.batch_size"):
+        section, leaf = key.split(".")
+        if c[section][leaf] <= 0:
+            raise ConfigError(f"{key} must be positive; got {c[section][leaf]}")
+    if c.model.input_size < 32:
+        raise ConfigError(f"model.input_size must be at least 32 (five stride-2 stages); got {c.model.input_size}")
+    for key in ("train.batch_size", "eval.batch_size"):
+        section, leaf = key.split(".")
+        if c[section][leaf] % device_count:
+            raise ConfigError(f"{key} = {c[section][leaf]} is not divisible by the {device_count} devices")
+    if c.train.batch_size < 2:
+        raise ConfigError("train.batch_size must be at least 2 (the ranking loss compares samples)")
+    if c.train.learning_rate <= 0:
+        raise ConfigError(f"train.learning_rate must be positive; got {c.train.learning_rate}")
+    if not c.data.synthetic.enabled:
+        if not c.data.root:
+            raise ConfigError("data.root is empty: set it to a KITTI odometry root (see bin/prepare_kitti.sh)")
+        if not Path(c.data.root).expanduser().is_dir():
+            raise ConfigError(f"data.root {c.data.root!r}: folder not found (expected ROOT/sequences and ROOT/poses)")
+
+
+def resolve_paths(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
+    """Fill empty ``data.root`` / ``data.cache`` for synthetic data with the user cache folder."""
+    base = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "vocal-jax"
+    with config.unlocked():
+        if config.data.synthetic.enabled and not config.data.root:
+            config.data.root = str(base / config.data.synthetic.name / "data")
+        if not config.data.cache:
+            root = Path(config.data.root).expanduser()
+            config.data.cache = str(base / config.data.synthetic.name / "flow") if config.data.synthetic.enabled else str(root / "flow_cache")
+    return config
+
+
+def to_json(config: ml_collections.ConfigDict) -> str:
+    """The resolved config as stable JSON (tuples become lists)."""
+    return json.dumps(json.loads(config.to_json()), indent=2, sort_keys=True)

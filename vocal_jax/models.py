@@ -1,0 +1,161 @@
+"""The VOCAL model: six ResNet-18 encoder + MLP decoder heads, stacked on a leading axis.
+
+One head (SPEC §4) maps 2-channel flow (B, S, S, 2) to a non-negative feature (B, 8·width)
+(512 at the paper's width 64: it follows a ReLU and the global average pool) and one DoF
+prediction (B,). The six heads are ONE model: every parameter and batch-norm statistic carries
+a leading axis of 6 and the forward pass is ``jax.vmap`` over it (:func:`apply_heads`).
+
+The module never names a mesh axis: data-parallel batch-norm synchronisation is switched on by
+passing ``bn_axis_name`` from the training step that owns the mesh.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from functools import partial
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from vocal_jax import DOF_NAMES
+
+NUM_HEADS = len(DOF_NAMES)
+Variables = dict[str, Any]
+ModuleDef = Callable[..., nn.Module]
+
+
+class BasicBlock(nn.Module):
+    """ResNet basic block: two 3×3 convolutions with a projection shortcut when shapes change."""
+
+    filters: int
+    conv: ModuleDef
+    norm: ModuleDef
+    strides: tuple[int, int] = (1, 1)
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        residual = x
+        y = self.conv(self.filters, (3, 3), self.strides)(x)
+        y = nn.relu(self.norm()(y))
+        y = self.conv(self.filters, (3, 3))(y)
+        # Zero-initialised last scale: each block starts as the identity (Goyal et al., 2017).
+        y = self.norm(scale_init=nn.initializers.zeros_init())(y)
+        if residual.shape != y.shape:
+            residual = self.conv(self.filters, (1, 1), self.strides, name="conv_proj")(residual)
+            residual = self.norm(name="norm_proj")(residual)
+        return nn.relu(residual + y)
+
+
+class ResNet(nn.Module):
+    """ResNet encoder on flow: 7×7/2 stem, 3×3/2 max-pool, stages of basic blocks, global pool.
+
+    Attributes:
+      stage_sizes: blocks per stage ([2, 2, 2, 2] for ResNet-18).
+      width: channels of the first stage (64 in the paper); stage k has width·2^k.
+      dtype: computation dtype (parameters stay float32).
+      bn_momentum: batch-norm running-average momentum.
+      bn_axis_name: mesh axis to average batch statistics over (None: local batch only).
+    """
+
+    stage_sizes: Sequence[int]
+    width: int = 64
+    dtype: Any = jnp.float32
+    bn_momentum: float = 0.9
+    bn_axis_name: str | None = None
+
+    @nn.compact
+    def __call__(self, x: jax.Array, *, train: bool) -> jax.Array:
+        conv = partial(nn.Conv, use_bias=False, dtype=self.dtype, padding="SAME")
+        norm = partial(
+            nn.BatchNorm,
+            use_running_average=not train,
+            momentum=self.bn_momentum,
+            epsilon=1e-5,
+            dtype=self.dtype,
+            axis_name=self.bn_axis_name if train else None,
+        )
+        x = conv(self.width, (7, 7), (2, 2), padding=[(3, 3), (3, 3)], name="conv_init")(x.astype(self.dtype))
+        x = nn.relu(norm(name="bn_init")(x))
+        x = nn.max_pool(x, (3, 3), strides=(2, 2), padding="SAME")
+        for i, blocks in enumerate(self.stage_sizes):
+            for j in range(blocks):
+                strides = (2, 2) if i > 0 and j == 0 else (1, 1)
+                x = BasicBlock(self.width * 2**i, conv=conv, norm=norm, strides=strides)(x)
+        return jnp.mean(x, axis=(1, 2))
+
+
+ResNet18 = partial(ResNet, stage_sizes=(2, 2, 2, 2))
+
+
+class Decoder(nn.Module):
+    """The MLP decoder: hidden ReLU layers (256, 128 by default), then one output."""
+
+    hidden: Sequence[int] = (256, 128)
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, f: jax.Array) -> jax.Array:
+        for units in self.hidden:
+            f = nn.relu(nn.Dense(units, dtype=self.dtype)(f))
+        return nn.Dense(1, dtype=self.dtype)(f)[..., 0]
+
+
+class VocalHead(nn.Module):
+    """One degree of freedom: encoder features and the decoder's prediction.
+
+    Returns:
+      ``(features (B, 8·width) float32, prediction (B,) float32)``.
+    """
+
+    width: int = 64
+    stage_sizes: Sequence[int] = (2, 2, 2, 2)
+    decoder: Sequence[int] = (256, 128)
+    dtype: Any = jnp.float32
+    bn_axis_name: str | None = None
+
+    @nn.compact
+    def __call__(self, x: jax.Array, *, train: bool) -> tuple[jax.Array, jax.Array]:
+        f = ResNet(self.stage_sizes, self.width, self.dtype, bn_axis_name=self.bn_axis_name, name="encoder")(x, train=train)
+        pred = Decoder(self.decoder, self.dtype, name="decoder")(f)
+        return f.astype(jnp.float32), pred.astype(jnp.float32)
+
+
+def init_heads(model: VocalHead, key: jax.Array, input_size: int, *, heads: int = NUM_HEADS) -> Variables:
+    """Independently initialised variables of ``heads`` copies, stacked on a leading axis.
+
+    Returns:
+      ``{"params": …, "batch_stats": …}``, every leaf of shape (heads, …).
+    """
+    x = jnp.zeros((1, input_size, input_size, 2), jnp.float32)
+    return jax.vmap(lambda k: model.init(k, x, train=False))(jax.random.split(key, heads))
+
+
+def apply_heads(model: VocalHead, variables: Variables, x: jax.Array, *, train: bool) -> tuple[jax.Array, jax.Array, Any]:
+    """Run all heads on the same input batch (vmap over the stacked variables).
+
+    Args:
+      model: the head module.
+      variables: stacked ``{"params", "batch_stats"}`` with leading axis H.
+      x: (B, S, S, 2) flow.
+      train: batch statistics from the batch (and updated) vs running averages.
+
+    Returns:
+      ``(features (H, B, D), predictions (H, B), new_batch_stats or None)``.
+    """
+
+    def one(v: Variables) -> tuple[jax.Array, jax.Array, Any]:
+        if train:
+            (f, p), updates = model.apply(v, x, train=True, mutable=["batch_stats"])
+            return f, p, updates["batch_stats"]
+        f, p = model.apply(v, x, train=False)
+        return f, p, None
+
+    return jax.vmap(one)(variables)
+
+
+def head_param_count(params: Any, *, part: str | None = None) -> int:
+    """Parameters of ONE head (leading stacked axis excluded); ``part``: "encoder" / "decoder"."""
+    tree = params[part] if part else params
+    return sum(leaf.size // leaf.shape[0] for leaf in jax.tree_util.tree_leaves(tree))
