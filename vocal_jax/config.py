@@ -164,3 +164,14 @@ def resolve_paths(config: ml_collections.ConfigDict) -> ml_collections.ConfigDic
 def to_json(config: ml_collections.ConfigDict) -> str:
     """The resolved config as stable JSON (tuples become lists)."""
     return json.dumps(json.loads(config.to_json()), indent=2, sort_keys=True)
+
+
+def parse_size(text: str) -> tuple[int, int]:
+    """``"1241x376"`` → (1241, 376)."""
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise ValueError(f"size must look like WIDTHxHEIGHT, e.g. 1241x376; got {text!r}") from None
+    if w <= 0 or h <= 0:
+        raise ValueError(f"size must be positive; got {text!r}")
+    return w, h

@@ -138,5 +138,8 @@ def augment(key: jax.Array, flow: jax.Array, sigma: float = AUGMENT_SIGMA) -> ja
     >>> augment(jax.random.key(0), jnp.zeros((2, 8, 8, 2))).shape
     (2, 8, 8, 2)
     """
-    noise = jax.random.normal(key, flow.shape, dtype=jnp.float32) * sigma
+    flow = jnp.asarray(flow)
+    # Drawn with the flow's own sharding: with threefry's partitionable mode the values do
+    # not depend on how the batch is split over devices.
+    noise = jax.random.normal(key, flow.shape, jnp.float32, out_sharding=jax.typeof(flow).sharding) * sigma
     return (flow.astype(jnp.float32) + noise).astype(flow.dtype)

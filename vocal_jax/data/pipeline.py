@@ -147,16 +147,26 @@ def train_iterator(dataset: grain.MapDataset, *, workers: int = 0, buffer: int =
     return iter(ds)
 
 
-def eval_batches(cache_dir: str | os.PathLike, name: str, *, batch_size: int) -> Iterator[tuple[Batch, int]]:
-    """Every pair of one sequence in order, in fixed-shape batches (the last one padded).
+def fixed_batches(cache_dir: str | os.PathLike, sequences: Sequence[str], indices: np.ndarray, *, batch_size: int) -> Iterator[tuple[Batch, int]]:
+    """Given pairs (indices into the concatenated ``sequences``) in order, in fixed-shape batches.
 
     Yields:
-      ``(batch, valid)``: a batch of ``batch_size`` rows of which the first ``valid`` are real.
+      ``(batch, valid)``: ``batch_size`` rows of which the first ``valid`` are real; the last
+      batch is padded by repeating its final row, so every batch has the same shape (one trace).
     """
-    reader = PairReader(str(cache_dir), (name,))
-    n = len(reader)
-    for start in range(0, n, batch_size):
-        idx = np.arange(start, min(start + batch_size, n))
+    reader = PairReader(str(cache_dir), tuple(sequences))
+    indices = np.asarray(indices, dtype=np.int64)
+    for start in range(0, len(indices), batch_size):
+        idx = indices[start : start + batch_size]
         valid = len(idx)
-        padded = np.concatenate([idx, np.full(batch_size - valid, idx[-1])])
-        yield reader(padded), valid
+        yield reader(np.concatenate([idx, np.full(batch_size - valid, idx[-1])])), valid
+
+
+def sequence_length(cache_dir: str | os.PathLike, sequences: Sequence[str]) -> int:
+    """Number of pairs of the concatenated sequences."""
+    return len(PairReader(str(cache_dir), tuple(sequences)))
+
+
+def eval_batches(cache_dir: str | os.PathLike, name: str, *, batch_size: int) -> Iterator[tuple[Batch, int]]:
+    """Every pair of one sequence in order, in fixed-shape batches (the last one padded)."""
+    yield from fixed_batches(cache_dir, (name,), np.arange(sequence_length(cache_dir, (name,))), batch_size=batch_size)

@@ -1,0 +1,77 @@
+"""Inference with the stacked model: features and predictions for many pairs, on all devices.
+
+Used by the periodic validation in :mod:`vocal_jax.train` and by ``vocal-jax eval``.
+Predictions come out standardised (the units the heads were trained in); :func:`to_metric`
+maps them back with the training split's label statistics before any pose is made.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterable
+from typing import Any
+
+import jax
+import numpy as np
+from jax.sharding import Mesh
+from jax.sharding import PartitionSpec as P
+
+from vocal_jax.data.pipeline import Batch
+from vocal_jax.models import VocalHead, apply_heads
+from vocal_jax.parallel import DATA_AXIS, global_batch, to_host
+
+Predict = Callable[[Any, jax.Array], tuple[jax.Array, jax.Array]]
+
+
+def make_predict(mesh: Mesh, model: VocalHead) -> Predict:
+    """Jitted ``(variables, flow (B, S, S, 2)) → (features (6, B, D), predictions (6, B))``.
+
+    Batch norm uses the running averages; ``flow`` is sharded along the batch over ``mesh``.
+    """
+
+    def local(variables: Any, flow: jax.Array) -> tuple[jax.Array, jax.Array]:
+        f, p, _ = apply_heads(model, variables, flow, train=False)
+        return f, p
+
+    return jax.jit(jax.shard_map(local, mesh=mesh, in_specs=(P(), P(DATA_AXIS)), out_specs=(P(None, DATA_AXIS), P(None, DATA_AXIS))))
+
+
+def predict_rows(
+    predict: Predict, variables: Any, mesh: Mesh, batches: Iterable[tuple[Batch, int]], *, noise: tuple[int, float] | None = None
+) -> dict[str, np.ndarray]:
+    """Run ``predict`` over padded global batches and keep the valid rows.
+
+    Args:
+      predict: from :func:`make_predict`.
+      variables: ``{"params", "batch_stats"}`` (stacked).
+      mesh: the device mesh; each process feeds its share of every global batch.
+      batches: ``(batch, valid)`` pairs as :func:`vocal_jax.data.pipeline.fixed_batches` yields.
+      noise: ``(seed, sigma)``: also predict on a noisy view of each flow (host-drawn, seeded),
+        for a validation loss with the training loss's two-view structure.
+
+    Returns:
+      ``{"features": (6, n, D), "predictions": (6, n), "labels": (n, 6)}`` (+ ``"view_features"``,
+      ``"view_predictions"`` with ``noise``); predictions standardised.
+    """
+    count, index = jax.process_count(), jax.process_index()
+    rng = np.random.default_rng(noise[0]) if noise else None
+    out: dict[str, list[np.ndarray]] = {k: [] for k in ("features", "predictions", "labels", "view_features", "view_predictions")}
+    for batch, valid in batches:
+        local = len(batch["flow"]) // count
+        rows = slice(index * local, (index + 1) * local)
+        inputs = [batch["flow"]]
+        if rng is not None:
+            inputs.append(batch["flow"] + rng.normal(scale=noise[1], size=batch["flow"].shape).astype(np.float32))
+        for k, flow in enumerate(inputs):
+            (x,) = global_batch(mesh, flow[rows])
+            f, p = predict(variables, x)
+            prefix = "" if k == 0 else "view_"
+            out[prefix + "features"].append(to_host(f)[:, :valid])
+            out[prefix + "predictions"].append(to_host(p)[:, :valid])
+        out["labels"].append(batch["label"][:valid])
+    result = {k: np.concatenate(v, axis=0 if k == "labels" else 1) for k, v in out.items() if v}
+    return result
+
+
+def to_metric(predictions: np.ndarray, mean: np.ndarray, std: np.ndarray) -> np.ndarray:
+    """(6, n) standardised head outputs → (n, 6) metres and radians."""
+    return (np.asarray(predictions, np.float64).T * np.asarray(std)) + np.asarray(mean)
