@@ -1,0 +1,65 @@
+"""Tests of vocal_jax.data.paths: the car-like trajectories and their label statistics."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from vocal_jax import geometry
+from vocal_jax.data import paths
+
+SEEDS = (0, 1, 2)
+FRAMES = 3000  # 5 minutes of driving: several decks of manoeuvres
+
+
+@pytest.fixture(scope="module")
+def labels() -> dict[int, np.ndarray]:
+    return {seed: geometry.relative_6dof(paths.car_path(FRAMES, seed=seed)) for seed in SEEDS}
+
+
+def test_shape_start_and_rigidity() -> None:
+    poses = paths.car_path(200, seed=4)
+    assert poses.shape == (200, 4, 4)
+    np.testing.assert_allclose(poses[0], np.eye(4), atol=1e-12)
+    rot = poses[:, :3, :3]
+    np.testing.assert_allclose(np.swapaxes(rot, 1, 2) @ rot, np.broadcast_to(np.eye(3), rot.shape), atol=1e-9)
+    np.testing.assert_array_equal(poses[:, 3], np.broadcast_to([0, 0, 0, 1.0], (200, 4)))
+
+
+def test_deterministic_per_seed() -> None:
+    np.testing.assert_array_equal(paths.car_path(300, seed=9), paths.car_path(300, seed=9))
+    assert not np.allclose(paths.car_path(300, seed=9), paths.car_path(300, seed=10))
+    # A longer path starts like a shorter one with the same seed.
+    np.testing.assert_array_equal(paths.car_path(300, seed=9), paths.car_path(400, seed=9)[:300])
+
+
+def test_single_frame_and_bad_length() -> None:
+    np.testing.assert_array_equal(paths.car_path(1, seed=0), np.eye(4)[None])
+    with pytest.raises(ValueError, match="n_frames"):
+        paths.car_path(0, seed=0)
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_labels_look_like_driving(labels: dict[int, np.ndarray], seed: int) -> None:
+    x, y, z, roll, pitch, yaw = labels[seed].T
+    # Forward motion: never backwards, at most 15 m/s at 10 Hz, a broad range of speeds.
+    assert z.min() >= -1e-9 and z.max() <= paths.MAX_SPEED / paths.FRAME_HZ + 1e-9
+    assert np.percentile(z, 90) > 1.0 and np.median(z) > 0.3
+    # Stops: runs of frames standing still.
+    assert (z < 1e-3).sum() >= 10
+    # Heading changes of both signs, as large as city turns, small on average.
+    assert pitch.min() < -0.03 and pitch.max() > 0.03
+    assert np.abs(pitch).max() < 0.12 and np.median(np.abs(pitch)) < 0.01
+    # Sideways and vertical motion of a few centimetres; roll/yaw jitter of about 1e-3 rad.
+    assert np.abs(x).max() < 0.1 and np.abs(y).max() < 0.1
+    assert 2e-4 < np.std(roll) < 5e-3 and 2e-4 < np.std(yaw) < 5e-3
+    assert np.abs(roll).max() < 0.02 and np.abs(yaw).max() < 0.02
+
+
+def test_turns_accumulate_to_intersections(labels: dict[int, np.ndarray]) -> None:
+    """Over a long drive the heading wanders through turns of both directions, beyond ±60°."""
+    for lab in labels.values():
+        heading = np.cumsum(lab[:, 4])
+        window = 150  # 15 s
+        change = heading[window:] - heading[:-window]
+        assert change.max() > np.pi / 3 and change.min() < -np.pi / 3
