@@ -1,0 +1,437 @@
+"""A z-buffered rasteriser of textured planar polygons and a sky at infinity.
+
+The synthetic sequences (:mod:`vocal_jax.data.synthetic`) are pictures of a fixed world of
+planar convex polygons (a triangle repeats its last vertex, so every polygon has four) and a
+sky box at infinity. Each polygon carries a texture map, a fixed affine function from world
+points to texture metres, so a point of the world looks the same from every viewpoint: the
+image motion is exactly the one that camera motion and scene depth induce.
+
+A polygon is drawn with one ``cv2.warpPerspective`` on its clipped image bounding box (the
+image-to-texture map of a plane is a homography), a ``cv2.fillConvexPoly`` mask and a
+z-buffer of inverse depth, which is affine in the pixel coordinates on a plane. Polygons are
+clipped against the near plane in 3-D first and cut into depth bands, each band sampling the
+mip level that its pixel footprint needs, so that distant texture does not alias.
+
+Conventions: poses are 4×4 world-from-camera ``T_w←c``, camera x right, y down, z forward;
+pixel centres sit at integer coordinates (OpenCV's and KITTI's convention).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from scipy.spatial import cKDTree
+
+NEAR = 0.25
+"""Near clipping plane (m): nothing in the scenes comes this close to the camera."""
+VIEW_RANGE = 200.0
+"""Polygons whose nearest point is farther than this (m) are not drawn."""
+BAND_EDGES = tuple(2.0**k for k in range(1, 9))
+"""Depths (m) where a polygon is cut, so that each piece spans at most a factor 2 of depth."""
+MIP_ANISOTROPY = 0.5
+"""How much a grazing view coarsens the mip level: footprint = (z/f) · |cos θ|^(−this)."""
+MIP_BIAS = 0.0
+"""Added to log2(footprint / texel) before rounding down to a level (positive: blurrier)."""
+SKY_EPS = 1e-3
+"""Camera-frame z below which a sky-box direction counts as behind the camera."""
+_SUBPIXEL_BITS = 4
+"""Fixed-point fraction bits of the vertices given to ``cv2.fillConvexPoly``."""
+_WARP_FLAGS = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
+
+SKY_FACES = np.array(
+    [
+        [[0, 0, -1], [0, 1, 0], [1, 0, 0]],
+        [[0, 0, 1], [0, 1, 0], [-1, 0, 0]],
+        [[1, 0, 0], [0, 0, 1], [0, 1, 0]],
+        [[1, 0, 0], [0, 0, -1], [0, -1, 0]],
+        [[1, 0, 0], [0, 1, 0], [0, 0, 1]],
+        [[-1, 0, 0], [0, 1, 0], [0, 0, -1]],
+    ],
+    dtype=np.float64,
+)
+"""(6, 3, 3) face frames of the sky box: row 2 is a face's outward axis in sky coordinates and
+rows 0–1 its texture axes; texel (i, j) of an (M, M) face looks along
+``[(2i + 1)/M − 1, (2j + 1)/M − 1, 1] · frame``."""
+_SKY_CORNERS = np.array([[-1, -1, 1], [1, -1, 1], [1, 1, 1], [-1, 1, 1]], dtype=np.float64)
+
+
+@dataclass(frozen=True)
+class Material:
+    """A tileable texture and its mip pyramid.
+
+    Attributes:
+      levels: mip levels, level k of shape (N / 2^k, N / 2^k) uint8, each tiling the plane.
+      texel: metres per texel at level 0; level k texels are ``texel · 2^k``.
+    """
+
+    levels: tuple[np.ndarray, ...]
+    texel: float
+
+
+@dataclass(frozen=True)
+class World:
+    """A fixed world of P textured planar polygons and a sky box; build it with :func:`make_world`.
+
+    Attributes:
+      vertices: (P, 4, 3) world vertices of convex polygons (triangles repeat a vertex).
+      plane: (P, 4) unit normal n and offset d of each polygon's plane n·X = d; for a one-sided
+        polygon n points to the side it is seen from.
+      two_sided: (P,) bool, False where a polygon is invisible from behind (closed objects).
+      plane_from_tex: (P, 3, 3) B with world point X = B · [s, t, 1] for texture metres (s, t).
+      material: (P,) int index into ``materials``.
+      gain: (P, 2) float32 brightness gain and offset applied to the texture values.
+      materials: the textures.
+      sky: six (M, M) uint8 sky-box faces (order of ``SKY_FACES``).
+      sky_rotation: (3, 3) rotation taking world directions to sky-box directions.
+      centroid: (P, 3) vertex means; radius: (P,) largest vertex distance from the centroid.
+      tree: k-d tree over ``centroid``, for the range query of each frame.
+    """
+
+    vertices: np.ndarray
+    plane: np.ndarray
+    two_sided: np.ndarray
+    plane_from_tex: np.ndarray
+    material: np.ndarray
+    gain: np.ndarray
+    materials: tuple[Material, ...]
+    sky: tuple[np.ndarray, ...]
+    sky_rotation: np.ndarray
+    centroid: np.ndarray
+    radius: np.ndarray
+    tree: cKDTree
+
+
+def mip_pyramid(texture: np.ndarray, *, min_size: int = 8) -> tuple[np.ndarray, ...]:
+    """Mip levels of a tileable texture, each low-passed and halved with wrap-around borders.
+
+    Args:
+      texture: (N, N) uint8 texture that tiles the plane; N a power of two.
+      min_size: stop once a level is this small.
+
+    Returns:
+      levels, level k of shape (N / 2^k, N / 2^k) uint8, level 0 the input.
+
+    >>> levels = mip_pyramid(np.zeros((64, 64), np.uint8))
+    >>> [lv.shape[0] for lv in levels]
+    [64, 32, 16, 8]
+    """
+    n = texture.shape[0]
+    if texture.ndim != 2 or texture.shape[1] != n or n & (n - 1):
+        raise ValueError(f"mip_pyramid needs a square power-of-two texture; got shape {texture.shape}")
+    levels = [np.ascontiguousarray(texture, dtype=np.uint8)]
+    pad = 4  # pyrDown's 5-tap kernel reads 2 texels beyond each edge
+    while levels[-1].shape[0] > min_size:
+        wrapped = cv2.copyMakeBorder(levels[-1], pad, pad, pad, pad, cv2.BORDER_WRAP)
+        half = cv2.pyrDown(wrapped)
+        levels.append(np.ascontiguousarray(half[pad // 2 : -pad // 2, pad // 2 : -pad // 2]))
+    return tuple(levels)
+
+
+def make_world(
+    vertices: np.ndarray,
+    tex_axes: np.ndarray,
+    material: np.ndarray,
+    materials: tuple[Material, ...],
+    sky: tuple[np.ndarray, ...],
+    *,
+    two_sided: np.ndarray | None = None,
+    gain: np.ndarray | None = None,
+    sky_rotation: np.ndarray | None = None,
+) -> World:
+    """Assemble a :class:`World`: planes, texture maps and the range-query tree.
+
+    Args:
+      vertices: (P, 4, 3) convex planar polygons in world coordinates (a triangle repeats one
+        vertex). The winding (right-hand rule) gives a one-sided polygon's visible side.
+      tex_axes: (P, 2, 4) affine maps from world points to texture metres,
+        ``(s, t) = tex_axes · [x, y, z, 1]``; must not be degenerate on the polygon's plane.
+      material: (P,) int index into ``materials``.
+      materials: the textures.
+      sky: six (M, M) uint8 sky-box faces.
+      two_sided: (P,) bool, default all True.
+      gain: (P, 2) brightness gain and offset, default (1, 0).
+      sky_rotation: (3, 3) world-to-sky rotation, default identity.
+
+    Returns:
+      The world.
+
+    >>> quad = np.array([[[-1., 2, 5], [1, 2, 5], [1, 2, 7], [-1, 2, 7]]])
+    >>> axes = np.array([[[1., 0, 0, 0], [0, 0, 1, 0]]])
+    >>> tex = Material(mip_pyramid(np.full((16, 16), 200, np.uint8)), texel=0.1)
+    >>> sky = tuple(np.zeros((8, 8), np.uint8) for _ in range(6))
+    >>> make_world(quad, axes, np.array([0]), (tex,), sky).plane.round(3).tolist()
+    [[0.0, -1.0, 0.0, -2.0]]
+    """
+    vertices = np.asarray(vertices, dtype=np.float64)
+    p = vertices.shape[0]
+    if vertices.shape != (p, 4, 3):
+        raise ValueError(f"vertices must have shape (P, 4, 3); got {vertices.shape}")
+    if len(sky) != 6:
+        raise ValueError(f"the sky box needs 6 faces; got {len(sky)}")
+    tex_axes = np.asarray(tex_axes, dtype=np.float64).reshape(p, 2, 4)
+    # Newell's normal: robust for quads and for triangles with a repeated vertex.
+    nxt = np.roll(vertices, -1, axis=1)
+    normal = np.cross(vertices, nxt).sum(axis=1)
+    norm = np.linalg.norm(normal, axis=1)
+    if np.any(norm < 1e-12):
+        bad = int(np.flatnonzero(norm < 1e-12)[0])
+        raise ValueError(f"polygon {bad} is degenerate (zero area): {vertices[bad].tolist()}")
+    normal /= norm[:, None]
+    centroid = vertices.mean(axis=1)
+    offset = np.einsum("pi,pi->p", normal, centroid)
+    # X = B [s, t, 1] solves [a_s; a_t; n] X = [s - o_s, t - o_t, d].
+    system = np.concatenate([tex_axes[:, :, :3], normal[:, None, :]], axis=1)
+    if np.any(np.abs(np.linalg.det(system)) < 1e-9):
+        bad = int(np.flatnonzero(np.abs(np.linalg.det(system)) < 1e-9)[0])
+        raise ValueError(f"polygon {bad}: its texture axes are degenerate on its plane")
+    rhs = np.zeros((p, 3, 3))
+    rhs[:, 0, 0] = rhs[:, 1, 1] = 1.0
+    rhs[:, 0, 2] = -tex_axes[:, 0, 3]
+    rhs[:, 1, 2] = -tex_axes[:, 1, 3]
+    rhs[:, 2, 2] = offset
+    plane_from_tex = np.linalg.solve(system, rhs)
+    radius = np.linalg.norm(vertices - centroid[:, None], axis=2).max(axis=1)
+    return World(
+        vertices=vertices,
+        plane=np.concatenate([normal, offset[:, None]], axis=1),
+        two_sided=np.ones(p, bool) if two_sided is None else np.asarray(two_sided, bool),
+        plane_from_tex=plane_from_tex,
+        material=np.asarray(material, dtype=np.int64),
+        gain=np.tile([1.0, 0.0], (p, 1)).astype(np.float32) if gain is None else np.asarray(gain, np.float32),
+        materials=tuple(materials),
+        sky=tuple(np.ascontiguousarray(f, dtype=np.uint8) for f in sky),
+        sky_rotation=np.eye(3) if sky_rotation is None else np.asarray(sky_rotation, np.float64),
+        centroid=centroid,
+        radius=radius,
+        tree=cKDTree(centroid),
+    )
+
+
+def _clip(poly: list[np.ndarray], sign: float, limit: float) -> list[np.ndarray]:
+    """Sutherland–Hodgman clip of a camera-frame polygon to the half-space sign·(z − limit) ≥ 0."""
+    out: list[np.ndarray] = []
+    m = len(poly)
+    for i in range(m):
+        p, q = poly[i], poly[(i + 1) % m]
+        dp, dq = sign * (p[2] - limit), sign * (q[2] - limit)
+        if dp >= 0.0:
+            out.append(p)
+        if (dp >= 0.0) != (dq >= 0.0):
+            out.append(p + (q - p) * (dp / (dp - dq)))
+    return out
+
+
+def _depth_bands(poly: list[np.ndarray], zmin: float, zmax: float) -> list[list[np.ndarray]]:
+    """Cut a polygon (all z ≥ NEAR) at the ``BAND_EDGES`` inside its depth range."""
+    edges = [e for e in BAND_EDGES if zmin < e < zmax]
+    if not edges:
+        return [poly]
+    pieces = []
+    rest = poly
+    for e in edges:
+        near_part = _clip(rest, -1.0, e)
+        if len(near_part) >= 3:
+            pieces.append(near_part)
+        rest = _clip(rest, 1.0, e)
+        if len(rest) < 3:
+            return pieces
+    pieces.append(rest)
+    return pieces
+
+
+def _bbox(uv: np.ndarray, width: int, height: int) -> tuple[int, int, int, int] | None:
+    """Integer pixel box [u0, u1) × [v0, v1) of projected vertices, clipped to the image."""
+    u0 = max(int(np.floor(uv[:, 0].min())), 0)
+    u1 = min(int(np.ceil(uv[:, 0].max())) + 1, width)
+    v0 = max(int(np.floor(uv[:, 1].min())), 0)
+    v1 = min(int(np.ceil(uv[:, 1].max())) + 1, height)
+    if u1 <= u0 or v1 <= v0:
+        return None
+    return u0, u1, v0, v1
+
+
+def _mask(uv: np.ndarray, u0: int, v0: int, shape: tuple[int, int]) -> np.ndarray:
+    """Boolean (bh, bw) coverage of a convex polygon with vertices ``uv`` in box coordinates."""
+    mask = np.zeros(shape, np.uint8)
+    pts = np.round((uv - (u0, v0)) * (1 << _SUBPIXEL_BITS)).astype(np.int32)
+    cv2.fillConvexPoly(mask, pts, 1, cv2.LINE_8, _SUBPIXEL_BITS)
+    return mask.view(bool)
+
+
+def _translate(u0: float, v0: float) -> np.ndarray:
+    return np.array([[1.0, 0.0, u0], [0.0, 1.0, v0], [0.0, 0.0, 1.0]])
+
+
+def _draw_sky(world: World, r_wc: np.ndarray, k: np.ndarray, image: np.ndarray, inv_depth: np.ndarray) -> None:
+    """Fill the pixels no polygon covered with the sky box, seen only through the rotation."""
+    empty = inv_depth == 0.0
+    rows = np.flatnonzero(empty.any(axis=1))
+    if rows.size == 0:
+        return
+    height, width = image.shape
+    v_lo, v_hi = int(rows[0]), int(rows[-1]) + 1
+    sky_from_cam = world.sky_rotation @ r_wc
+    k_inv = np.linalg.inv(k)
+    for face, texture in zip(SKY_FACES, world.sky):
+        m = texture.shape[0]
+        dirs_cam = (_SKY_CORNERS @ face) @ sky_from_cam  # rows: R_cs · d_sky
+        poly = _clip(list(dirs_cam), 1.0, SKY_EPS)
+        if len(poly) < 3:
+            continue
+        pts = np.array(poly)
+        uv = (pts @ k.T)[:, :2] / pts[:, 2:3]
+        box = _bbox(uv, width, height)
+        if box is None:
+            continue
+        u0, u1, v0, v1 = box
+        v0, v1 = max(v0, v_lo), min(v1, v_hi)
+        if v1 <= v0:
+            continue
+        test = _mask(uv, u0, v0, (v1 - v0, u1 - u0)) & empty[v0:v1, u0:u1]
+        if not test.any():
+            continue
+        # Face coordinates (a, b) in [-1, 1] to texel centres.
+        to_texel = np.array([[m / 2, 0, m / 2 - 0.5], [0, m / 2, m / 2 - 0.5], [0, 0, 1.0]])
+        h = to_texel @ face @ sky_from_cam @ k_inv @ _translate(u0, v0)
+        warped = cv2.warpPerspective(texture, h, (u1 - u0, v1 - v0), flags=_WARP_FLAGS, borderMode=cv2.BORDER_REPLICATE)
+        np.copyto(image[v0:v1, u0:u1], warped, where=test)
+
+
+def render(
+    world: World,
+    pose: np.ndarray,
+    k: np.ndarray,
+    size: tuple[int, int],
+    *,
+    view_range: float = VIEW_RANGE,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Render one frame of a world.
+
+    Args:
+      world: the scene (:func:`make_world`).
+      pose: (4, 4) world-from-camera ``T_w←c``.
+      k: (3, 3) camera intrinsics.
+      size: (width, height) in pixels.
+      view_range: polygons farther than this (m) are skipped.
+
+    Returns:
+      image (H, W) uint8 and depth (H, W) float32: camera-frame z in metres, inf on the sky.
+
+    >>> quad = np.array([[[-50., 1.65, 1], [50, 1.65, 1], [50, 1.65, 60], [-50, 1.65, 60]]])
+    >>> axes = np.array([[[1., 0, 0, 0], [0, 0, 1, 0]]])
+    >>> tex = Material(mip_pyramid(np.full((16, 16), 200, np.uint8)), texel=0.1)
+    >>> sky = tuple(np.full((8, 8), 50, np.uint8) for _ in range(6))
+    >>> w = make_world(quad, axes, np.array([0]), (tex,), sky, two_sided=np.array([False]))
+    >>> k = np.array([[100.0, 0, 80], [0, 100, 30], [0, 0, 1]])
+    >>> img, depth = render(w, np.eye(4), k, (160, 60))
+    >>> int(img[59, 80]), int(img[0, 80]), round(float(depth[59, 80]), 3)
+    (200, 50, 5.69)
+    """
+    width, height = size
+    pose = np.asarray(pose, dtype=np.float64)
+    k = np.asarray(k, dtype=np.float64)
+    if pose.shape != (4, 4) or k.shape != (3, 3):
+        raise ValueError(f"render needs a (4, 4) pose and (3, 3) intrinsics; got {pose.shape} and {k.shape}")
+    if width <= 0 or height <= 0:
+        raise ValueError(f"image size must be positive (width, height); got {size}")
+    r_wc, centre = pose[:3, :3], pose[:3, 3]
+    image = np.zeros((height, width), np.uint8)
+    inv_depth = np.zeros((height, width), np.float32)
+
+    reach = view_range + (float(world.radius.max()) if len(world.radius) else 0.0)
+    cand = np.asarray(world.tree.query_ball_point(centre, reach), dtype=np.int64)
+    if cand.size:
+        cand = cand[np.linalg.norm(world.centroid[cand] - centre, axis=1) - world.radius[cand] < view_range]
+    if cand.size:
+        _draw_polygons(world, cand, r_wc, centre, k, image, inv_depth)
+    _draw_sky(world, r_wc, k, image, inv_depth)
+    with np.errstate(divide="ignore"):
+        depth = np.where(inv_depth > 0.0, 1.0 / inv_depth, np.inf).astype(np.float32)
+    return image, depth
+
+
+def _draw_polygons(
+    world: World,
+    cand: np.ndarray,
+    r_wc: np.ndarray,
+    centre: np.ndarray,
+    k: np.ndarray,
+    image: np.ndarray,
+    inv_depth: np.ndarray,
+) -> None:
+    """Cull, clip, band and draw the candidate polygons ``cand`` front to back."""
+    height, width = image.shape
+    fx, cx, fy, cy = k[0, 0], k[0, 2], k[1, 1], k[1, 2]
+    cam = (world.vertices[cand] - centre) @ r_wc  # (n, 4, 3): R_cw (X - c)
+    x, y, z = cam[..., 0], cam[..., 1], cam[..., 2]
+    outside = (
+        np.all(z < NEAR, axis=1)
+        | np.all(fx * x + cx * z < 0, axis=1)
+        | np.all(fx * x + (cx - width) * z > 0, axis=1)
+        | np.all(fy * y + cy * z < 0, axis=1)
+        | np.all(fy * y + (cy - height) * z > 0, axis=1)
+    )
+    plane = world.plane[cand]
+    side = plane[:, :3] @ centre - plane[:, 3]  # > 0: the camera is on the normal's side
+    outside |= ~world.two_sided[cand] & (side <= 0.0)
+    keep = np.flatnonzero(~outside)
+    if keep.size == 0:
+        return
+    cam, plane, side, cand = cam[keep], plane[keep], side[keep], cand[keep]
+    zmin_all = np.maximum(cam[..., 2].min(axis=1), NEAR)
+    order = np.argsort(zmin_all, kind="stable")
+
+    r_cw = r_wc.T
+    t_cw = -r_cw @ centre
+    # G maps texture metres to image pixels: K (R_cw B + t_cw e3ᵀ).
+    b = world.plane_from_tex[cand]
+    g = np.einsum("ij,pjk->pik", k @ r_cw, b)
+    g[:, :, 2] += k @ t_cw
+    tex_from_img = np.linalg.inv(g)
+    # Inverse depth on the plane: 1/z = (K^-T n_c) · [u, v, 1] / d_c with d_c = -side.
+    n_cam = plane[:, :3] @ r_wc
+    coef = (n_cam @ np.linalg.inv(k)) / (-side)[:, None]
+    # Cosine between each polygon's normal and the ray to it, for the anisotropy of mip choice.
+    centre_cam = cam.mean(axis=1)
+    cos_view = np.abs(np.einsum("pi,pi->p", n_cam, centre_cam)) / np.maximum(np.linalg.norm(centre_cam, axis=1), 1e-9)
+    cos_view = np.maximum(cos_view, 1e-3)
+    us = np.arange(width, dtype=np.float32)
+    vs = np.arange(height, dtype=np.float32)
+    f_mean = 0.5 * (fx + fy)
+
+    for i in order:
+        poly = list(cam[i])
+        zs = cam[i, :, 2]
+        if zs.min() < NEAR:
+            poly = _clip(poly, 1.0, NEAR)
+            if len(poly) < 3:
+                continue
+            zs = np.array([p[2] for p in poly])
+        mat = world.materials[world.material[cand[i]]]
+        alpha, beta = world.gain[cand[i]]
+        grazing = cos_view[i] ** -MIP_ANISOTROPY
+        cu, cv, c1 = (float(c) for c in coef[i])
+        for piece in _depth_bands(poly, float(zs.min()), float(zs.max())):
+            pts = np.array(piece)
+            uv = (pts @ k.T)[:, :2] / pts[:, 2:3]
+            box = _bbox(uv, width, height)
+            if box is None:
+                continue
+            u0, u1, v0, v1 = box
+            inv_z = (cu * us[u0:u1])[None, :] + (cv * vs[v0:v1] + c1)[:, None]
+            zbuf = inv_depth[v0:v1, u0:u1]
+            test = _mask(uv, u0, v0, inv_z.shape) & (inv_z > zbuf)
+            if not test.any():
+                continue
+            footprint = float(pts[:, 2].mean()) / f_mean * grazing
+            level = int(np.floor(np.log2(max(footprint / mat.texel, 1e-6)) + MIP_BIAS))
+            level = min(max(level, 0), len(mat.levels) - 1)
+            scale = 1.0 / (mat.texel * 2.0**level)
+            h = np.diag([scale, scale, 1.0]) @ tex_from_img[i] @ _translate(u0, v0)
+            warped = cv2.warpPerspective(mat.levels[level], h, (u1 - u0, v1 - v0), flags=_WARP_FLAGS, borderMode=cv2.BORDER_WRAP)
+            if alpha != 1.0 or beta != 0.0:
+                warped = cv2.convertScaleAbs(warped, alpha=float(alpha), beta=float(beta))
+            np.copyto(image[v0:v1, u0:u1], warped, where=test)
+            np.copyto(zbuf, inv_z, where=test)
