@@ -53,7 +53,8 @@ def perturb(gt: np.ndarray, *, scale: float, heading_bias_deg: float, rot_sigma_
     m = rel.shape[0]
     noise = Rotation.from_rotvec(np.radians(rot_sigma_deg) * rng.normal(size=(m, 3)) + np.radians(heading_bias_deg) * _HEADING_AXIS)
     out = rel.copy()
-    out[:, :3, :3] = rel[:, :3, :3] @ noise.as_matrix()
+    # GT rotations carry 7 digits; re-orthonormalise each step so 1000s of products stay in SO(3).
+    out[:, :3, :3] = (Rotation.from_matrix(rel[:, :3, :3]) * noise).as_matrix()
     out[:, :3, 3] = scale * rel[:, :3, 3] + trans_sigma_m * rng.normal(size=(m, 3))
     return gt[0] @ geometry.chain(out)
 
@@ -112,7 +113,8 @@ def compare(gt_dir: Path, results: Path, seqs: list[str], *, rtol: float) -> dic
         rel = {k: (v if is_rel else _rel(v, theirs)) for k, v in ours.items()}
         rows.append({"seq": label, "figure": what, "devkit": theirs, "f64": ours[False], "f32": ours[True],
                      "rel64": rel[False], "rel32": rel[True],
-                     "same4_64": is_rel or _same4(ours[False], theirs), "same4_32": is_rel or _same4(ours[True], theirs)})
+                     "same4_64": None if is_rel else _same4(ours[False], theirs),
+                     "same4_32": None if is_rel else _same4(ours[True], theirs)})
 
     for seq in seqs:
         gt, est = metrics.read_pose_pair(gt_dir / f"{seq}.txt", results / "data" / f"{seq}.txt")
@@ -143,14 +145,19 @@ def compare(gt_dir: Path, results: Path, seqs: list[str], *, rtol: float) -> dic
     add(label, "r_rel deg/100m (stats.txt)", _RAD_PER_M_TO_DEG_PER_100M * r_err, {m: total[m]["r_rel"] for m in total})
     return {"rows": rows, "rtol": rtol, "ok": all(r["rel32"] <= rtol for r in rows),
             "max_rel64": max(r["rel64"] for r in rows), "max_rel32": max(r["rel32"] for r in rows),
-            "all_same4_64": all(r["same4_64"] for r in rows), "all_same4_32": all(r["same4_32"] for r in rows)}
+            "all_same4_64": all(r["same4_64"] is not False for r in rows),
+            "all_same4_32": all(r["same4_32"] is not False for r in rows)}
+
+
+def _mark(same: bool | None) -> str:
+    return "-" if same is None else ("same" if same else "DIFF")
 
 
 def _print_table(report: dict) -> None:
     print(f"{'seq':<8} {'figure':<28} {'devkit':>13} {'ours f64':>13} {'rel diff':>9} {'4 dig':>5} {'ours f32':>13} {'rel diff':>9} {'4 dig':>5}")
     for r in report["rows"]:
-        print(f"{r['seq']:<8} {r['figure']:<28} {r['devkit']:>13.7g} {r['f64']:>13.7g} {r['rel64']:>9.1e} {'same' if r['same4_64'] else 'DIFF':>5}"
-              f" {r['f32']:>13.7g} {r['rel32']:>9.1e} {'same' if r['same4_32'] else 'DIFF':>5}")
+        print(f"{r['seq']:<8} {r['figure']:<28} {r['devkit']:>13.7g} {r['f64']:>13.7g} {r['rel64']:>9.1e} {_mark(r['same4_64']):>5}"
+              f" {r['f32']:>13.7g} {r['rel32']:>9.1e} {_mark(r['same4_32']):>5}")
     print(f"largest relative difference: float64 {report['max_rel64']:.1e}, devkit_float32 {report['max_rel32']:.1e}; "
           f"all to 4 digits: float64 {report['all_same4_64']}, devkit_float32 {report['all_same4_32']}; "
           f"devkit_float32 within rtol {report['rtol']:g}: {report['ok']}")
