@@ -19,7 +19,8 @@ products in float64). By default (``devkit_float32=True``) this module repeats t
 so its figures agree with the devkit's to ~1e-7 relative (``benchmarks/devkit_check.py``;
 benchmarks/RESULTS.md). ``devkit_float32=False`` computes the same definition in float64; it
 differs from the devkit where rotation errors are small, because the devkit's float32
-``acos(cos θ)`` resolves θ ≈ 0.006 rad only to ~0.2 % (r_rel ≈ 0.3 deg/100 m: 4th digit).
+``acos(cos θ)`` resolves θ ≈ 0.006 rad only to ~0.4 % (r_rel ≈ 0.3 deg/100 m: 4th digit), and
+rarely where float32 distance sums over kilometres move a segment's end by one frame.
 Means over segments are taken in float64 either way.
 
 ATE and RPE come from evo; the feature ranking of paper Table 1 uses scipy.stats.
@@ -42,6 +43,8 @@ DEVKIT_LENGTHS: tuple[float, ...] = (100.0, 200.0, 300.0, 400.0, 500.0, 600.0, 7
 """Segment lengths of the devkit, metres."""
 _PERCENT = 100.0
 _PER_100_M = 100.0
+# Segment lengths pass through float32 in devkit mode; this matches them back to the nominal ones.
+_LENGTH_MATCH_RTOL = 1e-6
 
 
 @dataclasses.dataclass(frozen=True)
@@ -85,7 +88,9 @@ def _check_pair(gt_poses: np.ndarray, est_poses: np.ndarray) -> tuple[np.ndarray
         if not np.isfinite(p).all():
             raise ValueError(f"{name} holds non-finite numbers")
     if gt.shape[0] != est.shape[0]:
-        raise ValueError(f"ground truth has {gt.shape[0]} poses but the estimate has {est.shape[0]}; they must match frame for frame")
+        raise ValueError(
+            f"ground truth has {gt.shape[0]} poses but the estimate has {est.shape[0]}; they must match frame for frame"
+        )
     return gt, est
 
 
@@ -200,7 +205,10 @@ def drift_summary(segments: SegmentErrors | Iterable[SegmentErrors], *, lengths:
     """
     seg = segments if isinstance(segments, SegmentErrors) else SegmentErrors.concatenate(segments)
     out: dict = _figures(seg, np.ones(len(seg), dtype=bool))
-    out["per_length"] = {f"{float(length):g}": _figures(seg, np.abs(seg.length - length) < 0.5) for length in lengths}
+    out["per_length"] = {
+        f"{float(length):g}": _figures(seg, np.isclose(seg.length, length, rtol=_LENGTH_MATCH_RTOL, atol=0.0))
+        for length in lengths
+    }
     return out
 
 
