@@ -6,11 +6,14 @@ sky box at infinity. Each polygon carries a texture map, a fixed affine function
 points to texture metres, so a point of the world looks the same from every viewpoint: the
 image motion is exactly the one that camera motion and scene depth induce.
 
-A polygon is drawn with one ``cv2.warpPerspective`` on its clipped image bounding box (the
+A polygon is drawn with ``cv2.warpPerspective`` on its clipped image bounding box (the
 image-to-texture map of a plane is a homography), a ``cv2.fillConvexPoly`` mask and a
-z-buffer of inverse depth, which is affine in the pixel coordinates on a plane. Polygons are
-clipped against the near plane in 3-D first and cut into depth bands, each band sampling the
-mip level that its pixel footprint needs, so that distant texture does not alias.
+z-buffer of inverse depth, which is affine in the pixel coordinates on a plane; polygons go
+front to back and only the still-visible part of a box is textured. Polygons are clipped
+against the near plane in 3-D first. Distant texture must not alias, so texture is filtered
+trilinearly: the continuous mip level grows with log2 of the depth, each polygon is cut in
+3-D where that level crosses an integer, and each piece blends its two levels per pixel. The
+blur of a point thus changes smoothly with its distance, as a camera's pixel footprint does.
 
 Conventions: poses are 4×4 world-from-camera ``T_w←c``, camera x right, y down, z forward;
 pixel centres sit at integer coordinates (OpenCV's and KITTI's convention).
@@ -28,12 +31,10 @@ NEAR = 0.25
 """Near clipping plane (m): nothing in the scenes comes this close to the camera."""
 VIEW_RANGE = 200.0
 """Polygons whose nearest point is farther than this (m) are not drawn."""
-BAND_EDGES = tuple(2.0**k for k in range(1, 9))
-"""Depths (m) where a polygon is cut, so that each piece spans at most a factor 2 of depth."""
 MIP_ANISOTROPY = 0.5
 """How much a grazing view coarsens the mip level: footprint = (z/f) · |cos θ|^(−this)."""
 MIP_BIAS = 0.0
-"""Added to log2(footprint / texel) before rounding down to a level (positive: blurrier)."""
+"""Added to the continuous mip level log2(footprint / texel) (positive: blurrier)."""
 SKY_EPS = 1e-3
 """Camera-frame z below which a sky-box direction counts as behind the camera."""
 _SUBPIXEL_BITS = 4
@@ -223,21 +224,26 @@ def _clip(poly: list[np.ndarray], sign: float, limit: float) -> list[np.ndarray]
     return out
 
 
-def _depth_bands(poly: list[np.ndarray], zmin: float, zmax: float) -> list[list[np.ndarray]]:
-    """Cut a polygon (all z ≥ NEAR) at the ``BAND_EDGES`` inside its depth range."""
-    edges = [e for e in BAND_EDGES if zmin < e < zmax]
-    if not edges:
-        return [poly]
+def _depth_bands(poly: list[np.ndarray], zmin: float, zmax: float, unit: float, top: int) -> list[tuple[list[np.ndarray], int]]:
+    """Cut a polygon (all z ≥ NEAR) where its continuous mip level log2(z / unit) is an integer.
+
+    Returns:
+      (piece, n) pairs: within a piece the level lies in [n, n + 1]; n = -1 gathers all depths
+      below level 0 and n = ``top`` all beyond the coarsest level.
+    """
+    lo = max(int(np.floor(np.log2(zmin / unit))), -1)
+    hi = min(int(np.floor(np.log2(zmax / unit))), top)
     pieces = []
     rest = poly
-    for e in edges:
-        near_part = _clip(rest, -1.0, e)
+    for n in range(lo, hi):
+        edge = unit * 2.0 ** (n + 1)
+        near_part = _clip(rest, -1.0, edge)
         if len(near_part) >= 3:
-            pieces.append(near_part)
-        rest = _clip(rest, 1.0, e)
+            pieces.append((near_part, n))
+        rest = _clip(rest, 1.0, edge)
         if len(rest) < 3:
             return pieces
-    pieces.append(rest)
+    pieces.append((rest, hi))
     return pieces
 
 
@@ -411,27 +417,56 @@ def _draw_polygons(
             zs = np.array([p[2] for p in poly])
         mat = world.materials[world.material[cand[i]]]
         alpha, beta = world.gain[cand[i]]
-        grazing = cos_view[i] ** -MIP_ANISOTROPY
-        cu, cv, c1 = (float(c) for c in coef[i])
-        for piece in _depth_bands(poly, float(zs.min()), float(zs.max())):
+        # The continuous mip level is log2(z / unit); texel footprint = z / f · |cos θ|^-a.
+        unit = mat.texel * f_mean * cos_view[i] ** MIP_ANISOTROPY * 2.0**-MIP_BIAS
+        cu, cv, cw = (float(c) for c in coef[i])
+        for piece, n in _depth_bands(poly, float(zs.min()), float(zs.max()), unit, len(mat.levels) - 1):
             pts = np.array(piece)
             uv = (pts @ k.T)[:, :2] / pts[:, 2:3]
             box = _bbox(uv, width, height)
             if box is None:
                 continue
             u0, u1, v0, v1 = box
-            inv_z = (cu * us[u0:u1])[None, :] + (cv * vs[v0:v1] + c1)[:, None]
+            inv_z = (cu * us[u0:u1])[None, :] + (cv * vs[v0:v1] + cw)[:, None]
             zbuf = inv_depth[v0:v1, u0:u1]
             test = _mask(uv, u0, v0, inv_z.shape) & (inv_z > zbuf)
-            if not test.any():
+            rows = np.flatnonzero(test.any(axis=1))
+            if rows.size == 0:
                 continue
-            footprint = float(pts[:, 2].mean()) / f_mean * grazing
-            level = int(np.floor(np.log2(max(footprint / mat.texel, 1e-6)) + MIP_BIAS))
-            level = min(max(level, 0), len(mat.levels) - 1)
-            scale = 1.0 / (mat.texel * 2.0**level)
-            h = np.diag([scale, scale, 1.0]) @ tex_from_img[i] @ _translate(u0, v0)
-            warped = cv2.warpPerspective(mat.levels[level], h, (u1 - u0, v1 - v0), flags=_WARP_FLAGS, borderMode=cv2.BORDER_WRAP)
+            # Texture only the part of the box that is visible (occluded parts cost nothing).
+            cols = np.flatnonzero(test.any(axis=0))
+            r0, r1, c0, c1 = int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1
+            test, inv_z, zbuf = test[r0:r1, c0:c1], inv_z[r0:r1, c0:c1], zbuf[r0:r1, c0:c1]
+            texels = _sample(mat, n, tex_from_img[i] @ _translate(u0 + c0, v0 + r0), inv_z, unit)
             if alpha != 1.0 or beta != 0.0:
-                warped = cv2.convertScaleAbs(warped, alpha=float(alpha), beta=float(beta))
-            np.copyto(image[v0:v1, u0:u1], warped, where=test)
+                texels = cv2.convertScaleAbs(texels, alpha=float(alpha), beta=float(beta))
+            np.copyto(image[v0 + r0 : v0 + r1, u0 + c0 : u0 + c1], texels, where=test)
             np.copyto(zbuf, inv_z, where=test)
+
+
+def _sample(mat: Material, n: int, tex_from_box: np.ndarray, inv_z: np.ndarray, unit: float) -> np.ndarray:
+    """Texture values on a pixel box, blended between mip levels n and n + 1 by depth (trilinear).
+
+    Args:
+      mat: the material.
+      n: the piece's lower mip level (its continuous level lies in [n, n + 1]).
+      tex_from_box: (3, 3) homography from box pixels to texture metres.
+      inv_z: (bh, bw) inverse depth on the box.
+      unit: depth (m) at which the continuous level is 0.
+
+    Returns:
+      (bh, bw) uint8.
+    """
+    size = inv_z.shape[::-1]
+    top = len(mat.levels) - 1
+
+    def warp(level: int) -> np.ndarray:
+        scale = 1.0 / (mat.texel * 2.0**level)
+        h = np.diag([scale, scale, 1.0]) @ tex_from_box
+        return cv2.warpPerspective(mat.levels[level], h, size, flags=_WARP_FLAGS, borderMode=cv2.BORDER_WRAP)
+
+    if n < 0 or n >= top:
+        return warp(min(max(n, 0), top))
+    # Blend weight: the fractional level log2(z / unit) − n, z = 1 / inv_z.
+    t = np.clip(-np.log2(np.maximum(inv_z, np.float32(1e-12)) * np.float32(unit)) - np.float32(n), 0.0, 1.0)
+    return cv2.blendLinear(warp(n), warp(n + 1), 1.0 - t, t)

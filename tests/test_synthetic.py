@@ -1,0 +1,185 @@
+"""Tests of vocal_jax.data.synthetic: KITTI-layout output, determinism, and the physics of the
+rendered frames (dense flow against depth and pose, and a geometric pose method)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from vocal_jax import geometry
+from vocal_jax.data import kitti, scene, synthetic
+from vocal_jax.data.paths import car_path
+from vocal_jax.data.render import render
+from vocal_jax.flow import farneback
+
+SMALL = (320, 96)
+
+
+def _files(root: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def test_same_seed_same_bytes_other_seed_other_frames(tmp_path: Path) -> None:
+    synthetic.synthesize(tmp_path / "a", ["00", "01"], frames=3, seed=5, size=SMALL, depth=True, progress=False)
+    synthetic.synthesize(tmp_path / "b", ["00", "01"], frames=3, seed=5, size=SMALL, depth=True, progress=False)
+    synthetic.synthesize(tmp_path / "c", ["00"], frames=3, seed=6, size=SMALL, progress=False)
+    a, b, c = (_files(tmp_path / x) for x in "abc")
+    assert len(a) == 2 * (3 + 3 + 2) + 2  # images, depth maps, calib and times per sequence; poses
+    assert a == b
+    png = "sequences/00/image_0/000001.png"
+    assert c[png] != a[png] and c["poses/00.txt"] != a["poses/00.txt"]
+    # Sequences of one run differ from each other too (their seeds derive from the name).
+    assert a[png] != a[png.replace("/00/", "/01/")]
+
+
+def test_layout_reads_back_as_kitti(tmp_path: Path) -> None:
+    synthetic.synthesize(tmp_path, ["04"], frames=4, seed=1, size=SMALL, depth=True, progress=False)
+    seq = kitti.open_sequence(tmp_path, "04")
+    assert len(seq.images) == 4
+    np.testing.assert_allclose(seq.intrinsics, synthetic.kitti_intrinsics(SMALL), rtol=1e-9)
+    np.testing.assert_allclose(seq.poses, car_path(4, seed=synthetic.sequence_seed(1, "04")), atol=1e-8)
+    np.testing.assert_allclose(seq.times, [0.0, 0.1, 0.2, 0.3], atol=1e-9)
+    image = kitti.read_image(seq.images[2])
+    assert image.shape == (SMALL[1], SMALL[0]) and image.dtype == np.uint8 and image.std() > 10
+    depth = np.load(tmp_path / "sequences" / "04" / "depth" / "000002.npy")
+    assert depth.shape == image.shape and depth.dtype == np.float32
+    assert (depth[np.isfinite(depth)] > 0).all()
+
+
+def test_full_size_intrinsics_are_kitti() -> None:
+    np.testing.assert_allclose(synthetic.kitti_intrinsics((1241, 376)), [[718.856, 0, 607.1928], [0, 718.856, 185.2157], [0, 0, 1]])
+
+
+def test_replay_writes_one_sequence_with_the_input_poses(tmp_path: Path) -> None:
+    rel = np.tile([0.01, 0.0, 0.8, 0.0, 0.02, 0.001], (5, 1))
+    poses = geometry.chain(geometry.se3_from_6dof(rel))
+    synthetic.synthesize(tmp_path, ["07", "08"], frames=None, seed=0, poses=poses, size=SMALL, progress=False)
+    assert sorted(p.name for p in (tmp_path / "sequences").iterdir()) == ["07"]
+    np.testing.assert_allclose(kitti.read_poses(tmp_path / "poses" / "07.txt"), poses, rtol=1e-8, atol=1e-9)
+    # A shorter rerun keeps only the first frames and removes the stale ones.
+    synthetic.synthesize(tmp_path, ["07"], frames=3, seed=0, poses=poses, size=SMALL, progress=False)
+    assert len(kitti.open_sequence(tmp_path, "07").images) == 3
+
+
+def test_bad_input_messages(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="sequence names"):
+        synthetic.synthesize(tmp_path, ["../x"], frames=2, seed=0, size=SMALL, progress=False)
+    with pytest.raises(ValueError, match="frames"):
+        synthetic.synthesize(tmp_path, ["00"], frames=0, seed=0, size=SMALL, progress=False)
+    with pytest.raises(ValueError, match=r"\(n, 4, 4\)"):
+        synthetic.synthesize(tmp_path, ["00"], frames=None, seed=0, poses=np.eye(4), size=SMALL, progress=False)
+    with pytest.raises(ValueError, match="image size"):
+        synthetic.kitti_intrinsics((0, 10))
+
+
+# --------------------------------------------------------------------------- physics
+
+
+def _true_flow(depth: np.ndarray, rel: np.ndarray, k: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Flow of each pixel of frame i from its depth and T_rel = inv(T_i) T_{i+1}; its depth in i+1."""
+    h, w = depth.shape
+    u, v = np.meshgrid(np.arange(w), np.arange(h))
+    ray = np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(k).T
+    to_next = geometry.invert_se3(rel)
+    finite = np.isfinite(depth)[..., None]
+    # Points at infinity (the sky) move by the rotation alone.
+    x = np.where(finite, (ray * np.where(finite, depth[..., None], 1.0)) @ to_next[:3, :3].T + to_next[:3, 3], ray @ to_next[:3, :3].T)
+    p = x @ k.T
+    return p[..., :2] / p[..., 2:] - np.stack([u, v], -1), np.where(finite[..., 0], x[..., 2], np.inf)
+
+
+def _flow_errors(seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """Farneback against the true flow on frames 20 → 21 of a 0.6 m/frame, 0.01 rad/frame turn.
+
+    Returns:
+      end-point errors and true flow magnitudes (px) on the valid pixels, whether each of
+      them is sky, and the valid fraction of the image.
+    """
+    rel = np.tile([0.0, 0.0, 0.6, 0.001, 0.01, -0.001], (40, 1))
+    poses = geometry.chain(geometry.se3_from_6dof(rel))
+    world = scene.build_world(poses, seed=seed)
+    k, size = synthetic.kitti_intrinsics(), synthetic.KITTI_SIZE
+    (img0, d0), (img1, d1) = render(world, poses[20], k, size), render(world, poses[21], k, size)
+    flow = farneback(img0, img1)
+    truth, z_next = _true_flow(d0, geometry.relative_motions(poses[20:22])[0], k)
+
+    h, w = d0.shape
+    u, v = np.meshgrid(np.arange(w), np.arange(h))
+    tu, tv = (u + truth[..., 0]).astype(np.float32), (v + truth[..., 1]).astype(np.float32)
+    magnitude = np.linalg.norm(truth, axis=-1)
+    valid = (tu > FLOW_MARGIN) & (tu < w - 1 - FLOW_MARGIN) & (tv > FLOW_MARGIN) & (tv < h - 1 - FLOW_MARGIN)
+    valid &= magnitude < FLOW_RANGE
+    # Smooth depth (no occlusion edge within 3 px) and the same surface seen in the next frame.
+    inv0 = np.where(np.isfinite(d0), 1.0 / d0, 0.0).astype(np.float32)
+    box = np.ones((7, 7), np.uint8)
+    valid &= cv2.dilate(inv0, box) - cv2.erode(inv0, box) <= 0.05 * cv2.dilate(inv0, box) + 1e-9
+    inv1_at = cv2.remap(np.where(np.isfinite(d1), 1.0 / d1, 0.0).astype(np.float32), tu, tv, cv2.INTER_NEAREST)
+    inv_pred = np.where(np.isfinite(z_next), 1.0 / np.maximum(z_next, 1e-6), 0.0)
+    valid &= np.abs(inv1_at - inv_pred) <= 0.03 * inv_pred + 1e-9
+    epe = np.linalg.norm(flow - truth, axis=-1)[valid]
+    return epe, magnitude[valid], np.isinf(d0[valid]), float(valid.mean())
+
+
+FLOW_MARGIN = 10
+"""Pixels whose true flow ends within this many pixels of the border are not compared."""
+FLOW_RANGE = 25.0
+"""Pixels whose true flow exceeds this (px) are not compared: beyond Farneback's reach with
+SPEC §3's 3 levels and 15 px windows, so they test the estimator, not the renderer."""
+
+
+@pytest.mark.parametrize("seed", [13, 14])
+def test_farneback_flow_agrees_with_depth_and_pose(seed: int) -> None:
+    """The physics: Farneback flow (SPEC §3 settings) on two rendered 1241×376 frames against the
+    flow that the rendered depth and the true relative pose induce (0.6 m forward, 0.01 rad/frame
+    turn). Compared: pixels whose true flow stays 10 px inside the image and under 25 px, whose
+    depth is smooth over 7×7 and which are not occluded in the next frame (44 / 55 % of the
+    image). Reached, seeds 13 / 14: median end-point error 0.10 / 0.043 px (median true flow
+    8.7 / 8.4 px), 0.14 / 0.12 px off the sky (73 / 42 % of the compared pixels); median
+    relative error 1.1 % / 0.5 %."""
+    epe, magnitude, sky, valid = _flow_errors(seed)
+    assert valid > 0.4
+    assert np.median(magnitude) > 3.0 and (~sky).mean() > 0.3  # real motion, real geometry
+    assert np.median(epe) < 0.25
+    assert np.median(epe[~sky]) < 0.4
+    assert np.median(epe / np.maximum(magnitude, 0.1)) < 0.05
+
+
+def _rotation_errors(images: list[np.ndarray], poses: np.ndarray, k: np.ndarray) -> np.ndarray:
+    """Angle (deg) between the rotation of findEssentialMat + recoverPose on tracked corners
+    (Shi–Tomasi, pyramidal Lucas–Kanade, forward–backward check) and the true relative
+    rotation, per consecutive pair."""
+    errors = []
+    for a, b, rel in zip(images[:-1], images[1:], geometry.relative_motions(poses)):
+        pts = cv2.goodFeaturesToTrack(a, 1000, 0.01, 8)
+        nxt, ok, _ = cv2.calcOpticalFlowPyrLK(a, b, pts, None, winSize=(21, 21), maxLevel=3)
+        back, ok_back, _ = cv2.calcOpticalFlowPyrLK(b, a, nxt, None, winSize=(21, 21), maxLevel=3)
+        keep = (ok[:, 0] == 1) & (ok_back[:, 0] == 1) & (np.linalg.norm(back - pts, axis=2)[:, 0] < 0.5)
+        p1, p2 = pts[keep, 0], nxt[keep, 0]
+        e, inliers = cv2.findEssentialMat(p1, p2, k, cv2.USAC_MAGSAC, 0.999, 0.5)
+        _, r, _, _ = cv2.recoverPose(e, p1, p2, k, mask=inliers)
+        # recoverPose maps frame-i points into frame i+1: r ≈ R_relᵀ.
+        errors.append(np.degrees(geometry.rotation_angle(r @ rel[:3, :3])))
+    return np.array(errors)
+
+
+def test_replayed_trajectory_gives_back_its_rotations(tmp_path: Path) -> None:
+    """A replayed car-like drive, written by synthesize and read back as KITTI: OpenCV's
+    essential matrix (USAC_MAGSAC, 0.5 px) on tracked corners recovers each frame's rotation.
+    The 25 pairs are the drive's sharpest turn (up to 0.065 rad/frame). Reached: median error
+    0.0065° (one pair fails at 1.1°), against a required well-under-0.1°. Plain RANSAC, which
+    does not refine its minimal-sample model, gives about 0.05° on the same frames."""
+    drive = car_path(400, seed=3)
+    heading = geometry.relative_6dof(drive)[:, 4]
+    moving = geometry.relative_6dof(drive)[:, 2] > 0.3
+    window = 25
+    score = [np.abs(heading[i : i + window]).sum() if moving[i : i + window].all() else -1 for i in range(len(heading) - window)]
+    start = int(np.argmax(score))
+    poses = geometry.invert_se3(drive[start]) @ drive[start : start + window + 1]
+    assert np.abs(geometry.relative_6dof(poses)[:, 4]).max() > 0.02  # it turns
+    synthetic.synthesize(tmp_path, ["00"], frames=None, seed=3, poses=poses, progress=False)
+    seq = kitti.open_sequence(tmp_path, "00")
+    errors = _rotation_errors([kitti.read_image(p) for p in seq.images], seq.poses, seq.intrinsics)
+    assert np.median(errors) < 0.03
