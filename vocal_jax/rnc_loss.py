@@ -1,0 +1,443 @@
+"""The Rank-N-Contrast (RNC) and SupRNC losses of SPEC §5, exact and vectorised.
+
+For n features f_i with labels y_i, s_ij = sim(f_i, f_j) / τ and d_ij = dist(y_i, y_j):
+
+    l_RNC = 1 / (n (n−1)) · Σ_i Σ_{j≠i} −log( exp(s_ij) / Σ_{k≠i, d_ik ≥ d_ij} exp(s_ik) )
+
+Ties count: every k with d_ik = d_ij is in pair (i, j)'s denominator, j itself too. This is
+the loss of Zha et al., "Rank-N-Contrast: Learning Continuous Representations for
+Regression", NeurIPS 2023, whose PyTorch code loops over the n−1 positives (O(n³) work).
+
+Algorithm, O(n² log n) time and O(n²) memory, no Python loop over rows:
+
+1. Logits from the Gram matrix (one matmul, never an n×n×d difference tensor), features
+   first centred and scaled by a constant so that huge and tiny scales neither overflow nor
+   underflow; a double-``where`` square root keeps gradients finite at zero distance.
+2. Each row's label distances become integer sort keys (the bit pattern of a non-negative
+   float orders like the float); the anchor itself and masked rows get the key −1, below
+   every real distance, so they fall outside every denominator.
+3. Each row is sorted once (a one-operand integer sort, several times faster on CPU than
+   sorting float keys with a payload); a branchless binary search gives every entry its tie
+   group's first position (its rank); a second one-operand sort of ``rank · 2^b + column``
+   gives the permutation, ties side by side.
+4. The denominator of pair (i, j) is the reverse cumulative log-sum-exp of row i, in that
+   order, read at the first position of j's tie group, which is the tie rule exactly.
+5. A custom VJP: the gradient of the log-denominators is a forward cumulative log-sum-exp
+   over tie groups, read back through the ranks, so the backward pass needs no scatter and
+   never differentiates through a scan.
+
+Computation is in float32 at least (bf16 features are promoted; float64 stays float64).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Callable, Literal
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+DEFAULT_TEMPERATURE = 2.0  # τ of SPEC §5
+DEFAULT_L1_WEIGHT = 2.0  # λ of SPEC §5
+LABEL_DISTANCES: tuple[str, ...] = ("l1", "l2")
+FEATURE_SIMILARITIES: tuple[str, ...] = ("l2", "cosine")
+# The packed key rank · 2^b + column must fit in a non-negative int32: 2b ≤ 31 bits.
+MAX_ROWS = 1 << 15
+# Gram-matrix squared distances below this many ulps of ‖a‖² + ‖b‖² are rounding noise of
+# the Gram identity; they are set to exactly 0 so duplicated rows get distance 0 on any backend.
+_GRAM_NOISE_ULPS = 8.0
+_EXCLUDED_KEY = 0  # sort key of the anchor itself and of masked rows: below every distance
+
+LabelDistance = Literal["l1", "l2"]
+FeatureSimilarity = Literal["l2", "cosine"]
+
+
+def rnc_loss(
+    features: jax.Array,
+    labels: jax.Array,
+    *,
+    temperature: float | jax.Array = DEFAULT_TEMPERATURE,
+    label_distance: LabelDistance = "l1",
+    feature_similarity: FeatureSimilarity = "l2",
+    where: jax.Array | None = None,
+) -> jax.Array:
+    r"""The Rank-N-Contrast loss (SPEC §5; Zha et al., NeurIPS 2023).
+
+    .. math::
+        l = \frac{1}{n(n-1)} \sum_i \sum_{j \ne i}
+            -\log \frac{\exp s_{ij}}{\sum_{k \ne i,\ d_{ik} \ge d_{ij}} \exp s_{ik}}
+
+    with s_ij = −‖f_i − f_j‖₂ / τ ("l2") or cos(f_i, f_j) / τ ("cosine"), and
+    d_ij = Σ_c |y_ic − y_jc| ("l1") or ‖y_i − y_j‖₂ ("l2"). Every k whose d_ik equals d_ij
+    is in the denominator of pair (i, j).
+
+    Args:
+      features: (n, d) rows, or the two-view layout (b, 2, d) meaning the n = 2b rows
+        ``features[:, 0]`` then ``features[:, 1]``. Any float dtype; computed in float32 at
+        least.
+      labels: (n,) or (n, k) for (n, d) features; (b,) or (b, k) for (b, 2, d) features,
+        each view taking its sample's label. Labels only order the pairs: no gradient.
+      temperature: τ > 0.
+      label_distance: "l1" (sum of absolute differences) or "l2" (Euclidean).
+      feature_similarity: "l2" (negative Euclidean distance) or "cosine".
+      where: optional boolean mask of valid rows, (n,), or (b,) per sample in the two-view
+        layout. Masked rows are neither anchors nor positives nor in any denominator, and
+        the mean is over the m valid rows' m(m−1) pairs; m < 2 gives 0 with zero gradient.
+
+    Returns:
+      The scalar loss, float32 (float64 for float64 input).
+
+    Raises:
+      ValueError: for shapes that do not match, an unknown option, a non-positive
+        temperature, or more than ``MAX_ROWS`` rows.
+
+    >>> import jax, jax.numpy as jnp
+    >>> f = jnp.array([[0.0], [1.0], [3.0]])
+    >>> y = jnp.array([0.0, 1.0, 3.0])
+    >>> round(float(jax.jit(rnc_loss)(f, y)), 6)  # (log(1+e⁻¹) + 2·log(1+e^-½)) / 6
+    0.210236
+    """
+    feats, labs, valid = _flatten_layout(features, labels, where, name="rnc_loss")
+    _check_options(temperature, label_distance, feature_similarity, name="rnc_loss")
+    return _rnc_flat(
+        feats, labs, valid, jnp.asarray(temperature),
+        label_distance=label_distance, feature_similarity=feature_similarity,
+    )
+
+
+def sup_rnc_loss(
+    features: jax.Array,
+    predictions: jax.Array,
+    labels: jax.Array,
+    *,
+    temperature: float | jax.Array = DEFAULT_TEMPERATURE,
+    weight: float | jax.Array = DEFAULT_L1_WEIGHT,
+    label_distance: LabelDistance = "l1",
+    feature_similarity: FeatureSimilarity = "l2",
+    where: jax.Array | None = None,
+) -> jax.Array:
+    r"""L_SupRNC = l_RNC + λ · mean |ŷ − y| (SPEC §5; Zha et al., NeurIPS 2023).
+
+    Args:
+      features: (n, d) or (b, 2, d), as in :func:`rnc_loss`.
+      predictions: the decoder's outputs in the features' row layout: (n,) or (n, k) for
+        (n, d) features, (b, 2) or (b, 2, k) for (b, 2, d) features.
+      labels: (n,) / (n, k), or (b,) / (b, k) in the two-view layout.
+      temperature: τ of the RNC term.
+      weight: λ, the weight of the L1 term.
+      label_distance: as in :func:`rnc_loss`.
+      feature_similarity: as in :func:`rnc_loss`.
+      where: optional mask of valid rows, as in :func:`rnc_loss`; the L1 mean is over the
+        valid rows' entries (0 when none is valid).
+
+    Returns:
+      The scalar loss.
+
+    >>> import jax, jax.numpy as jnp
+    >>> f = jnp.array([[0.0], [1.0], [3.0]])
+    >>> y = jnp.array([0.0, 1.0, 3.0])
+    >>> loss = jax.jit(sup_rnc_loss)(f, y + 0.5, y)  # RNC + 2.0 · 0.5
+    >>> round(float(loss), 6)
+    1.210236
+    """
+    feats, labs, valid = _flatten_layout(features, labels, where, name="sup_rnc_loss")
+    _check_options(temperature, label_distance, feature_similarity, name="sup_rnc_loss")
+    preds = _flatten_predictions(jnp.asarray(predictions), jnp.asarray(features).ndim, labs.shape)
+    rnc = _rnc_flat(
+        feats, labs, valid, jnp.asarray(temperature),
+        label_distance=label_distance, feature_similarity=feature_similarity,
+    )
+    return rnc + jnp.asarray(weight) * _masked_l1(preds, labs, valid)
+
+
+def _check_options(temperature: object, label_distance: str, feature_similarity: str, *, name: str) -> None:
+    if label_distance not in LABEL_DISTANCES:
+        raise ValueError(f"{name}: label_distance must be one of {LABEL_DISTANCES}; got {label_distance!r}")
+    if feature_similarity not in FEATURE_SIMILARITIES:
+        raise ValueError(
+            f"{name}: feature_similarity must be one of {FEATURE_SIMILARITIES}; got {feature_similarity!r}"
+        )
+    if isinstance(temperature, (int, float)) and not temperature > 0:
+        raise ValueError(f"{name}: temperature must be > 0; got {temperature!r}")
+
+
+def _flatten_layout(
+    features: jax.Array, labels: jax.Array, where: jax.Array | None, *, name: str
+) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Checks shapes; returns (n, d) features, (n, k) labels and an (n,) bool mask."""
+    features, labels = jnp.asarray(features), jnp.asarray(labels)
+    if features.ndim == 3 and features.shape[1] == 2:
+        b = features.shape[0]
+        if labels.ndim not in (1, 2) or labels.shape[0] != b:
+            raise ValueError(
+                f"{name}: two-view features {features.shape} need labels (b,) or (b, k) with b = {b}; "
+                f"got {labels.shape}"
+            )
+        features = jnp.concatenate([features[:, 0], features[:, 1]], axis=0)
+        labels = jnp.concatenate([labels, labels], axis=0)
+        if where is not None and jnp.shape(where) == (b,):
+            where = jnp.concatenate([where, where], axis=0)
+    elif features.ndim == 2:
+        if labels.ndim not in (1, 2) or labels.shape[0] != features.shape[0]:
+            raise ValueError(
+                f"{name}: features {features.shape} need labels (n,) or (n, k) with n = {features.shape[0]}; "
+                f"got {labels.shape}"
+            )
+    else:
+        raise ValueError(f"{name}: features must be (n, d) or (b, 2, d); got shape {features.shape}")
+    n = features.shape[0]
+    if n > MAX_ROWS:
+        raise ValueError(f"{name}: at most {MAX_ROWS} rows (n² memory, int32 sort keys); got n = {n}")
+    if where is None:
+        valid = jnp.ones((n,), dtype=bool)
+    else:
+        valid = jnp.asarray(where)
+        if valid.shape != (n,):
+            raise ValueError(f"{name}: where must be a ({n},) mask of rows; got shape {valid.shape}")
+        valid = valid.astype(bool)
+    if labels.ndim == 1:
+        labels = labels[:, None]
+    return features, labels, valid
+
+
+def _flatten_predictions(predictions: jax.Array, feature_ndim: int, label_shape: tuple[int, ...]) -> jax.Array:
+    """Predictions in the flat (n, k) layout of the labels."""
+    if feature_ndim == 3:
+        if predictions.ndim < 2 or predictions.shape[1] != 2:
+            raise ValueError(f"sup_rnc_loss: two-view predictions must be (b, 2) or (b, 2, k); got {predictions.shape}")
+        predictions = jnp.concatenate([predictions[:, 0], predictions[:, 1]], axis=0)
+    if predictions.ndim == 1:
+        predictions = predictions[:, None]
+    if predictions.shape != label_shape:
+        raise ValueError(
+            f"sup_rnc_loss: predictions must match the labels, (n,) or (n, k) = {label_shape}; "
+            f"got {predictions.shape} after flattening the views"
+        )
+    return predictions
+
+
+def _masked_l1(predictions: jax.Array, labels: jax.Array, valid: jax.Array) -> jax.Array:
+    """Mean |prediction − label| over the valid rows' entries, in float32 at least."""
+    dtype = jnp.promote_types(jnp.promote_types(predictions.dtype, labels.dtype), jnp.float32)
+    err = jnp.abs(predictions.astype(dtype) - labels.astype(dtype))
+    err = jnp.where(valid[:, None], err, 0.0)
+    count = jnp.sum(valid) * predictions.shape[1]
+    return jnp.sum(err) / jnp.maximum(count, 1).astype(dtype)
+
+
+@jax.jit(static_argnames=("label_distance", "feature_similarity"))
+def _rnc_flat(
+    features: jax.Array,
+    labels: jax.Array,
+    valid: jax.Array,
+    temperature: jax.Array,
+    *,
+    label_distance: str,
+    feature_similarity: str,
+) -> jax.Array:
+    """RNC on (n, d) features, (n, k) labels and an (n,) mask, all shapes already checked."""
+    logits = _pair_logits(features, valid, temperature, feature_similarity)
+    keys = _label_keys(lax.stop_gradient(labels), valid, label_distance)
+    perm = _row_argsort(keys)
+    sorted_keys = _take_rows(keys, perm)
+    real_sorted = sorted_keys != _EXCLUDED_KEY
+    # Tie groups are runs of equal keys; each run's size sits at its first position.
+    n = keys.shape[-1]
+    pos = lax.broadcasted_iota(jnp.int32, keys.shape, 1)
+    first = jnp.concatenate([jnp.ones((n, 1), bool), sorted_keys[:, 1:] != sorted_keys[:, :-1]], axis=1)
+    later_firsts = jnp.concatenate([jnp.where(first, pos, n)[:, 1:], jnp.full((n, 1), n, jnp.int32)], axis=1)
+    group_size = _cumulative(jnp.minimum, later_firsts, n, reverse=True) - pos
+    weight = jnp.where(first & real_sorted, group_size, 0).astype(logits.dtype)
+    per_row = _ranked_contrast(logits, perm, weight, real_sorted)
+    m = jnp.sum(valid).astype(logits.dtype)
+    pairs = m * (m - 1.0)
+    return jnp.where(pairs > 0, jnp.sum(per_row) / jnp.maximum(pairs, 1.0), 0.0)
+
+
+def _pair_logits(features: jax.Array, valid: jax.Array, temperature: jax.Array, similarity: str) -> jax.Array:
+    """(n, n) logits s_ij, finite everywhere (the diagonal and masked rows included)."""
+    dtype = jnp.promote_types(features.dtype, jnp.float32)
+    f = jnp.where(valid[:, None], features.astype(dtype), 0.0)
+    if similarity == "l2":
+        # Distances ignore a translation: centring on the valid rows' mean keeps the Gram
+        # identity well conditioned for non-negative (post-ReLU) features.
+        count = jnp.maximum(jnp.sum(valid), 1).astype(dtype)
+        f = f - lax.stop_gradient(jnp.sum(f, axis=0) / count)
+        f = jnp.where(valid[:, None], f, 0.0)
+    # A constant scale (no gradient) keeps ‖f‖² finite and normal for huge or tiny features;
+    # scale · ‖(a − b) / scale‖ has the exact gradient of ‖a − b‖.
+    scale = lax.stop_gradient(jnp.max(jnp.abs(f)))
+    scale = jnp.where(scale > 0, scale, 1.0)
+    g = f / scale
+    if similarity == "cosine":
+        g = g * _safe_rsqrt(jnp.sum(g * g, axis=-1, keepdims=True))
+        return jnp.matmul(g, g.T, precision=lax.Precision.HIGHEST) / temperature.astype(dtype)
+    return -(scale * _pairwise_distances(g)) / temperature.astype(dtype)
+
+
+@jax.custom_vjp
+def _pairwise_distances(g: jax.Array) -> jax.Array:
+    """(n, n) Euclidean distances of the rows of (n, d) ``g`` through the Gram matrix.
+
+    The custom VJP is the closed form Σ_j H_ij (g_i − g_j), H = (C + Cᵀ) / dist, zero where
+    dist = 0 (the subgradient 0 at coincident rows, so never NaN): one matmul, about half of
+    what autodiff through the Gram identity costs.
+    """
+    return _pairwise_distances_fwd(g)[0]
+
+
+def _pairwise_distances_fwd(g: jax.Array) -> tuple[jax.Array, tuple[jax.Array, jax.Array]]:
+    gram = jnp.matmul(g, g.T, precision=lax.Precision.HIGHEST)
+    sq_norm = jnp.diagonal(gram)
+    norm_sum = sq_norm[:, None] + sq_norm[None, :]
+    sq = norm_sum - 2.0 * gram
+    sq = jnp.where(sq > _GRAM_NOISE_ULPS * jnp.finfo(g.dtype).eps * norm_sum, sq, 0.0)
+    dist = jnp.sqrt(sq)
+    return dist, (g, dist)
+
+
+def _pairwise_distances_bwd(residuals: tuple[jax.Array, jax.Array], cot: jax.Array) -> tuple[jax.Array]:
+    g, dist = residuals
+    positive = dist > 0
+    h = jnp.where(positive, (cot + cot.T) / jnp.where(positive, dist, 1.0), 0.0)
+    return (g * jnp.sum(h, axis=1, keepdims=True) - jnp.matmul(h, g, precision=lax.Precision.HIGHEST),)
+
+
+_pairwise_distances.defvjp(_pairwise_distances_fwd, _pairwise_distances_bwd)
+
+
+def _safe_rsqrt(x: jax.Array) -> jax.Array:
+    """1/sqrt(x), with 0 where x = 0, so zero vectors get zero cosine similarity."""
+    positive = x > 0
+    return jnp.where(positive, lax.rsqrt(jnp.where(positive, x, 1.0)), 0.0)
+
+
+def _label_keys(labels: jax.Array, valid: jax.Array, distance: str) -> jax.Array:
+    """(n, n) unsigned sort keys of d_ij: 0 on the diagonal and for masked rows or columns.
+
+    A non-negative float's bit pattern, read as an unsigned integer, orders like the float;
+    one is added so that 0 stays free for the excluded pairs. "l2" keys the squared
+    distance: the same order and the same ties as the distance.
+    """
+    dtype = jnp.promote_types(labels.dtype, jnp.float32)
+    y = labels.astype(dtype)
+    d = jnp.zeros((y.shape[0], y.shape[0]), dtype)
+    for c in range(y.shape[1]):  # label components (k is small): keeps memory at n², not n²·k
+        diff = y[:, None, c] - y[None, :, c]
+        d = d + (jnp.abs(diff) if distance == "l1" else diff * diff)
+    uint = jnp.uint64 if dtype == jnp.float64 else jnp.uint32
+    n = y.shape[0]
+    keep = valid[:, None] & valid[None, :] & ~jnp.eye(n, dtype=bool)
+    return jnp.where(keep, lax.bitcast_convert_type(d, uint) + 1, jnp.asarray(_EXCLUDED_KEY, uint))
+
+
+def _index_bits(n: int) -> int:
+    """Bits needed for a column index in [0, n)."""
+    return max(1, (n - 1).bit_length())
+
+
+def _take_rows(a: jax.Array, idx: jax.Array) -> jax.Array:
+    """``take_along_axis(a, idx, axis=1)`` for (n, n) arrays, as one flat gather (faster on CPU)."""
+    rows, cols = idx.shape
+    flat = idx + cols * lax.broadcasted_iota(jnp.int32, idx.shape, 0)
+    return a.reshape(-1)[flat.reshape(-1)].reshape(rows, cols)
+
+
+def _row_argsort(keys: jax.Array) -> jax.Array:
+    """Stable argsort of each row of (n, n) unsigned keys: an LSD radix sort of sorts.
+
+    Each pass sorts one uint32 of ``digit · 2^b + position``, a one-operand integer sort
+    (several times faster on CPU than a sort carrying a payload); positions from the previous
+    pass break the ties, which keeps the passes stable.
+    """
+    n = keys.shape[-1]
+    bits = _index_bits(n)
+    width = 32 - bits
+    low = jnp.uint32((1 << bits) - 1)
+    pos = lax.broadcasted_iota(jnp.uint32, keys.shape, 1)
+    order = None
+    for shift in range(0, 8 * keys.dtype.itemsize, width):  # 2 passes for 32-bit keys, 3 for 64
+        digit = ((keys >> shift) & ((1 << width) - 1)).astype(jnp.uint32)
+        if order is not None:
+            digit = _take_rows(digit, order)
+        step = (jnp.sort((digit << bits) | pos, axis=-1) & low).astype(jnp.int32)
+        order = step if order is None else _take_rows(order, step)
+    return order
+
+
+Combine = Callable[[jax.Array, jax.Array], jax.Array]
+
+
+def _cumulative(combine: Combine, x: jax.Array, identity: float, *, reverse: bool) -> jax.Array:
+    """Inclusive scan of each row of (n, n) ``x``: ``combine`` over x[i, :p+1] (x[i, p:] if reversed).
+
+    On CPU a sequential ``lax.scan`` over the columns, vectorised across the rows, is several
+    times faster than the parallel prefix scan (and ``lax.cumlogsumexp`` lowers to an O(n²)
+    reduce-window there); on accelerators the parallel scan avoids n sequential steps.
+    """
+    return lax.platform_dependent(
+        x,
+        cpu=lambda x: _sequential_scan(combine, x, identity, reverse=reverse),
+        default=lambda x: _parallel_scan(combine, x, identity, reverse=reverse),
+    )
+
+
+def _sequential_scan(combine: Combine, x: jax.Array, identity: float, *, reverse: bool) -> jax.Array:
+    """:func:`_cumulative` as n sequential steps, each over one column of all rows."""
+
+    def step(carry: jax.Array, column: jax.Array) -> tuple[jax.Array, jax.Array]:
+        carry = combine(carry, column)
+        return carry, carry
+
+    init = jnp.full(x.shape[:1], identity, x.dtype)
+    return lax.scan(step, init, x.T, reverse=reverse)[1].T
+
+
+def _parallel_scan(combine: Combine, x: jax.Array, identity: float, *, reverse: bool) -> jax.Array:
+    """:func:`_cumulative` as a parallel prefix scan (``identity`` is not needed)."""
+    del identity
+    return lax.associative_scan(combine, x, reverse=reverse, axis=1)
+
+
+@jax.custom_vjp
+def _ranked_contrast(logits: jax.Array, perm: jax.Array, weight: jax.Array, real: jax.Array) -> jax.Array:
+    """Per anchor row, Σ_j −log(exp s_ij / Σ_{k: d_ik ≥ d_ij} exp s_ik) over real pairs.
+
+    Args:
+      logits: (n, n) s_ij.
+      perm: (n, n) each row's columns in ascending label distance, ties side by side.
+      weight: (n, n) in that order, the size of each tie group of real pairs at its first
+        position, 0 elsewhere.
+      real: (n, n) in that order, whether the pair is real (not the anchor, not masked).
+
+    Returns:
+      (n,) the rows' sums.
+    """
+    return _ranked_contrast_fwd(logits, perm, weight, real)[0]
+
+
+def _ranked_contrast_fwd(logits, perm, weight, real):
+    shifted = _take_rows(logits - lax.stop_gradient(jnp.max(logits, axis=-1, keepdims=True)), perm)
+    tail = _cumulative(jnp.logaddexp, shifted, -jnp.inf, reverse=True)  # tail[p]: log Σ_{q ≥ p} exp s_q, the denominator at a group start
+    per_row = jnp.sum(weight * jnp.where(weight > 0, tail, 0.0) - jnp.where(real, shifted, 0.0), axis=-1)
+    return per_row, (shifted, tail, perm, weight, real)
+
+
+def _ranked_contrast_bwd(residuals, g):
+    shifted, tail, perm, weight, real = residuals
+    n = shifted.shape[-1]
+    # ∂/∂s_q Σ_groups size_g · tail_g = Σ_{groups g starting at or before q} size_g · exp(s_q − tail_g):
+    # a forward cumulative LSE of log(size_g) − tail_g.
+    log_w = jnp.where(weight > 0, jnp.log(jnp.where(weight > 0, weight, 1.0)) - tail, -jnp.inf)
+    cum = _cumulative(jnp.logaddexp, log_w, -jnp.inf, reverse=False)
+    # The share is at most the group count; the clamp only matters where rounding at huge
+    # logit scales (|s| ~ 1e20) would otherwise give exp(large) = inf.
+    share = jnp.exp(jnp.minimum(shifted + cum, math.log(n)))
+    grad_sorted = jnp.where(real, share - 1.0, 0.0) * g[:, None]
+    rows = lax.broadcasted_iota(jnp.int32, perm.shape, 0)
+    grad = jnp.zeros_like(grad_sorted).at[rows, perm].set(grad_sorted, unique_indices=True)
+    return grad, None, None, None
+
+
+_ranked_contrast.defvjp(_ranked_contrast_fwd, _ranked_contrast_bwd)
