@@ -142,7 +142,14 @@ def validate(config: ml_collections.ConfigDict, *, device_count: int) -> None:
         raise ConfigError("train.batch_size must be at least 2 (the ranking loss compares samples)")
     if c.train.learning_rate <= 0:
         raise ConfigError(f"train.learning_rate must be positive; got {c.train.learning_rate}")
-    if not c.data.synthetic.enabled:
+    if c.data.synthetic.enabled:
+        try:
+            parse_size(c.data.synthetic.size)
+        except ValueError as e:
+            raise ConfigError(f"data.synthetic.size: {e}") from None
+        if c.data.synthetic.frames < 2:
+            raise ConfigError(f"data.synthetic.frames must be at least 2; got {c.data.synthetic.frames}")
+    else:
         if not c.data.root:
             raise ConfigError("data.root is empty: set it to a KITTI odometry root (see bin/prepare_kitti.sh)")
         if not Path(c.data.root).expanduser().is_dir():

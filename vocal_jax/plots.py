@@ -61,3 +61,84 @@ def training_curves(metrics_path: str | os.PathLike, out: str | os.PathLike) -> 
     axes[1].set(title="validation loss (sum over heads)", xlabel="step")
     axes[2].set(title="validation |error| / |error| of the mean", xlabel="step", ylim=(0, 1.5))
     return _save(fig, out)
+
+
+def trajectory(gt: np.ndarray, estimates: dict[str, np.ndarray], out: str | os.PathLike, *, title: str = "") -> Path:
+    """Top-down x–z view (camera-0 frame: x right, z forward) of the truth and the estimates."""
+    fig, ax = plt.subplots(figsize=(6, 6))
+    ax.plot(gt[:, 0, 3], gt[:, 2, 3], color="k", lw=2, label="ground truth")
+    for name, poses in estimates.items():
+        ax.plot(poses[:, 0, 3], poses[:, 2, 3], lw=1.2, label=name)
+    ax.plot([gt[0, 0, 3]], [gt[0, 2, 3]], "ko", ms=5)
+    ax.set(xlabel="x (m)", ylabel="z (m)", title=f"trajectory {title}".strip(), aspect="equal")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    return _save(fig, out)
+
+
+def _pca2(x: np.ndarray) -> np.ndarray:
+    x = x - x.mean(axis=0)
+    _, _, vt = np.linalg.svd(x, full_matrices=False)
+    return x @ vt[:2].T if vt.shape[0] >= 2 else np.column_stack([x @ vt[:1].T, np.zeros(len(x))])
+
+
+def latent_space(features: np.ndarray, values: np.ndarray, out: str | os.PathLike, *, title: str = "") -> Path:
+    """Per head, its features' 2-D PCA coloured by the DoF value (the paper's latent figures).
+
+    Args:
+      features: (6, n, D) features of n pairs.
+      values: (n, 6) the true DoF values.
+    """
+    fig, axes = plt.subplots(2, 3, figsize=(15, 9))
+    for h, (ax, name) in enumerate(zip(axes.ravel(), DOF_NAMES)):
+        xy = _pca2(np.asarray(features[h], np.float64))
+        sc = ax.scatter(xy[:, 0], xy[:, 1], c=values[:, h], cmap="viridis", s=6)
+        fig.colorbar(sc, ax=ax, label=name)
+        ax.set(title=f"{name} head", xlabel="PC 1", ylabel="PC 2")
+    fig.suptitle(f"latent space {title} (yellow: large, purple: small)".strip())
+    return _save(fig, out)
+
+
+def predictions(predicted: np.ndarray, truth: np.ndarray, out: str | os.PathLike, *, title: str = "") -> Path:
+    """Prediction and truth of each DoF over the frames: (n, 6) each."""
+    fig, axes = plt.subplots(6, 1, figsize=(12, 14), sharex=True)
+    for h, (ax, name) in enumerate(zip(axes, DOF_NAMES)):
+        ax.plot(truth[:, h], color="k", lw=1, label="truth")
+        ax.plot(predicted[:, h], lw=0.8, label="prediction")
+        ax.set_ylabel(f"{name} ({'m' if h < 3 else 'rad'})")
+    axes[0].legend(fontsize=8, loc="upper right")
+    axes[-1].set_xlabel("pair")
+    fig.suptitle(f"predictions {title}".strip())
+    return _save(fig, out)
+
+
+def drift_vs_length(summaries: dict[str, dict], out: str | os.PathLike) -> Path:
+    """t_rel and r_rel against segment length, one line per method (from ``per_length``)."""
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4))
+    for name, summary in summaries.items():
+        per = summary.get("per_length", {})
+        lengths = sorted(per, key=float)
+        xs = [float(k) for k in lengths]
+        axes[0].plot(xs, [per[k]["t_rel"] for k in lengths], "o-", label=name)
+        axes[1].plot(xs, [per[k]["r_rel"] for k in lengths], "o-", label=name)
+    axes[0].set(xlabel="segment length (m)", ylabel="t_rel (%)", title="translation drift")
+    axes[1].set(xlabel="segment length (m)", ylabel="r_rel (deg/100 m)", title="rotation drift")
+    for ax in axes:
+        ax.legend(fontsize=8)
+        ax.grid(alpha=0.3)
+    return _save(fig, out)
+
+
+def sweep(rows: list[dict], out: str | os.PathLike) -> Path:
+    """The data-scale figure: r_s per DoF, and t_rel / r_rel, against the training fraction."""
+    fractions = [r["fraction"] for r in rows]
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4))
+    for name in DOF_NAMES:
+        axes[0].plot(fractions, [r["spearman"][name] for r in rows], "o-", label=name)
+    axes[0].set(xlabel="fraction of training pairs", ylabel="Spearman r_s", title="feature ranking", ylim=(-0.1, 1.05))
+    axes[0].legend(fontsize=8, ncol=2)
+    axes[1].plot(fractions, [r["t_rel"] for r in rows], "o-", label="t_rel (%)")
+    axes[1].plot(fractions, [r["r_rel"] for r in rows], "s-", label="r_rel (deg/100 m)")
+    axes[1].set(xlabel="fraction of training pairs", title="VO drift")
+    axes[1].legend(fontsize=8)
+    return _save(fig, out)

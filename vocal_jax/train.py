@@ -19,7 +19,6 @@ from functools import partial
 from pathlib import Path
 from typing import Any
 
-import chex
 import flax.struct
 import jax
 import jax.numpy as jnp
@@ -104,12 +103,7 @@ def make_optimizer(schedule: optax.Schedule, *, weight_decay: float, grad_clip: 
     return optax.chain(clip_by_head_norm(grad_clip), adamw) if grad_clip > 0 else adamw
 
 
-def create_train_state(key: jax.Array, model: VocalHead, tx: optax.GradientTransformation, *, input_size: int, mesh: Mesh) -> TrainState:
-    """Initialise the stacked model and optimizer, replicated over ``mesh``.
-
-    Shapes come from ``jax.eval_shape`` first, so the state is allocated once, already placed.
-    """
-
+def _initialiser(model: VocalHead, tx: optax.GradientTransformation, input_size: int) -> Callable[[jax.Array], TrainState]:
     def init(key: jax.Array) -> TrainState:
         init_key, step_key = jax.random.split(key)
         variables = init_heads(model, init_key, input_size)
@@ -121,8 +115,22 @@ def create_train_state(key: jax.Array, model: VocalHead, tx: optax.GradientTrans
             key=step_key,
         )
 
-    abstract = jax.eval_shape(init, key)
-    return jax.jit(init, out_shardings=jax.tree.map(lambda _: replicated(mesh), abstract))(key)
+    return init
+
+
+def abstract_train_state(model: VocalHead, tx: optax.GradientTransformation, *, input_size: int, mesh: Mesh) -> TrainState:
+    """Shapes, dtypes and (replicated) shardings of the train state, computed without allocating."""
+    abstract = jax.eval_shape(_initialiser(model, tx, input_size), jax.random.PRNGKey(0))
+    return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=replicated(mesh)), abstract)
+
+
+def create_train_state(key: jax.Array, model: VocalHead, tx: optax.GradientTransformation, *, input_size: int, mesh: Mesh) -> TrainState:
+    """Initialise the stacked model and optimizer, replicated over ``mesh``.
+
+    Shapes come from ``jax.eval_shape`` first, so the state is allocated once, already placed.
+    """
+    abstract = abstract_train_state(model, tx, input_size=input_size, mesh=mesh)
+    return jax.jit(_initialiser(model, tx, input_size), out_shardings=jax.tree.map(lambda x: x.sharding, abstract))(key)
 
 
 def head_losses(features: jax.Array, predictions: jax.Array, labels: jax.Array, *, temperature: float, weight: float) -> dict[str, jax.Array]:
@@ -189,10 +197,14 @@ def train_step(
         losses = head_losses(_gather_views(f, b, axis=1), _gather_views(p, b, axis=1), labels, temperature=temperature, weight=weight)
         return jnp.sum(losses["loss"]), (losses, new_stats)
 
-    (total, (losses, new_stats)), grads = jax.value_and_grad(objective, has_aux=True)(state.params)
+    (_, (losses, new_stats)), grads = jax.value_and_grad(objective, has_aux=True)(state.params)
     # Every device computes the same global loss, and the gradient w.r.t. the replicated
     # parameters is summed over devices: divide by their number for the true gradient.
     grads = jax.tree.map(lambda g: g / jax.lax.axis_size(DATA_AXIS), grads)
+    # The losses are equal on every device; pmean states it, so the step's decisions below
+    # are visibly the same everywhere (shard_map's replication check).
+    losses = jax.tree.map(lambda m: jax.lax.pmean(m, DATA_AXIS), losses)
+    total = jnp.sum(losses["loss"])
     norms = head_norms(grads)
     finite = jnp.all(jnp.isfinite(losses["loss"])) & jnp.all(jnp.isfinite(norms))
     updates, opt_state = tx.update(grads, state.opt_state, state.params)
@@ -204,11 +216,7 @@ def train_step(
         batch_stats=keep(new_stats, state.batch_stats),
         opt_state=keep(opt_state, state.opt_state),
     )
-    metrics = {"loss": total, "grad_norm": norms, "finite": finite, **losses}
-    # Identical on every device by construction; pmean makes that visible to shard_map.
-    metrics = jax.tree.map(lambda m: jax.lax.pmean(m.astype(jnp.float32), DATA_AXIS), metrics)
-    new_state = new_state.replace(batch_stats=jax.lax.pmean(new_state.batch_stats, DATA_AXIS))
-    return new_state, metrics
+    return new_state, {"loss": total, "head_loss": losses["loss"], "rnc": losses["rnc"], "l1": losses["l1"], "grad_norm": norms, "finite": finite}
 
 
 def make_train_step(
@@ -223,8 +231,15 @@ def make_train_step(
     local = partial(train_step, model=model.clone(bn_axis_name=DATA_AXIS), tx=tx, temperature=temperature, weight=weight)
     sharded = jax.shard_map(local, mesh=mesh, in_specs=(P(), P(DATA_AXIS), P(DATA_AXIS), P(DATA_AXIS)), out_specs=(P(), P()))
 
-    @chex.assert_max_traces(n=1)
+    traces = 0
+
     def step(state: TrainState, flow: jax.Array, label: jax.Array) -> tuple[TrainState, dict[str, jax.Array]]:
+        # chex.assert_max_traces keys on the definition site, so it would also count the steps
+        # of other runs in this process; this counter belongs to this step alone.
+        nonlocal traces
+        traces += 1
+        if traces > 1:
+            raise RetraceError(f"the training step is being traced again (trace {traces}): an input changed shape or dtype, e.g. flow {flow.shape} {flow.dtype}")
         view = augment(jax.random.fold_in(state.key, state.step), flow, sigma)
         return sharded(state, flow, view, label)
 
@@ -233,6 +248,10 @@ def make_train_step(
 
 # ---------------------------------------------------------------------------------------------
 # The run: data, state, loop, validation, checkpoints, logs.
+
+
+class RetraceError(RuntimeError):
+    """The jitted step was traced a second time (a recompile that would cost minutes on GPU)."""
 
 
 class NonFiniteError(FloatingPointError):
@@ -332,6 +351,13 @@ def validate_model(
     return out
 
 
+def build_model(config: ml_collections.ConfigDict) -> tuple[VocalHead, optax.Schedule, optax.GradientTransformation]:
+    """The head module, learning-rate schedule and optimizer that ``config`` describes."""
+    model = VocalHead(config.model.width, decoder=tuple(config.model.decoder), dtype=jnp.dtype(config.model.dtype))
+    schedule = make_schedule(learning_rate=config.train.learning_rate, warmup_steps=config.train.warmup_steps, total_steps=config.train.steps)
+    return model, schedule, make_optimizer(schedule, weight_decay=config.train.weight_decay, grad_clip=config.train.grad_clip)
+
+
 def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | Path, *, restart: bool = False, progress: bool = True) -> dict[str, Any]:
     """Train VOCAL as ``config`` says, in the run folder ``workdir``; resume if it holds a run.
 
@@ -359,9 +385,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | Path, *
     checkpoint_every, eval_every = config.train.checkpoint_every, config.train.eval_every
     temperature, weight, sigma = config.loss.temperature, config.loss.weight, config.loss.augment_sigma
     eval_batch = config.eval.batch_size
-    model = VocalHead(config.model.width, decoder=tuple(config.model.decoder), dtype=jnp.dtype(config.model.dtype))
-    schedule = make_schedule(learning_rate=config.train.learning_rate, warmup_steps=config.train.warmup_steps, total_steps=steps)
-    tx = make_optimizer(schedule, weight_decay=config.train.weight_decay, grad_clip=config.train.grad_clip)
+    model, schedule, tx = build_model(config)
     config_json = to_json(config)
 
     all_names = tuple(dict.fromkeys(train_names + val_names + tuple(config.data.test_sequences)))
@@ -406,14 +430,14 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | Path, *
         m = jax.device_get(m)
         if not bool(m["finite"]):
             manager.wait_until_finished()
-            bad = [DOF_NAMES[h] for h in range(len(DOF_NAMES)) if not (np.isfinite(m["loss"][h]) and np.isfinite(m["grad_norm"][h]))]
+            bad = [DOF_NAMES[h] for h in range(len(DOF_NAMES)) if not (np.isfinite(m["head_loss"][h]) and np.isfinite(m["grad_norm"][h]))]
             raise NonFiniteError(
                 f"step {done}: non-finite loss or gradient in head(s) {', '.join(bad)}; training stopped, "
                 f"the last good checkpoint (step {manager.latest_step()}) is kept in {workdir / 'checkpoints'}"
             )
         if done % log_every == 0 or done == steps:
             last = log.train(done, m, rate=bar.format_dict.get("rate"), batch_size=batch_size, lr=float(schedule(done)))
-            bar.set_postfix_str(" ".join(f"{k}={m['loss'][h]:.3f}" for h, k in enumerate(DOF_NAMES)))
+            bar.set_postfix_str(" ".join(f"{k}={m['head_loss'][h]:.3f}" for h, k in enumerate(DOF_NAMES)))
 
     try:
         for step in range(start, steps):

@@ -1,0 +1,131 @@
+"""``metrics.json`` and ``report.md``: the paper's tables from an evaluation's figures.
+
+Table 2 layout (t_rel / r_rel per sequence, one row per method) and Table 1 layout (Spearman
+r_s and Kendall r_k per DoF per sequence), followed by ATE and notes saying exactly what was
+computed. Non-finite figures are written as ``null`` in JSON and ``–`` in the tables.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from vocal_jax import DOF_NAMES
+
+METHOD_NAMES = {
+    "vocal": "VOCAL (this run)",
+    "classical": "Classical VO (essential matrix, GT scale)",
+    "constant_mean": "Constant mean motion",
+    "estimate": "Estimate",
+}
+DRIFT_NOTE = (
+    "KITTI drift as the official devkit computes it: start frames every 10th frame; segment "
+    "lengths 100–800 m along the ground-truth path, each ending at the first frame whose "
+    "distance exceeds start + length; t_rel = mean ‖t(E)‖ / length in %, r_rel = mean rotation "
+    "angle of E / length in deg/100 m, E = inv(ΔT_est)·ΔT_gt, the mean flat over all segments; "
+    "no scale or pose alignment."
+)
+ATE_NOTE = "ATE: RMSE of positions after the best rigid SE(3) alignment (Umeyama, evo); the Sim(3) line also fits a scale."
+CLASSICAL_NOTE = (
+    "The classical baseline is monocular (corners, essential matrix, recoverPose): it cannot see "
+    "metric scale, so each pair's translation length is taken from the ground truth."
+)
+
+
+def jsonable(x: Any) -> Any:
+    """Plain JSON values: numpy scalars and arrays converted, NaN and inf as None."""
+    if isinstance(x, dict):
+        return {str(k): jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return jsonable(x.tolist())
+    if isinstance(x, (np.integer,)):
+        return int(x)
+    if isinstance(x, (float, np.floating)):
+        return float(x) if math.isfinite(x) else None
+    return x
+
+
+def _fmt(v: Any, digits: int = 2) -> str:
+    return "–" if v is None or (isinstance(v, float) and not math.isfinite(v)) else f"{v:.{digits}f}"
+
+
+def _write(path: Path, text: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def drift_table(rows: dict[str, dict[str, dict]], sequences: list[str]) -> str:
+    """Markdown: one row per method, one ``t_rel / r_rel`` column per sequence and overall."""
+    head = "| Method | " + " | ".join(sequences) + " | all |\n|---|" + "---|" * (len(sequences) + 1) + "\n"
+    body = ""
+    for method, kitti in rows.items():
+        cells = [f"{_fmt(kitti[s]['t_rel'])} / {_fmt(kitti[s]['r_rel'])}" if s in kitti else "–" for s in [*sequences, "all"]]
+        body += f"| {METHOD_NAMES.get(method, method)} | " + " | ".join(cells) + " |\n"
+    return head + body
+
+
+def ranking_tables(ranking: dict[str, dict[str, dict]]) -> str:
+    """Markdown: paper Table 1, two halves (x, y, z; roll, pitch, yaw), r_s and r_k per DoF."""
+    out = ""
+    for dofs in (DOF_NAMES[:3], DOF_NAMES[3:]):
+        out += "| Sequence | " + " | ".join(f"{d} r_s | {d} r_k" for d in dofs) + " |\n|---|" + "---|---|" * len(dofs) + "\n"
+        for name, per in ranking.items():
+            out += f"| {name} | " + " | ".join(f"{_fmt(per[d]['spearman'], 3)} | {_fmt(per[d]['kendall'], 3)}" for d in dofs) + " |\n"
+        out += "\n"
+    return out
+
+
+def write(out: str | Path, results: dict[str, Any], *, notes: list[str], method: str = "vocal") -> Path:
+    """Write ``OUT/metrics.json`` and ``OUT/report.md``; returns the report's path."""
+    out = Path(out)
+    _write(out / "metrics.json", json.dumps(jsonable(results), indent=2, allow_nan=False))
+    sequences = [s for s in results["kitti"] if s != "all"]
+    rows = {method: results["kitti"]}
+    for name, res in results.get("baselines", {}).items():
+        rows[name] = res["kitti"]
+    text = "# Evaluation\n\n" + "".join(f"- {n}\n" for n in notes) + "\n"
+    text += "## Visual odometry (t_rel % / r_rel deg/100 m), paper Table 2 layout\n\n" + drift_table(rows, sequences)
+    text += "\nSegments per sequence: " + ", ".join(f"{s}: {results['kitti'][s]['segments']}" for s in sequences) + "\n\n"
+    text += "## Absolute trajectory error (m)\n\n| Sequence | ATE after SE(3) alignment |\n|---|---|\n"
+    for s in sequences:
+        text += f"| {s} | {_fmt(results['ate'][s]['se3'], 3)} |\n"
+    text += "\nSim(3) (scale also fitted), on its own line, not the default: " + ", ".join(f"{s}: {_fmt(results['ate'][s]['sim3'], 3)}" for s in sequences) + "\n\n"
+    if "ranking" in results:
+        text += "## Feature ranking (Spearman r_s, Kendall r_k), paper Table 1 layout\n\n"
+        text += "Between each DoF and the first principal component of its head's features, fitted on training pairs (sign: positive training correlation).\n\n"
+        text += ranking_tables(results["ranking"])
+    text += "## What was computed\n\n" + f"- {DRIFT_NOTE}\n- {ATE_NOTE}\n"
+    if "classical" in results.get("baselines", {}):
+        text += f"- {CLASSICAL_NOTE}\n"
+    text += "\nFigures: `figures/` (trajectory_NN.png, latent_NN.png, predictions_NN.png, drift_vs_length.png).\n"
+    _write(out / "report.md", text)
+    return out / "report.md"
+
+
+def write_sweep(out: str | Path, rows: list[tuple[float, dict[str, Any]]]) -> Path:
+    """The data-scale study: ``sweep.json``, ``sweep.md`` and ``sweep.png`` (paper Fig. 6)."""
+    from vocal_jax.plots import sweep as sweep_figure
+
+    out = Path(out)
+    table: list[dict[str, Any]] = []
+    for fraction, res in rows:
+        spearman = {d: float(np.nanmean([res["ranking"][s][d]["spearman"] for s in res["ranking"]])) for d in DOF_NAMES}
+        overall = res["kitti"]["all"]
+        table.append({"fraction": fraction, "spearman": spearman, "t_rel": overall["t_rel"], "r_rel": overall["r_rel"]})
+    _write(out / "sweep.json", json.dumps(jsonable(table), indent=2, allow_nan=False))
+    text = "# Data-scale study (paper Fig. 6)\n\nr_s: mean over the test sequences of the PC-1 Spearman correlation.\n\n"
+    text += "| fraction | " + " | ".join(f"r_s {d}" for d in DOF_NAMES) + " | t_rel % | r_rel deg/100 m |\n|---|" + "---|" * 8 + "\n"
+    for r in table:
+        text += f"| {r['fraction']:g} | " + " | ".join(_fmt(r["spearman"][d], 3) for d in DOF_NAMES) + f" | {_fmt(r['t_rel'])} | {_fmt(r['r_rel'])} |\n"
+    _write(out / "sweep.md", text)
+    sweep_figure(table, out / "sweep.png")
+    return out / "sweep.md"
