@@ -1,0 +1,179 @@
+"""Frames per second of the synthetic renderer, and rotation recovery on a replayed trajectory.
+
+Speed: frames of a car-like drive (:func:`vocal_jax.data.paths.car_path`) through its world,
+rendered at ``--size`` on one core: the script pins itself to CPU ``--cpu`` and runs OpenCV
+and the BLAS/OpenMP pools with one thread. One warm-up pass, then ``--repeats`` passes over the
+same frames; medians are reported. Figures:
+
+- world build time (layout, textures, clearance checks) for the drive;
+- render frames/s (``render`` alone) and synthesize frames/s (render + PNG encode + atomic
+  write, what ``vocal-jax synth`` does per frame), with their ratio to the 10 frames/s target;
+- the same-run reference: one full-frame ``cv2.warpPerspective`` (linear, wrap borders) from a
+  2048² texture, so a frame's cost can also be quoted as a load-independent ratio.
+
+Geometry (``--poses FILE``, a KITTI pose file of 12 or 13 columns): its first ``--pose-frames``
+poses are replayed through a world built around them; for every consecutive pair, Shi–Tomasi
+corners are tracked with pyramidal Lucas–Kanade (forward–backward check), and
+``cv2.findEssentialMat`` (USAC_MAGSAC, and plain RANSAC for comparison; 0.5 px) with
+``cv2.recoverPose`` gives a rotation, compared with the true relative rotation.
+
+Example::
+
+    python benchmarks/render.py --frames 60 --repeats 5 --poses /tmp/kitti_gt/00.txt --json out.json
+"""
+
+from __future__ import annotations
+
+import os
+
+# One thread everywhere, set before numpy and OpenCV load their thread pools.
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ[_var] = "1"
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import statistics  # noqa: E402
+import tempfile  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import cv2  # noqa: E402
+import numpy as np  # noqa: E402
+
+from vocal_jax import geometry  # noqa: E402
+from vocal_jax.data import kitti, scene, synthetic  # noqa: E402
+from vocal_jax.data.paths import car_path  # noqa: E402
+from vocal_jax.data.render import render  # noqa: E402
+
+TARGET_FPS = 10.0
+"""The issue's speed target at 1241×376 on one core."""
+CORNERS, CORNER_QUALITY, CORNER_SPACING = 1000, 0.01, 8
+"""Shi–Tomasi: at most this many corners, relative quality, minimum spacing (px)."""
+LK_WINDOW, LK_LEVELS, FB_MAX = 21, 3, 0.5
+"""Lucas–Kanade window (px) and pyramid levels; largest forward–backward error kept (px)."""
+ESSENTIAL_PROB, ESSENTIAL_THRESHOLD = 0.999, 0.5
+"""findEssentialMat confidence and inlier threshold (px)."""
+
+
+def _median_time(fn, repeats: int) -> float:
+    """Median wall time (s) of ``fn()`` over ``repeats`` calls after one warm-up call."""
+    fn()
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return statistics.median(times)
+
+
+def speed(*, frames: int, repeats: int, size: tuple[int, int], seed: int, drive: int) -> dict[str, float]:
+    """Timings of world building, rendering and writing ``frames`` frames spread evenly over a
+    seeded car-like drive of ``drive`` frames."""
+    poses = car_path(max(drive, frames), seed=seed)
+    start = time.perf_counter()
+    world = scene.build_world(poses, seed=seed)
+    build_s = time.perf_counter() - start
+    k = synthetic.kitti_intrinsics(size)
+    # Spread over the drive: its variety of views rather than consecutive near-identical ones.
+    chosen = poses[:: max(len(poses) // frames, 1)][:frames]
+
+    def render_all() -> None:
+        for pose in chosen:
+            render(world, pose, k, size)
+
+    with tempfile.TemporaryDirectory() as tmp:
+
+        def render_and_write() -> None:
+            for i, pose in enumerate(chosen):
+                kitti.write_image(Path(tmp) / f"{i:06d}.png", render(world, pose, k, size)[0])
+
+        render_s = _median_time(render_all, repeats) / len(chosen)
+        write_s = _median_time(render_and_write, repeats) / len(chosen)
+
+    rng = np.random.default_rng(0)
+    texture = rng.integers(0, 256, (2048, 2048), dtype=np.uint8)
+    h = np.array([[1.3, 0.2, 50.0], [0.1, 0.9, 30.0], [1e-4, 2e-4, 1.0]])
+    warp_s = _median_time(lambda: cv2.warpPerspective(texture, h, size, flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_WRAP), 20 * repeats)
+    return {
+        "drive_frames": float(len(poses)),
+        "world_polygons": float(len(world.vertices)),
+        "world_build_s": build_s,
+        "render_fps": 1.0 / render_s,
+        "synthesize_fps": 1.0 / write_s,
+        "render_fps_over_target": 1.0 / render_s / TARGET_FPS,
+        "synthesize_fps_over_target": 1.0 / write_s / TARGET_FPS,
+        "full_frame_warp_ms": warp_s * 1e3,
+        "render_frame_in_full_frame_warps": render_s / warp_s,
+    }
+
+
+def rotation_errors(images: list[np.ndarray], poses: np.ndarray, k: np.ndarray, *, method: int) -> np.ndarray:
+    """(n − 1,) degrees between the essential-matrix rotation and the true one, per pair."""
+    errors = []
+    for a, b, rel in zip(images[:-1], images[1:], geometry.relative_motions(poses)):
+        pts = cv2.goodFeaturesToTrack(a, CORNERS, CORNER_QUALITY, CORNER_SPACING)
+        lk = {"winSize": (LK_WINDOW, LK_WINDOW), "maxLevel": LK_LEVELS}
+        nxt, ok, _ = cv2.calcOpticalFlowPyrLK(a, b, pts, None, **lk)
+        back, ok_back, _ = cv2.calcOpticalFlowPyrLK(b, a, nxt, None, **lk)
+        keep = (ok[:, 0] == 1) & (ok_back[:, 0] == 1) & (np.linalg.norm(back - pts, axis=2)[:, 0] < FB_MAX)
+        p1, p2 = pts[keep, 0], nxt[keep, 0]
+        e, inliers = cv2.findEssentialMat(p1, p2, k, method, ESSENTIAL_PROB, ESSENTIAL_THRESHOLD)
+        _, r, _, _ = cv2.recoverPose(e[:3], p1, p2, k, mask=inliers)
+        # recoverPose maps frame-i points into frame i+1, so r ≈ R_relᵀ.
+        errors.append(np.degrees(geometry.rotation_angle(r @ rel[:3, :3])))
+    return np.array(errors)
+
+
+def replay(pose_file: Path, *, frames: int, seed: int) -> dict[str, float]:
+    """Rotation recovery on the first ``frames`` poses of a real trajectory, replayed."""
+    poses = kitti.read_poses(pose_file)[:frames]
+    labels = geometry.relative_6dof(poses)
+    with tempfile.TemporaryDirectory() as tmp:
+        synthetic.synthesize(tmp, ["00"], frames=None, seed=seed, poses=poses, progress=False)
+        seq = kitti.open_sequence(tmp, "00")
+        images = [kitti.read_image(p) for p in seq.images]
+    out: dict[str, float] = {"frames": float(len(poses)), "max_abs_heading_change_rad": float(np.abs(labels[:, 4]).max())}
+    for name, method in (("magsac", cv2.USAC_MAGSAC), ("ransac", cv2.RANSAC)):
+        err = rotation_errors(images, seq.poses, seq.intrinsics, method=method)
+        out |= {f"{name}_median_deg": float(np.median(err)), f"{name}_mean_deg": float(err.mean()), f"{name}_p90_deg": float(np.percentile(err, 90))}
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--frames", type=int, default=60, help="frames per timing pass (default 60)")
+    parser.add_argument("--repeats", type=int, default=5, help="timing passes after a warm-up (default 5)")
+    parser.add_argument("--drive", type=int, default=300, help="frames of the drive the timed frames are spread over (default 300)")
+    parser.add_argument("--size", default="1241x376", help="WIDTHxHEIGHT (default 1241x376)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--cpu", type=int, default=0, help="pin to this CPU (default 0); -1 leaves the affinity alone")
+    parser.add_argument("--poses", type=Path, help="KITTI pose file to replay for the rotation-recovery figure")
+    parser.add_argument("--pose-frames", type=int, default=200, help="poses of --poses replayed (default 200)")
+    parser.add_argument("--json", type=Path, help="also write the figures here")
+    args = parser.parse_args(argv)
+    try:
+        size = tuple(int(v) for v in args.size.lower().split("x"))
+        if len(size) != 2 or min(size) <= 0:
+            raise ValueError
+    except ValueError:
+        parser.error(f"--size must look like 1241x376; got {args.size!r}")
+    if args.cpu >= 0:
+        os.sched_setaffinity(0, {args.cpu})
+    cv2.setNumThreads(1)
+
+    results: dict[str, object] = {"size": list(size), "cpus": sorted(os.sched_getaffinity(0)), "opencv_threads": cv2.getNumThreads()}
+    results["speed"] = speed(frames=args.frames, repeats=args.repeats, size=size, seed=args.seed, drive=args.drive)
+    if args.poses is not None:
+        results["replay"] = {"pose_file": str(args.poses), **replay(args.poses, frames=args.pose_frames, seed=args.seed)}
+
+    print(f"render benchmark at {size[0]}x{size[1]}, CPUs {results['cpus']}, OpenCV threads {results['opencv_threads']}")
+    for section in ("speed", "replay"):
+        for key, value in results.get(section, {}).items():
+            print(f"  {section:7s} {key:36s} {value if isinstance(value, str) else f'{value:.4g}'}")
+    if args.json is not None:
+        args.json.write_text(json.dumps(results, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
