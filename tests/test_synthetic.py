@@ -169,8 +169,8 @@ def test_replayed_trajectory_gives_back_its_rotations(tmp_path: Path) -> None:
     """A replayed car-like drive, written by synthesize and read back as KITTI: OpenCV's
     essential matrix (USAC_MAGSAC, 0.5 px) on tracked corners recovers each frame's rotation.
     The 25 pairs are the drive's sharpest turn (up to 0.065 rad/frame). Reached: median error
-    0.0065° (one pair fails at 1.1°), against a required well-under-0.1°. Plain RANSAC, which
-    does not refine its minimal-sample model, gives about 0.05° on the same frames."""
+    0.010° (largest 0.15°), against a required well-under-0.1°. Plain RANSAC, which does not
+    refine its minimal-sample model, gives 0.040° on the same frames."""
     drive = car_path(400, seed=3)
     heading = geometry.relative_6dof(drive)[:, 4]
     moving = geometry.relative_6dof(drive)[:, 2] > 0.3

@@ -62,16 +62,27 @@ OBJECT_KINDS = {
     "pole": (0.3, ((0.15, 0.35), (0.15, 0.35), (2.5, 7.0)), (0.5, 4.0)),
     "kiosk": (0.15, ((1.5, 4.0), (1.5, 5.0), (2.0, 4.0)), (3.0, 10.0)),
 }
+FACADE_GAIN, OBJECT_GAIN = ((0.7, 1.25), (-25.0, 25.0)), ((0.6, 1.3), (-30.0, 30.0))
+"""Ranges of the brightness gain and offset drawn per facade block and per object."""
 GROUND, FACADE, OBJECT = 0, 1, 2
 """Material indices."""
+# mean grey, contrast of the 1/f noise, its spectral slope beta, contrast of per-texel grain.
+MATERIAL_LOOKS = ((110.0, 34.0, 0.9, 10.0), (140.0, 32.0, 1.0, 8.0), (120.0, 45.0, 0.8, 0.0))
 TEXTURE_SIZE = (2048, 2048, 1024)
 """Texture side (texels) of the ground, facade and object materials."""
 TEXEL = (0.015, 0.025, 0.01)
 """Texel size (m) at mip level 0 of the ground, facade and object materials."""
 SKY_SIZE = 1024
 """Texture side of a sky-box face (a face spans 90°, about 1400 pixels at KITTI's focal)."""
-WINDOW_GRID = 16
-"""Facade windows per texture period in each direction (a 3.2 m grid)."""
+WINDOW_GRID, WINDOW_SHADE = 16, 0.45
+"""Facade windows per texture period in each direction (a 3.2 m grid); panes keep this
+fraction of the wall's brightness."""
+# Sky grey: above the horizon 150 + 60·sqrt(sin elevation), below it 105 + 20·sin elevation;
+# clouds of contrast 24 at the horizon to 40 at the zenith, spectral slope 0.9.
+SKY_LOOK = {"above": (150.0, 60.0), "below": (105.0, 20.0), "clouds": (24.0, 16.0, 0.9)}
+GROUND_NEIGHBOURS = 64
+"""Stations averaged into the height of each ground-grid corner."""
+
 
 def pink_noise(rng: np.random.Generator, n: int, *, beta: float = 1.0) -> np.ndarray:
     """Tileable noise with amplitude spectrum 1/f^beta (detail at every scale).
@@ -88,31 +99,39 @@ def pink_noise(rng: np.random.Generator, n: int, *, beta: float = 1.0) -> np.nda
 
 
 def _to_uint8(x: np.ndarray) -> np.ndarray:
+    """Round and clip to 8-bit grey."""
     return np.clip(np.rint(x), 0, 255).astype(np.uint8)
 
 
 def make_materials(rng: np.random.Generator) -> tuple[tuple[Material, ...], tuple[np.ndarray, ...]]:
-    """The ground, facade and object textures (with mip levels) and the six sky-box faces."""
-    n_ground, n_facade, n_object = TEXTURE_SIZE
+    """The ground, facade and object textures (with mip levels) and the six sky-box faces.
+
+    The sky is brighter above the horizon and a hazy, ground-like grey below it (what shows
+    through gaps beyond the ground's edge), with clouds of 1/f noise: points at infinity.
+    """
     f32 = np.float32
-    ground = f32(110) + f32(34) * pink_noise(rng, n_ground, beta=0.9) + f32(10) * rng.standard_normal((n_ground, n_ground), dtype=f32)
-    facade = f32(140) + f32(32) * pink_noise(rng, n_facade, beta=1.0)
-    # Windows: darker panes on a grid that divides the period, so the texture still tiles.
-    cell = n_facade // WINDOW_GRID
-    u = np.arange(n_facade) % cell
-    pane = ((u > 0.2 * cell) & (u < 0.7 * cell))[:, None] & ((u > 0.3 * cell) & (u < 0.75 * cell))[None, :]
-    facade = np.where(pane, f32(0.45) * facade + f32(5), facade) + f32(8) * rng.standard_normal(facade.shape, dtype=f32)
-    obj = f32(120) + f32(45) * pink_noise(rng, n_object, beta=0.8)
-    materials = tuple(Material(mip_pyramid(_to_uint8(t)), texel=s) for t, s in zip((ground, facade, obj), TEXEL))
-    # Sky: brighter near the horizon and above, hazy ground-like grey below it, with clouds.
-    a = ((np.arange(SKY_SIZE, dtype=f32) + 0.5) / SKY_SIZE * 2 - 1)
+    textures = []
+    for n, (mean, contrast, beta, grain) in zip(TEXTURE_SIZE, MATERIAL_LOOKS):
+        tex = f32(mean) + f32(contrast) * pink_noise(rng, n, beta=beta)
+        if len(textures) == FACADE:
+            # Windows: darker panes on a grid that divides the period, so the texture still tiles.
+            cell = n // WINDOW_GRID
+            u = np.arange(n) % cell
+            pane = ((u > 0.2 * cell) & (u < 0.7 * cell))[:, None] & ((u > 0.3 * cell) & (u < 0.75 * cell))[None, :]
+            tex = np.where(pane, f32(WINDOW_SHADE) * tex, tex)
+        if grain:
+            tex += f32(grain) * rng.standard_normal((n, n), dtype=f32)
+        textures.append(tex)
+    materials = tuple(Material(mip_pyramid(_to_uint8(t)), texel=s) for t, s in zip(textures, TEXEL))
+    a = (np.arange(SKY_SIZE, dtype=f32) + 0.5) / SKY_SIZE * 2 - 1
     grid = np.stack([*np.meshgrid(a, a, indexing="xy"), np.ones((SKY_SIZE, SKY_SIZE), f32)], -1)
+    (hi_mean, hi_rise), (lo_mean, lo_rise), (c0, c1, beta) = SKY_LOOK["above"], SKY_LOOK["below"], SKY_LOOK["clouds"]
     faces = []
     for face in SKY_FACES:
         d = grid @ face.astype(f32)
         up = -d[..., 1] / np.sqrt((d * d).sum(-1))  # sine of the elevation
-        base = np.where(up > 0, 150 + 60 * np.sqrt(np.abs(up)), 105 + 20 * up)
-        faces.append(_to_uint8(base + (24 + 16 * np.clip(up, 0, 1)) * pink_noise(rng, SKY_SIZE, beta=0.9)))
+        base = np.where(up > 0, hi_mean + hi_rise * np.sqrt(np.abs(up)), lo_mean + lo_rise * up)
+        faces.append(_to_uint8(base + (c0 + c1 * np.clip(up, 0, 1)) * pink_noise(rng, SKY_SIZE, beta=beta)))
     return materials, tuple(faces)
 
 
@@ -180,7 +199,7 @@ def _ground(st: dict[str, np.ndarray]) -> list[np.ndarray]:
     dist, _ = cKDTree(xz).query((cells + 0.5) * GROUND_CELL)
     cells = cells[dist <= GROUND_RADIUS]
     corners = np.unique(np.concatenate([cells + d for d in ((0, 0), (1, 0), (1, 1), (0, 1))]), axis=0)
-    k = min(64, len(st["s"]))
+    k = min(GROUND_NEIGHBOURS, len(st["s"]))
     d, nearest = cKDTree(st["pos"][:, [0, 2]]).query(corners * GROUND_CELL, k=k)
     d, nearest = d.reshape(len(corners), k), nearest.reshape(len(corners), k)
     w = np.exp(-(d**2 - d[:, :1] ** 2) / (2 * GROUND_SMOOTH**2))
@@ -229,7 +248,7 @@ def _facades(rng: np.random.Generator, st: dict[str, np.ndarray]) -> tuple[list[
             kind = kinds[rng.choice(len(kinds), p=probs)]
             _, offsets, heights = BLOCK_KINDS[kind]
             offset, height = rng.uniform(*offsets), rng.uniform(*heights)
-            gain = (rng.uniform(0.7, 1.25), rng.uniform(-25.0, 25.0))
+            gain = (rng.uniform(*FACADE_GAIN[0]), rng.uniform(*FACADE_GAIN[1]))
             if kind != "open":
                 idx = np.flatnonzero((st["s"] >= s) & (st["s"] < s + length + STATION_STEP))
                 ok = 1.0 - side * offset * st["curvature"][idx] >= FOLD_MIN
@@ -280,7 +299,7 @@ def _objects(rng: np.random.Generator, st: dict[str, np.ndarray]) -> tuple[list[
             lateral = CLEARANCE + 0.5 * max(size[0], size[1]) + rng.uniform(off_lo, off_hi)
             centre = st["pos"][i] + side * lateral * st["right"][i]
             boxes.append(_box(centre, st["tangent"][i], st["right"][i], size, st["ground"][i] + FOOT * 0.3))
-            gains.append((rng.uniform(0.6, 1.3), rng.uniform(-30.0, 30.0)))
+            gains.append((rng.uniform(*OBJECT_GAIN[0]), rng.uniform(*OBJECT_GAIN[1])))
             s += rng.uniform(*OBJECT_GAP)
     return boxes, gains
 
