@@ -241,15 +241,9 @@ def _rnc_flat(
     keys = _label_keys(lax.stop_gradient(labels), valid, label_distance)
     perm = _row_argsort(keys)
     sorted_keys = _take_rows(keys, perm)
-    real_sorted = sorted_keys != _EXCLUDED_KEY
-    # Tie groups are runs of equal keys; each run's size sits at its first position.
-    n = keys.shape[-1]
-    pos = lax.broadcasted_iota(jnp.int32, keys.shape, 1)
-    first = jnp.concatenate([jnp.ones((n, 1), bool), sorted_keys[:, 1:] != sorted_keys[:, :-1]], axis=1)
-    later_firsts = jnp.concatenate([jnp.where(first, pos, n)[:, 1:], jnp.full((n, 1), n, jnp.int32)], axis=1)
-    group_size = _cumulative(jnp.minimum, later_firsts, n, reverse=True) - pos
-    weight = jnp.where(first & real_sorted, group_size, 0).astype(logits.dtype)
-    per_row = _ranked_contrast(logits, perm, weight, real_sorted)
+    # Tie groups are runs of equal keys in each sorted row.
+    first = jnp.concatenate([jnp.ones_like(sorted_keys[:, :1], bool), sorted_keys[:, 1:] != sorted_keys[:, :-1]], axis=1)
+    per_row = _ranked_contrast(logits, perm, first, sorted_keys != _EXCLUDED_KEY)
     m = jnp.sum(valid).astype(logits.dtype)
     pairs = m * (m - 1.0)
     return jnp.where(pairs > 0, jnp.sum(per_row) / jnp.maximum(pairs, 1.0), 0.0)
@@ -369,75 +363,103 @@ def _row_argsort(keys: jax.Array) -> jax.Array:
 Combine = Callable[[jax.Array, jax.Array], jax.Array]
 
 
-def _cumulative(combine: Combine, x: jax.Array, identity: float, *, reverse: bool) -> jax.Array:
-    """Inclusive scan of each row of (n, n) ``x``: ``combine`` over x[i, :p+1] (x[i, p:] if reversed).
-
-    On CPU a sequential ``lax.scan`` over the columns, vectorised across the rows, is several
-    times faster than the parallel prefix scan (and ``lax.cumlogsumexp`` lowers to an O(n²)
-    reduce-window there); on accelerators the parallel scan avoids n sequential steps.
-    """
-    return lax.platform_dependent(
-        x,
-        cpu=lambda x: _sequential_scan(combine, x, identity, reverse=reverse),
-        default=lambda x: _parallel_scan(combine, x, identity, reverse=reverse),
-    )
-
-
-def _sequential_scan(combine: Combine, x: jax.Array, identity: float, *, reverse: bool) -> jax.Array:
-    """:func:`_cumulative` as n sequential steps, each over one column of all rows."""
-
-    def step(carry: jax.Array, column: jax.Array) -> tuple[jax.Array, jax.Array]:
-        carry = combine(carry, column)
-        return carry, carry
-
-    init = jnp.full(x.shape[:1], identity, x.dtype)
-    return lax.scan(step, init, x.T, reverse=reverse)[1].T
-
-
-def _parallel_scan(combine: Combine, x: jax.Array, identity: float, *, reverse: bool) -> jax.Array:
-    """:func:`_cumulative` as a parallel prefix scan (``identity`` is not needed)."""
-    del identity
-    return lax.associative_scan(combine, x, reverse=reverse, axis=1)
-
-
 @jax.custom_vjp
-def _ranked_contrast(logits: jax.Array, perm: jax.Array, weight: jax.Array, real: jax.Array) -> jax.Array:
-    """Per anchor row, Σ_j −log(exp s_ij / Σ_{k: d_ik ≥ d_ij} exp s_ik) over real pairs.
+def _ranked_contrast(logits: jax.Array, perm: jax.Array, first: jax.Array, real: jax.Array) -> jax.Array:
+    """Per anchor row, Σ_j −log(exp s_ij / Σ_{k: d_ik ≥ d_ij} exp s_ik) over the real pairs.
 
     Args:
       logits: (n, n) s_ij.
       perm: (n, n) each row's columns in ascending label distance, ties side by side.
-      weight: (n, n) in that order, the size of each tie group of real pairs at its first
-        position, 0 elsewhere.
+      first: (n, n) in that order, whether a position starts a tie group.
       real: (n, n) in that order, whether the pair is real (not the anchor, not masked).
 
     Returns:
       (n,) the rows' sums.
     """
-    return _ranked_contrast_fwd(logits, perm, weight, real)[0]
+    return _ranked_contrast_fwd(logits, perm, first, real)[0]
 
 
-def _ranked_contrast_fwd(logits, perm, weight, real):
+def _ranked_contrast_fwd(logits, perm, first, real):
+    # A row shift leaves every term unchanged and keeps the exponents of the backward ≤ 0.
     shifted = _take_rows(logits - lax.stop_gradient(jnp.max(logits, axis=-1, keepdims=True)), perm)
-    tail = _cumulative(jnp.logaddexp, shifted, -jnp.inf, reverse=True)  # tail[p]: log Σ_{q ≥ p} exp s_q, the denominator at a group start
-    per_row = jnp.sum(weight * jnp.where(weight > 0, tail, 0.0) - jnp.where(real, shifted, 0.0), axis=-1)
-    return per_row, (shifted, tail, perm, weight, real)
+    per_row, log_weight = lax.platform_dependent(
+        shifted, first, real, cpu=_contrast_sequential, default=_contrast_parallel
+    )
+    return per_row, (shifted, log_weight, perm, real)
 
 
 def _ranked_contrast_bwd(residuals, g):
-    shifted, tail, perm, weight, real = residuals
-    n = shifted.shape[-1]
-    # ∂/∂s_q Σ_groups size_g · tail_g = Σ_{groups g starting at or before q} size_g · exp(s_q − tail_g):
-    # a forward cumulative LSE of log(size_g) − tail_g.
-    log_w = jnp.where(weight > 0, jnp.log(jnp.where(weight > 0, weight, 1.0)) - tail, -jnp.inf)
-    cum = _cumulative(jnp.logaddexp, log_w, -jnp.inf, reverse=False)
-    # The share is at most the group count; the clamp only matters where rounding at huge
-    # logit scales (|s| ~ 1e20) would otherwise give exp(large) = inf.
-    share = jnp.exp(jnp.minimum(shifted + cum, math.log(n)))
-    grad_sorted = jnp.where(real, share - 1.0, 0.0) * g[:, None]
+    shifted, log_weight, perm, real = residuals
+    grad_sorted = lax.platform_dependent(
+        shifted, log_weight, real, cpu=_share_sequential, default=_share_parallel
+    ) * g[:, None]
     rows = lax.broadcasted_iota(jnp.int32, perm.shape, 0)
     grad = jnp.zeros_like(grad_sorted).at[rows, perm].set(grad_sorted, unique_indices=True)
     return grad, None, None, None
 
 
 _ranked_contrast.defvjp(_ranked_contrast_fwd, _ranked_contrast_bwd)
+
+# The two passes, in sorted order. With tail_p = log Σ_{q ≥ p} exp s_q and size_g the number of
+# real pairs in the tie group that starts at g, a row's sum is Σ_g size_g · tail_g − Σ_real s,
+# and its gradient is ∂/∂s_q = Σ_{g ≤ q} size_g · exp(s_q − tail_g) − real_q: a forward
+# cumulative LSE of log_weight_g = log size_g − tail_g. Two implementations of each: on CPU a
+# sequential ``lax.scan`` over the columns, vectorised across rows, fuses everything into one
+# pass and is several times faster than a parallel prefix scan (``lax.cumlogsumexp`` even lowers
+# to an O(n²) reduce-window there); on accelerators the parallel scans avoid n serial steps.
+
+
+def _contrast_sequential(s: jax.Array, first: jax.Array, real: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Row sums and log-weights in one reverse pass over the sorted positions."""
+
+    def step(carry, column):
+        tail, count, total = carry
+        s_p, first_p, real_p = column
+        tail = jnp.logaddexp(tail, s_p)
+        count = count + real_p.astype(s_p.dtype)
+        size = jnp.where(first_p, count, 0.0)
+        total = total + size * tail - jnp.where(real_p, s_p, 0.0)
+        log_weight = jnp.where(size > 0, jnp.log(jnp.maximum(size, 1.0)) - tail, -jnp.inf)
+        return (tail, jnp.where(first_p, 0.0, count), total), log_weight
+
+    # "_like": inside shard_map the carry must vary over the same mesh axes as the data.
+    zero = jnp.zeros_like(s[:, 0])
+    (_, _, total), log_weight = lax.scan(step, (zero - jnp.inf, zero, zero), (s.T, first.T, real.T), reverse=True)
+    return total, log_weight.T
+
+
+def _contrast_parallel(s: jax.Array, first: jax.Array, real: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """:func:`_contrast_sequential` with parallel prefix scans."""
+    n = s.shape[-1]
+    tail = lax.associative_scan(jnp.logaddexp, s, reverse=True, axis=1)
+    pos = lax.broadcasted_iota(jnp.int32, s.shape, 1)
+    later_firsts = jnp.concatenate([jnp.where(first, pos, n)[:, 1:], jnp.full_like(pos[:, :1], n)], axis=1)
+    size = lax.associative_scan(jnp.minimum, later_firsts, reverse=True, axis=1) - pos
+    size = jnp.where(first & real, size, 0).astype(s.dtype)
+    total = jnp.sum(size * tail - jnp.where(real, s, 0.0), axis=1)
+    log_weight = jnp.where(size > 0, jnp.log(jnp.maximum(size, 1.0)) - tail, -jnp.inf)
+    return total, log_weight
+
+
+def _share_from_cumulative(s: jax.Array, cum: jax.Array, real: jax.Array, n: int) -> jax.Array:
+    # The share is at most the number of pairs n; the clamp only matters where rounding at
+    # huge logit scales (|s| ~ 1e20) would otherwise give exp(large) = inf.
+    share = jnp.exp(jnp.minimum(s + cum, math.log(n)))
+    return jnp.where(real, share - 1.0, 0.0)
+
+
+def _share_sequential(s: jax.Array, log_weight: jax.Array, real: jax.Array) -> jax.Array:
+    """∂(row sum)/∂s in sorted order, in one forward pass over the positions."""
+
+    def step(cum, column):
+        s_p, log_weight_p, real_p = column
+        cum = jnp.logaddexp(cum, log_weight_p)
+        return cum, _share_from_cumulative(s_p, cum, real_p, s.shape[1])
+
+    init = jnp.full_like(s[:, 0], -jnp.inf)
+    return lax.scan(step, init, (s.T, log_weight.T, real.T))[1].T
+
+
+def _share_parallel(s: jax.Array, log_weight: jax.Array, real: jax.Array) -> jax.Array:
+    """:func:`_share_sequential` with a parallel prefix scan."""
+    return _share_from_cumulative(s, lax.associative_scan(jnp.logaddexp, log_weight, axis=1), real, s.shape[1])
