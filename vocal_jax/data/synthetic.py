@@ -16,6 +16,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
 
 from vocal_jax.data import kitti
 from vocal_jax.data.paths import car_path
@@ -96,11 +97,11 @@ def synthesize(
     for name in names:
         if not name or Path(name).name != name or name in (".", ".."):
             raise ValueError(f"sequence names must be plain folder names like '00'; got {name!r}")
-    if poses is not None:
-        poses = check_poses(poses)[: frames if frames is not None else None]
-        names = names[:1]
-    elif frames is None or frames < 1:
+    if (frames is None and poses is None) or (frames is not None and frames < 1):
         raise ValueError(f"frames must be a positive number of frames per sequence; got {frames}")
+    if poses is not None:
+        poses = check_poses(poses)[:frames]
+        names = names[:1]
     k = kitti_intrinsics(size)
     root = Path(root)
     for name in names:
@@ -112,12 +113,7 @@ def synthesize(
         kitti.write_times(seq / "times.txt", len(path))
         kitti.write_poses(root / "poses" / f"{name}.txt", path)
         _remove_stale(seq, len(path))
-        bar = range(len(path))
-        if progress:
-            from tqdm import tqdm
-
-            bar = tqdm(bar, desc=f"synth {name}", unit="frame")
-        for i in bar:
+        for i in tqdm(range(len(path)), desc=f"synth {name}", unit="frame", disable=not progress):
             image, z = render(world, path[i], k, size)
             kitti.write_image(seq / "image_0" / f"{i:06d}.png", image)
             if depth:
