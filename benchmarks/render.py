@@ -19,7 +19,7 @@ corners are tracked with pyramidal Lucas–Kanade (forward–backward check), an
 
 Example::
 
-    python benchmarks/render.py --frames 60 --repeats 5 --poses /tmp/kitti_gt/00.txt --json out.json
+    taskset -c 0 python benchmarks/render.py --frames 60 --repeats 5 --poses /tmp/kitti_gt/00.txt --json out.json
 """
 
 from __future__ import annotations
@@ -31,15 +31,17 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ[_var] = "1"
 
 import argparse  # noqa: E402
-import json  # noqa: E402
-import statistics  # noqa: E402
+import sys  # noqa: E402
 import tempfile  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run as a script from anywhere
+
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
+from benchmarks import harness  # noqa: E402
 from vocal_jax import geometry  # noqa: E402
 from vocal_jax.data import kitti, scene, synthetic  # noqa: E402
 from vocal_jax.data.paths import car_path  # noqa: E402
@@ -53,17 +55,6 @@ LK_WINDOW, LK_LEVELS, FB_MAX = 21, 3, 0.5
 """Lucas–Kanade window (px) and pyramid levels; largest forward–backward error kept (px)."""
 ESSENTIAL_PROB, ESSENTIAL_THRESHOLD = 0.999, 0.5
 """findEssentialMat confidence and inlier threshold (px)."""
-
-
-def _median_time(fn, repeats: int) -> float:
-    """Median wall time (s) of ``fn()`` over ``repeats`` calls after one warm-up call."""
-    fn()
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
 
 
 def speed(*, frames: int, repeats: int, size: tuple[int, int], seed: int, drive: int) -> dict[str, float]:
@@ -87,13 +78,14 @@ def speed(*, frames: int, repeats: int, size: tuple[int, int], seed: int, drive:
             for i, pose in enumerate(chosen):
                 kitti.write_image(Path(tmp) / f"{i:06d}.png", render(world, pose, k, size)[0])
 
-        render_s = _median_time(render_all, repeats) / len(chosen)
-        write_s = _median_time(render_and_write, repeats) / len(chosen)
+        render_s = harness.time_call(render_all, repeats=repeats).median_s / len(chosen)
+        write_s = harness.time_call(render_and_write, repeats=repeats).median_s / len(chosen)
 
     rng = np.random.default_rng(0)
     texture = rng.integers(0, 256, (2048, 2048), dtype=np.uint8)
     h = np.array([[1.3, 0.2, 50.0], [0.1, 0.9, 30.0], [1e-4, 2e-4, 1.0]])
-    warp_s = _median_time(lambda: cv2.warpPerspective(texture, h, size, flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_WRAP), 20 * repeats)
+    flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
+    warp_s = harness.time_call(lambda: cv2.warpPerspective(texture, h, size, flags=flags, borderMode=cv2.BORDER_WRAP), repeats=20 * repeats).median_s
     return {
         "drive_frames": float(len(poses)),
         "world_polygons": float(len(world.vertices)),
@@ -165,13 +157,13 @@ def main(argv: list[str] | None = None) -> int:
     results["speed"] = speed(frames=args.frames, repeats=args.repeats, size=size, seed=args.seed, drive=args.drive)
     if args.poses is not None:
         results["replay"] = {"pose_file": str(args.poses), **replay(args.poses, frames=args.pose_frames, seed=args.seed)}
+    results["machine"] = harness.machine_info(("numpy", "scipy", "opencv-python-headless"))
 
     print(f"render benchmark at {size[0]}x{size[1]}, CPUs {results['cpus']}, OpenCV threads {results['opencv_threads']}")
-    for section in ("speed", "replay"):
-        for key, value in results.get(section, {}).items():
-            print(f"  {section:7s} {key:36s} {value if isinstance(value, str) else f'{value:.4g}'}")
+    rows = [{"figure": f"{section}: {key}", "value": value} for section in ("speed", "replay") for key, value in results.get(section, {}).items() if key != "pose_file"]
+    print(harness.format_table(rows, [("figure", "figure", "s"), ("value", "value", ".4g")]))
     if args.json is not None:
-        args.json.write_text(json.dumps(results, indent=2) + "\n")
+        harness.write_json(args.json, results)
     return 0
 
 
