@@ -379,9 +379,10 @@ def test_parallel_path_matches_sequential_path() -> None:
     rng = np.random.default_rng(0)
     n = 33
     s = jnp.asarray(rng.normal(size=(n, n)) * 30, jnp.float32)
-    keys = np.sort(rng.integers(0, 8, size=(n, n)), axis=1)  # sorted rows with tie runs
-    keys[3] = 0  # a masked anchor: no real pair in its row
-    first = jnp.asarray(np.concatenate([np.ones((n, 1), bool), keys[:, 1:] != keys[:, :-1]], axis=1))
+    # The (position, row) layout: each column is one anchor's sorted keys, with tie runs.
+    keys = np.sort(rng.integers(0, 8, size=(n, n)), axis=0)
+    keys[:, 3] = 0  # a masked anchor: no real pair in its row
+    first = jnp.asarray(np.concatenate([np.ones((1, n), bool), keys[1:] != keys[:-1]], axis=0))
     real = jnp.asarray(keys != 0)
     total_seq, log_w_seq = rnc._contrast_sequential(s, first, real)
     total_par, log_w_par = rnc._contrast_parallel(s, first, real)

@@ -10,29 +10,30 @@ Regression", NeurIPS 2023, whose PyTorch code loops over the n−1 positives (O(
 
 Algorithm, O(n² log n) time and O(n²) memory, no Python loop over rows:
 
-1. Logits from the Gram matrix (one matmul, never an n×n×d difference tensor), features
+1. Logits from the Gram matrix (one matmul, never an n×n×d difference tensor), the features
    first centred and scaled by a constant so that huge and tiny scales neither overflow nor
-   underflow; a double-``where`` square root keeps gradients finite at zero distance.
-2. Each row's label distances become integer sort keys (the bit pattern of a non-negative
-   float orders like the float); the anchor itself and masked rows get the key −1, below
-   every real distance, so they fall outside every denominator.
-3. Each row is sorted once (a one-operand integer sort, several times faster on CPU than
-   sorting float keys with a payload); a branchless binary search gives every entry its tie
-   group's first position (its rank); a second one-operand sort of ``rank · 2^b + column``
-   gives the permutation, ties side by side.
-4. The denominator of pair (i, j) is the reverse cumulative log-sum-exp of row i, in that
-   order, read at the first position of j's tie group, which is the tie rule exactly.
-5. A custom VJP: the gradient of the log-denominators is a forward cumulative log-sum-exp
-   over tie groups, read back through the ranks, so the backward pass needs no scatter and
-   never differentiates through a scan.
+   underflow. A custom VJP gives the distances' closed-form gradient, 0 at zero distance.
+2. Each row's label distances become unsigned sort keys (the bit pattern of a non-negative
+   float orders like the float); the anchor itself and masked rows get the key 0, below every
+   real distance, so they fall outside every denominator.
+3. Each row is argsorted once by an LSD radix sort of two one-operand uint32 sorts of
+   ``digit · 2^b + position`` (a one-operand integer sort is several times faster on CPU than
+   a sort carrying a payload); equal distances end up side by side.
+4. In that order the denominator of pair (i, j) is the reverse cumulative log-sum-exp of row i
+   read at the first position of j's tie group: the tie rule exactly. A row's sum is
+   Σ_groups size · tail − Σ s, computed in one sweep.
+5. A custom VJP: the gradient is a forward cumulative log-sum-exp over the tie groups, so the
+   backward pass never differentiates through a scan; one scatter puts it back in place.
 
-Computation is in float32 at least (bf16 features are promoted; float64 stays float64).
+On CPU the sweeps are sequential ``lax.scan``s vectorised across rows; on accelerators they
+are parallel prefix scans. Log-space throughout, so any logit range is exact (temperature 0.05
+and huge features included). Computation is in float32 at least (bf16 features are promoted; float64 stays float64).
 """
 
 from __future__ import annotations
 
 import math
-from typing import Callable, Literal
+from typing import Literal
 
 import jax
 import jax.numpy as jnp
@@ -42,7 +43,8 @@ DEFAULT_TEMPERATURE = 2.0  # τ of SPEC §5
 DEFAULT_L1_WEIGHT = 2.0  # λ of SPEC §5
 LABEL_DISTANCES: tuple[str, ...] = ("l1", "l2")
 FEATURE_SIMILARITIES: tuple[str, ...] = ("l2", "cosine")
-# The packed key rank · 2^b + column must fit in a non-negative int32: 2b ≤ 31 bits.
+# n² memory: each (n, n) float32 array is 4 GiB at this n (the radix digit · 2^b + position
+# also needs b ≤ 16 bits to leave a digit in a uint32).
 MAX_ROWS = 1 << 15
 # Gram-matrix squared distances below this many ulps of ‖a‖² + ‖b‖² are rounding noise of
 # the Gram identity; they are set to exactly 0 so duplicated rows get distance 0 on any backend.
@@ -188,7 +190,7 @@ def _flatten_layout(
         raise ValueError(f"{name}: features must be (n, d) or (b, 2, d); got shape {features.shape}")
     n = features.shape[0]
     if n > MAX_ROWS:
-        raise ValueError(f"{name}: at most {MAX_ROWS} rows (n² memory, int32 sort keys); got n = {n}")
+        raise ValueError(f"{name}: at most {MAX_ROWS} rows (the loss holds several n×n arrays); got n = {n}")
     if where is None:
         valid = jnp.ones((n,), dtype=bool)
     else:
@@ -241,9 +243,11 @@ def _rnc_flat(
     keys = _label_keys(lax.stop_gradient(labels), valid, label_distance)
     perm = _row_argsort(keys)
     sorted_keys = _take_rows(keys, perm)
-    # Tie groups are runs of equal keys in each sorted row.
-    first = jnp.concatenate([jnp.ones_like(sorted_keys[:, :1], bool), sorted_keys[:, 1:] != sorted_keys[:, :-1]], axis=1)
-    per_row = _ranked_contrast(logits, perm, first, sorted_keys != _EXCLUDED_KEY)
+    starts = sorted_keys[:, 1:] != sorted_keys[:, :-1]
+    first = jnp.concatenate([jnp.ones_like(starts, shape=(starts.shape[0], 1)), starts], axis=1)
+    # The scans run positions-major, (position, row): each sequential step then reads one
+    # contiguous row. Gathers stay row-major, where they are cache-friendly.
+    per_row = _ranked_contrast(logits, perm, first.T, (sorted_keys != _EXCLUDED_KEY).T)
     m = jnp.sum(valid).astype(logits.dtype)
     pairs = m * (m - 1.0)
     return jnp.where(pairs > 0, jnp.sum(per_row) / jnp.maximum(pairs, 1.0), 0.0)
@@ -265,7 +269,8 @@ def _pair_logits(features: jax.Array, valid: jax.Array, temperature: jax.Array, 
     scale = jnp.where(scale > 0, scale, 1.0)
     g = f / scale
     if similarity == "cosine":
-        g = g * _safe_rsqrt(jnp.sum(g * g, axis=-1, keepdims=True))
+        sq = jnp.sum(g * g, axis=-1, keepdims=True)  # zero rows get cosine 0, gradient 0
+        g = jnp.where(sq > 0, g * lax.rsqrt(jnp.where(sq > 0, sq, 1.0)), 0.0)
         return jnp.matmul(g, g.T, precision=lax.Precision.HIGHEST) / temperature.astype(dtype)
     return -(scale * _pairwise_distances(g)) / temperature.astype(dtype)
 
@@ -301,12 +306,6 @@ def _pairwise_distances_bwd(residuals: tuple[jax.Array, jax.Array], cot: jax.Arr
 _pairwise_distances.defvjp(_pairwise_distances_fwd, _pairwise_distances_bwd)
 
 
-def _safe_rsqrt(x: jax.Array) -> jax.Array:
-    """1/sqrt(x), with 0 where x = 0, so zero vectors get zero cosine similarity."""
-    positive = x > 0
-    return jnp.where(positive, lax.rsqrt(jnp.where(positive, x, 1.0)), 0.0)
-
-
 def _label_keys(labels: jax.Array, valid: jax.Array, distance: str) -> jax.Array:
     """(n, n) unsigned sort keys of d_ij: 0 on the diagonal and for masked rows or columns.
 
@@ -326,11 +325,6 @@ def _label_keys(labels: jax.Array, valid: jax.Array, distance: str) -> jax.Array
     return jnp.where(keep, lax.bitcast_convert_type(d, uint) + 1, jnp.asarray(_EXCLUDED_KEY, uint))
 
 
-def _index_bits(n: int) -> int:
-    """Bits needed for a column index in [0, n)."""
-    return max(1, (n - 1).bit_length())
-
-
 def _take_rows(a: jax.Array, idx: jax.Array) -> jax.Array:
     """``take_along_axis(a, idx, axis=1)`` for (n, n) arrays, as one flat gather (faster on CPU)."""
     rows, cols = idx.shape
@@ -346,7 +340,7 @@ def _row_argsort(keys: jax.Array) -> jax.Array:
     pass break the ties, which keeps the passes stable.
     """
     n = keys.shape[-1]
-    bits = _index_bits(n)
+    bits = max(1, (n - 1).bit_length())  # of a column index in [0, n)
     width = 32 - bits
     low = jnp.uint32((1 << bits) - 1)
     pos = lax.broadcasted_iota(jnp.uint32, keys.shape, 1)
@@ -360,18 +354,16 @@ def _row_argsort(keys: jax.Array) -> jax.Array:
     return order
 
 
-Combine = Callable[[jax.Array, jax.Array], jax.Array]
-
-
 @jax.custom_vjp
 def _ranked_contrast(logits: jax.Array, perm: jax.Array, first: jax.Array, real: jax.Array) -> jax.Array:
     """Per anchor row, Σ_j −log(exp s_ij / Σ_{k: d_ik ≥ d_ij} exp s_ik) over the real pairs.
 
     Args:
       logits: (n, n) s_ij.
-      perm: (n, n) each row's columns in ascending label distance, ties side by side.
-      first: (n, n) in that order, whether a position starts a tie group.
-      real: (n, n) in that order, whether the pair is real (not the anchor, not masked).
+      perm: (n, n) ``perm[i, p]``: row i's column at sorted position p (ascending label
+        distance, ties side by side).
+      first: (n, n) positions-major, ``first[p, i]``: whether p starts a tie group of row i.
+      real: (n, n) positions-major: whether the pair is real (not the anchor, not masked).
 
     Returns:
       (n,) the rows' sums.
@@ -379,42 +371,49 @@ def _ranked_contrast(logits: jax.Array, perm: jax.Array, first: jax.Array, real:
     return _ranked_contrast_fwd(logits, perm, first, real)[0]
 
 
-def _ranked_contrast_fwd(logits, perm, first, real):
+Residuals = tuple[jax.Array, jax.Array, jax.Array, jax.Array]
+
+
+def _ranked_contrast_fwd(
+    logits: jax.Array, perm: jax.Array, first: jax.Array, real: jax.Array
+) -> tuple[jax.Array, Residuals]:
     # A row shift leaves every term unchanged and keeps the exponents of the backward ≤ 0.
-    shifted = _take_rows(logits - lax.stop_gradient(jnp.max(logits, axis=-1, keepdims=True)), perm)
+    shifted = _take_rows(logits - lax.stop_gradient(jnp.max(logits, axis=-1, keepdims=True)), perm).T
     per_row, log_weight = lax.platform_dependent(
         shifted, first, real, cpu=_contrast_sequential, default=_contrast_parallel
     )
     return per_row, (shifted, log_weight, perm, real)
 
 
-def _ranked_contrast_bwd(residuals, g):
+def _ranked_contrast_bwd(residuals: Residuals, g: jax.Array) -> tuple[jax.Array, None, None, None]:
     shifted, log_weight, perm, real = residuals
     grad_sorted = lax.platform_dependent(
         shifted, log_weight, real, cpu=_share_sequential, default=_share_parallel
-    ) * g[:, None]
+    )
     rows = lax.broadcasted_iota(jnp.int32, perm.shape, 0)
-    grad = jnp.zeros_like(grad_sorted).at[rows, perm].set(grad_sorted, unique_indices=True)
+    grad = jnp.zeros(perm.shape, grad_sorted.dtype)
+    grad = grad.at[rows, perm].set(grad_sorted.T * g[:, None], unique_indices=True)
     return grad, None, None, None
 
 
 _ranked_contrast.defvjp(_ranked_contrast_fwd, _ranked_contrast_bwd)
 
-# The two passes, in sorted order. With tail_p = log Σ_{q ≥ p} exp s_q and size_g the number of
-# real pairs in the tie group that starts at g, a row's sum is Σ_g size_g · tail_g − Σ_real s,
-# and its gradient is ∂/∂s_q = Σ_{g ≤ q} size_g · exp(s_q − tail_g) − real_q: a forward
-# cumulative LSE of log_weight_g = log size_g − tail_g. Two implementations of each: on CPU a
-# sequential ``lax.scan`` over the columns, vectorised across rows, fuses everything into one
-# pass and is several times faster than a parallel prefix scan (``lax.cumlogsumexp`` even lowers
-# to an O(n²) reduce-window there); on accelerators the parallel scans avoid n serial steps.
+# The two passes, over the sorted positions p (axis 0; rows on axis 1). With
+# tail_p = log Σ_{q ≥ p} exp s_q and size_g the number of real pairs in the tie group that
+# starts at g, a row's sum is Σ_g size_g · tail_g − Σ_real s, and its gradient is
+# ∂/∂s_q = Σ_{g ≤ q} size_g · exp(s_q − tail_g) − real_q: a forward cumulative LSE of
+# log_weight_g = log size_g − tail_g. Two implementations of each: on CPU a sequential
+# ``lax.scan`` over the positions, vectorised across rows, fuses each pass into one sweep and is
+# several times faster than a parallel prefix scan (``lax.cumlogsumexp`` even lowers to an
+# O(n²) reduce-window there); on accelerators the parallel scans avoid n serial steps.
 
 
 def _contrast_sequential(s: jax.Array, first: jax.Array, real: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """Row sums and log-weights in one reverse pass over the sorted positions."""
+    """Row sums and log-weights in one reverse sweep over the sorted positions."""
 
-    def step(carry, column):
+    def step(carry: tuple[jax.Array, ...], position: tuple[jax.Array, ...]) -> tuple[tuple[jax.Array, ...], jax.Array]:
         tail, count, total = carry
-        s_p, first_p, real_p = column
+        s_p, first_p, real_p = position
         tail = jnp.logaddexp(tail, s_p)
         count = count + real_p.astype(s_p.dtype)
         size = jnp.where(first_p, count, 0.0)
@@ -423,20 +422,20 @@ def _contrast_sequential(s: jax.Array, first: jax.Array, real: jax.Array) -> tup
         return (tail, jnp.where(first_p, 0.0, count), total), log_weight
 
     # "_like": inside shard_map the carry must vary over the same mesh axes as the data.
-    zero = jnp.zeros_like(s[:, 0])
-    (_, _, total), log_weight = lax.scan(step, (zero - jnp.inf, zero, zero), (s.T, first.T, real.T), reverse=True)
-    return total, log_weight.T
+    zero = jnp.zeros_like(s[0])
+    (_, _, total), log_weight = lax.scan(step, (zero - jnp.inf, zero, zero), (s, first, real), reverse=True)
+    return total, log_weight
 
 
 def _contrast_parallel(s: jax.Array, first: jax.Array, real: jax.Array) -> tuple[jax.Array, jax.Array]:
     """:func:`_contrast_sequential` with parallel prefix scans."""
-    n = s.shape[-1]
-    tail = lax.associative_scan(jnp.logaddexp, s, reverse=True, axis=1)
-    pos = lax.broadcasted_iota(jnp.int32, s.shape, 1)
-    later_firsts = jnp.concatenate([jnp.where(first, pos, n)[:, 1:], jnp.full_like(pos[:, :1], n)], axis=1)
-    size = lax.associative_scan(jnp.minimum, later_firsts, reverse=True, axis=1) - pos
+    n = s.shape[0]
+    tail = lax.associative_scan(jnp.logaddexp, s, reverse=True, axis=0)
+    pos = lax.broadcasted_iota(jnp.int32, s.shape, 0)
+    later_firsts = jnp.concatenate([jnp.where(first, pos, n)[1:], jnp.full_like(pos[:1], n)], axis=0)
+    size = lax.associative_scan(jnp.minimum, later_firsts, reverse=True, axis=0) - pos
     size = jnp.where(first & real, size, 0).astype(s.dtype)
-    total = jnp.sum(size * tail - jnp.where(real, s, 0.0), axis=1)
+    total = jnp.sum(size * tail - jnp.where(real, s, 0.0), axis=0)
     log_weight = jnp.where(size > 0, jnp.log(jnp.maximum(size, 1.0)) - tail, -jnp.inf)
     return total, log_weight
 
@@ -449,17 +448,17 @@ def _share_from_cumulative(s: jax.Array, cum: jax.Array, real: jax.Array, n: int
 
 
 def _share_sequential(s: jax.Array, log_weight: jax.Array, real: jax.Array) -> jax.Array:
-    """∂(row sum)/∂s in sorted order, in one forward pass over the positions."""
+    """∂(row sum)/∂s at each sorted position, in one forward sweep."""
 
-    def step(cum, column):
-        s_p, log_weight_p, real_p = column
+    def step(cum: jax.Array, position: tuple[jax.Array, ...]) -> tuple[jax.Array, jax.Array]:
+        s_p, log_weight_p, real_p = position
         cum = jnp.logaddexp(cum, log_weight_p)
-        return cum, _share_from_cumulative(s_p, cum, real_p, s.shape[1])
+        return cum, _share_from_cumulative(s_p, cum, real_p, s.shape[0])
 
-    init = jnp.full_like(s[:, 0], -jnp.inf)
-    return lax.scan(step, init, (s.T, log_weight.T, real.T))[1].T
+    return lax.scan(step, jnp.full_like(s[0], -jnp.inf), (s, log_weight, real))[1]
 
 
 def _share_parallel(s: jax.Array, log_weight: jax.Array, real: jax.Array) -> jax.Array:
     """:func:`_share_sequential` with a parallel prefix scan."""
-    return _share_from_cumulative(s, lax.associative_scan(jnp.logaddexp, log_weight, axis=1), real, s.shape[1])
+    cum = lax.associative_scan(jnp.logaddexp, log_weight, axis=0)
+    return _share_from_cumulative(s, cum, real, s.shape[0])
