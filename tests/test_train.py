@@ -118,14 +118,16 @@ def test_step_is_traced_once():
 
 
 _DEVICES_SCRIPT = """
-import jax, numpy as np
+import jax, numpy as np, optax
 from vocal_jax import models, train
 from vocal_jax.parallel import global_batch, make_mesh
 model = models.VocalHead(width=4, decoder=(8, 4))
 out = {}
 for n in (1, 2):
     mesh = make_mesh(jax.devices()[:n])
-    tx = train.make_optimizer(train.make_schedule(learning_rate=1e-3, warmup_steps=1, total_steps=10), weight_decay=1e-4, grad_clip=1.0)
+    # Plain SGD: Adam divides by √v, which turns float32 noise in near-zero gradients into
+    # full-size steps and would hide what this test checks (the data-parallel arithmetic).
+    tx = optax.chain(train.clip_by_head_norm(1.0), optax.sgd(0.05))
     state = train.create_train_state(jax.random.PRNGKey(0), model, tx, input_size=32, mesh=mesh)
     step = train.make_train_step(mesh, model, tx, temperature=2.0, weight=2.0, sigma=0.05)
     rng = np.random.default_rng(0)
@@ -152,7 +154,7 @@ def test_two_devices_equal_one(tmp_path):
 
 
 _PROCESS_SCRIPT = """
-import sys, jax, numpy as np
+import sys, jax, numpy as np, optax
 from vocal_jax.parallel import initialize_distributed
 pid, n, port, out = int(sys.argv[1]), int(sys.argv[2]), sys.argv[3], sys.argv[4]
 if n > 1:
@@ -161,7 +163,7 @@ from vocal_jax import models, train
 from vocal_jax.parallel import global_batch, make_mesh, to_host
 model = models.VocalHead(width=4, decoder=(8, 4))
 mesh = make_mesh()
-tx = train.make_optimizer(train.make_schedule(learning_rate=1e-3, warmup_steps=1, total_steps=10), weight_decay=1e-4, grad_clip=1.0)
+tx = optax.chain(train.clip_by_head_norm(1.0), optax.sgd(0.05))  # SGD: see the two-device test
 state = train.create_train_state(jax.random.PRNGKey(0), model, tx, input_size=32, mesh=mesh)
 step = train.make_train_step(mesh, model, tx, temperature=2.0, weight=2.0, sigma=0.05)
 rng = np.random.default_rng(0)
