@@ -178,8 +178,8 @@ class MetricsLog:
         """Log one training step's metrics (per head: loss, rnc, l1, gradient norm)."""
         record: dict[str, Any] = {"step": step, "loss": _json_value(m["loss"]), "lr": lr}
         for h, name in enumerate(DOF_NAMES):
-            for key in ("loss", "rnc", "l1", "grad_norm"):
-                record[f"{key}/{name}"] = _json_value(m[key][h])
+            for key, source in (("loss", "head_loss"), ("rnc", "rnc"), ("l1", "l1"), ("grad_norm", "grad_norm")):
+                record[f"{key}/{name}"] = _json_value(m[source][h])
         if rate:
             record["steps_per_s"], record["samples_per_s"] = rate, rate * batch_size
         return self._write(record)
