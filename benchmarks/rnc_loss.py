@@ -173,8 +173,13 @@ def _torch_available(gpu: bool) -> bool:
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
     gpu = args.device == "gpu"
-    device = jax.devices("gpu")[0] if gpu else jax.devices("cpu")[0]
+    try:
+        device = jax.devices("gpu")[0] if gpu else jax.devices("cpu")[0]
+    except RuntimeError as err:
+        raise SystemExit(f"benchmarks/rnc_loss.py: --device {args.device}: JAX sees no such device ({err})") from err
     use_torch = not args.no_torch and _torch_available(gpu)
+    if not args.no_torch and not use_torch:
+        print(f"torch_loop skipped: torch is not installed{' with CUDA' if gpu else ''}", flush=True)
     if use_torch and not gpu:
         import torch
 
@@ -189,6 +194,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         ours = {"n": n, "impl": "vocal_jax", **_jax_case(rnc_loss, (f, y), gpu=gpu, **ours_timing)}
         rows.append(ours)
         if n <= args.vmap_max_n:
+            # Head h sees the features shifted by h: the same loss (translation invariance), other numbers.
             fh = jnp.broadcast_to(f, (HEADS, *f.shape)) + jnp.arange(HEADS, dtype=f.dtype)[:, None, None]
             yh = jnp.broadcast_to(y, (HEADS, n))
             heads = lambda a, b: jnp.sum(jax.vmap(rnc_loss)(a, b))

@@ -390,10 +390,11 @@ def _ranked_contrast_bwd(residuals: Residuals, g: jax.Array) -> tuple[jax.Array,
     grad_sorted = lax.platform_dependent(
         shifted, log_weight, real, cpu=_share_sequential, default=_share_parallel
     )
-    rows = lax.broadcasted_iota(jnp.int32, perm.shape, 0)
-    grad = jnp.zeros(perm.shape, grad_sorted.dtype)
-    grad = grad.at[rows, perm].set(grad_sorted.T * g[:, None], unique_indices=True)
-    return grad, None, None, None
+    # One flat scatter (each (row, column) once): under vmap much faster than a 2-D index scatter.
+    n = perm.shape[0]
+    flat = (perm + n * lax.broadcasted_iota(jnp.int32, perm.shape, 0)).reshape(-1)
+    grad = jnp.zeros(n * n, grad_sorted.dtype).at[flat].set((grad_sorted * g[None, :]).T.reshape(-1), unique_indices=True)
+    return grad.reshape(n, n), None, None, None
 
 
 _ranked_contrast.defvjp(_ranked_contrast_fwd, _ranked_contrast_bwd)
