@@ -13,7 +13,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from functools import partial
-from typing import Any
+from typing import Any, Literal
 
 import flax.linen as nn
 import jax
@@ -132,14 +132,34 @@ def init_heads(model: VocalHead, key: jax.Array, input_size: int, *, heads: int 
     return jax.vmap(lambda k: model.init(k, x, train=False))(jax.random.split(key, heads))
 
 
-def apply_heads(model: VocalHead, variables: Variables, x: jax.Array, *, train: bool) -> tuple[jax.Array, jax.Array, Any]:
-    """Run all heads on the same input batch (vmap over the stacked variables).
+HeadStrategy = Literal["vmap", "unroll"]
+
+
+def default_strategy() -> HeadStrategy:
+    """How to run the six heads on this backend.
+
+    ``jax.vmap`` turns each convolution of the stacked heads into one grouped convolution
+    (feature_group_count = 6). XLA's GPU backend runs those well; its CPU backend does not: on
+    our 2-core CPU a vmapped fwd+bwd of six width-16 heads took 8.1 s against 0.12 s for one
+    head, and ``lax.map`` over the heads 15 s. Unrolling the six applications inside the
+    jitted step (one graph, the same stacked parameters) took 1.05 s. See benchmarks/RESULTS.md.
+    """
+    return "unroll" if jax.default_backend() == "cpu" else "vmap"
+
+
+def apply_heads(
+    model: VocalHead, variables: Variables, x: jax.Array, *, train: bool, strategy: HeadStrategy | None = None
+) -> tuple[jax.Array, jax.Array, Any]:
+    """Run all heads on the same input batch, over the stacked variables.
 
     Args:
       model: the head module.
       variables: stacked ``{"params", "batch_stats"}`` with leading axis H.
       x: (B, S, S, 2) flow.
       train: batch statistics from the batch (and updated) vs running averages.
+      strategy: ``"vmap"`` (one batched program over the head axis) or ``"unroll"`` (H
+        applications in the same traced graph); default :func:`default_strategy`. Both give
+        the same numbers.
 
     Returns:
       ``(features (H, B, D), predictions (H, B), new_batch_stats or None)``.
@@ -152,7 +172,16 @@ def apply_heads(model: VocalHead, variables: Variables, x: jax.Array, *, train: 
         f, p = model.apply(v, x, train=False)
         return f, p, None
 
-    return jax.vmap(one)(variables)
+    strategy = strategy or default_strategy()
+    if strategy == "vmap":
+        return jax.vmap(one)(variables)
+    if strategy != "unroll":
+        raise ValueError(f"strategy must be 'vmap' or 'unroll'; got {strategy!r}")
+    heads = jax.tree_util.tree_leaves(variables)[0].shape[0]
+    outs = [one(jax.tree.map(lambda a, h=h: a[h], variables)) for h in range(heads)]
+    stack = lambda *xs: jnp.stack(xs)
+    stats = jax.tree.map(stack, *(o[2] for o in outs)) if train else None
+    return stack(*(o[0] for o in outs)), stack(*(o[1] for o in outs)), stats
 
 
 def head_param_count(params: Any, *, part: str | None = None) -> int:
