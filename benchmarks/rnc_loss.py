@@ -12,7 +12,8 @@ multiples of 1/4 so that ties are common):
 
 Plus ``vocal_jax_vmap6``: six heads at once under ``jax.vmap``, the training layout.
 
-For each n: forward and forward+backward medians (warm-up excluded), the peak rise of the
+For each n: forward and forward+backward medians (warm-up excluded; the fastest repeat too,
+the least disturbed one on a shared machine), the peak rise of the
 process's resident memory during a forward+backward call (CPU), XLA's temp buffer bytes for
 the JAX versions, and the loss agreement with ``vocal_jax``. The reference loops stop at
 ``--ref-max-n`` (their n×n×d tensor and O(n³) time) and get fewer repeats under
@@ -120,6 +121,8 @@ def _jax_case(
     return {
         "fwd_s": t_fwd.median_s,
         "fwd_bwd_s": t_all.median_s,
+        "fwd_min_s": t_fwd.min_s,
+        "fwd_bwd_min_s": t_all.min_s,
         "repeats": t_all.repeats,
         "peak_rss_bytes": t_all.peak_rss_bytes,
         "xla_temp_bytes": memory["temp_bytes"],
@@ -153,6 +156,8 @@ def _torch_case(features: np.ndarray, labels: np.ndarray, *, gpu: bool, **timing
     row = {
         "fwd_s": t_fwd.median_s,
         "fwd_bwd_s": t_all.median_s,
+        "fwd_min_s": t_fwd.min_s,
+        "fwd_bwd_min_s": t_all.min_s,
         "repeats": t_all.repeats,
         "peak_rss_bytes": t_all.peak_rss_bytes,
         "loss": float(forward_backward().detach()),
@@ -222,15 +227,18 @@ def _summary(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
     def pick(impl: str, n: int) -> dict[str, Any] | None:
         return next((r for r in rows if r["impl"] == impl and r["n"] == n), None)
 
+    # Medians, and minima: on a shared machine the fastest repeat is the least disturbed one.
     out: dict[str, Any] = {}
     ours = pick("vocal_jax", RATIO_N)
     for impl in ("torch_loop", "jax_loop"):
         ref = pick(impl, RATIO_N)
         if ours and ref:
-            out[f"speedup_vs_{impl}_n{RATIO_N}_fwd_bwd"] = ref["fwd_bwd_s"] / ours["fwd_bwd_s"]
+            for stat in ("", "_min"):
+                key = f"fwd_bwd{stat}_s"
+                out[f"speedup_vs_{impl}_n{RATIO_N}_fwd_bwd{stat or '_median'}"] = ref[key] / ours[key]
     lo, hi = (pick("vocal_jax", n) for n in SCALING_SPAN)
     if lo and hi:
-        for key in ("fwd_s", "fwd_bwd_s"):
+        for key in ("fwd_s", "fwd_bwd_s", "fwd_min_s", "fwd_bwd_min_s"):
             out[f"scaling_exponent_{key}_{SCALING_SPAN[0]}_{SCALING_SPAN[1]}"] = math.log(
                 hi[key] / lo[key]
             ) / math.log(SCALING_SPAN[1] / SCALING_SPAN[0])
@@ -242,6 +250,7 @@ TABLE_COLUMNS: list[harness.Column] = [
     ("n", "n", "d"),
     ("fwd_ms", "fwd ms", ".2f"),
     ("fwd_bwd_ms", "fwd+bwd ms", ".2f"),
+    ("fwd_bwd_min_ms", "(min)", ".2f"),
     ("vs_ours_fwd_bwd", "× ours", ".1f"),
     ("repeats", "reps", "d"),
     ("peak_rss_mib", "peak RSS MiB", ".1f"),
@@ -257,6 +266,7 @@ def _display(row: dict[str, Any]) -> dict[str, Any]:
         **row,
         "fwd_ms": row["fwd_s"] * 1e3,
         "fwd_bwd_ms": row["fwd_bwd_s"] * 1e3,
+        "fwd_bwd_min_ms": row["fwd_bwd_min_s"] * 1e3,
         "peak_rss_mib": mib(row.get("peak_rss_bytes")),
         "xla_temp_mib": mib(row.get("xla_temp_bytes")),
         "grad_finite": "yes" if row["grad_finite"] else "NO",
