@@ -28,8 +28,9 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
             root="",
             cache="",
             train_sequences=("00", "01", "02", "03"),
-            test_sequences=("04", "05"),
-            val_sequences=("04", "05"),
+            test_sequences=("05", "06"),
+            # Its own held-out sequence, so checkpoint selection never sees the test drives.
+            val_sequences=("04",),
             train_fraction=1.0,
             flow_mode="crop_resize",
             crop=224,
@@ -38,19 +39,21 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
             synthetic=ml_collections.ConfigDict(dict(enabled=True, name="synthetic-v1", frames=400, size="1241x376", seed=0)),
         )
     )
-    c.model = ml_collections.ConfigDict(dict(width=16, input_size=64, decoder=(64, 32), dtype="float32", bn_momentum=0.9))
+    # Width 8 (64-d features): on a 2-core CPU a step of six width-16 heads costs ~2×, and the
+    # narrow heads already meet the learning target (z, pitch |error| < 0.5 × the mean's).
+    c.model = ml_collections.ConfigDict(dict(width=8, input_size=64, decoder=(64, 32), dtype="float32", bn_momentum=0.9))
     c.loss = ml_collections.ConfigDict(dict(temperature=2.0, weight=2.0, augment_sigma=0.05))
     c.train = ml_collections.ConfigDict(
         dict(
-            steps=1_500,
+            steps=800,
             batch_size=32,
             learning_rate=2e-3,
-            warmup_steps=100,
+            warmup_steps=50,
             weight_decay=1e-4,
             grad_clip=1.0,
-            checkpoint_every=250,
-            log_every=25,
-            eval_every=250,
+            checkpoint_every=200,
+            log_every=20,
+            eval_every=100,
             keep_checkpoints=2,
             val_pairs=512,
             pca_fit_pairs=512,

@@ -74,6 +74,11 @@ def test_heads_are_independent_and_vmapped():
         np.testing.assert_allclose(f[h], fh, rtol=1e-5, atol=1e-6)
         np.testing.assert_allclose(p[h], ph, rtol=1e-5, atol=1e-6)
     assert not np.allclose(p[0], p[1])
+    # The two ways of running the stacked heads agree, in training mode too.
+    a = models.apply_heads(TINY, variables, x, train=True, strategy="vmap")
+    b = models.apply_heads(TINY, variables, x, train=True, strategy="unroll")
+    for u, w in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
+        np.testing.assert_allclose(u, w, rtol=1e-4, atol=1e-4)
 
 
 def _random_batch(seed: int, b: int = 8, size: int = 32):

@@ -44,7 +44,7 @@ def training_curves(metrics_path: str | os.PathLike, out: str | os.PathLike) -> 
     records = _read_jsonl(metrics_path)
     train = [r for r in records if "loss" in r and "loss/x" in r]
     val = [r for r in records if "val_loss" in r]
-    fig, axes = plt.subplots(1, 3, figsize=(15, 4))
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4), layout="constrained")
     for name in DOF_NAMES:
         steps = [r["step"] for r in train]
         axes[0].plot(steps, [r[f"loss/{name}"] for r in train], label=name, lw=1)
@@ -89,7 +89,7 @@ def latent_space(features: np.ndarray, values: np.ndarray, out: str | os.PathLik
       features: (6, n, D) features of n pairs.
       values: (n, 6) the true DoF values.
     """
-    fig, axes = plt.subplots(2, 3, figsize=(15, 9))
+    fig, axes = plt.subplots(2, 3, figsize=(15, 9), layout="constrained")
     for h, (ax, name) in enumerate(zip(axes.ravel(), DOF_NAMES)):
         xy = _pca2(np.asarray(features[h], np.float64))
         sc = ax.scatter(xy[:, 0], xy[:, 1], c=values[:, h], cmap="viridis", s=6)
