@@ -189,6 +189,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         import torch
 
         torch.set_num_threads(len(os.sched_getaffinity(0)))
+    machine = harness.machine_info(("jax", "jaxlib", "numpy", "torch"))  # before the load we add
     ours_timing = dict(repeats=args.repeats, warmup=1)
     ref_timing = dict(repeats=args.repeats, warmup=1, budget_s=args.ref_budget_s)
     rows: list[dict[str, Any]] = []
@@ -217,7 +218,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     return {
         "benchmark": "rnc_loss",
         "config": {**vars(args), "temperature": TEMPERATURE, "label_step": LABEL_STEP, "dtype": "float32"},
-        "machine": harness.machine_info(("jax", "jaxlib", "numpy", "torch")),
+        "machine": machine,
         "rows": rows,
         "summary": _summary(rows),
     }

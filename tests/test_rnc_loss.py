@@ -434,6 +434,7 @@ def test_sup_rnc_is_rnc_plus_weighted_l1_in_both_layouts() -> None:
     ],
 )
 def test_bad_input_raises_clear_error(kwargs: dict, message: str) -> None:
+    kwargs = dict(kwargs)  # the parameter dict is shared between runs: do not pop from it
     with pytest.raises(ValueError, match=message):
         rnc_loss(kwargs.pop("features"), kwargs.pop("labels"), **kwargs)
 
