@@ -15,7 +15,9 @@ Plus ``vocal_jax_vmap6``: six heads at once under ``jax.vmap``, the training lay
 For each n: forward and forward+backward medians (warm-up excluded; the fastest repeat too,
 the least disturbed one on a shared machine), the peak rise of the
 process's resident memory during a forward+backward call (CPU), XLA's temp buffer bytes for
-the JAX versions, and the loss agreement with ``vocal_jax``. The reference loops stop at
+the JAX versions, and the loss agreement with ``vocal_jax``. At n = 512 a head-to-head also
+alternates ours and the torch loop call by call, so that both see the same load. The
+reference loops stop at
 ``--ref-max-n`` (their n×n×d tensor and O(n³) time) and get fewer repeats under
 ``--ref-budget-s``.
 
@@ -46,6 +48,7 @@ DEFAULT_DIM = 512
 DEFAULT_REF_MAX_N = 1024  # the reference loops' n×n×d tensor is 2 GiB at n = 1024, d = 512
 DEFAULT_VMAP_MAX_N = 1024
 DEFAULT_REF_BUDGET_S = 60.0
+DEFAULT_PAIRS = 9  # head-to-head at RATIO_N: ours and the torch loop alternated call by call
 TEMPERATURE = 2.0
 HEADS = 6
 RATIO_N = 512  # the issue's target: forward+backward at n = 512 against the torch loop
@@ -215,13 +218,45 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                 reference = ours["loss"] * (HEADS if "vmap" in row["impl"] else 1)
                 row["loss_rel_diff"] = abs(row["loss"] - reference) / abs(reference)
         print(harness.format_table([_display(r) for r in rows if r["n"] == n], TABLE_COLUMNS), flush=True)
+    summary = _summary(rows)
+    if use_torch and RATIO_N in args.sizes and RATIO_N <= args.ref_max_n:
+        summary.update(_head_to_head(RATIO_N, args.dim, args.pairs, gpu=gpu, device=device))
     return {
         "benchmark": "rnc_loss",
         "config": {**vars(args), "temperature": TEMPERATURE, "label_step": LABEL_STEP, "dtype": "float32"},
         "machine": machine,
         "rows": rows,
-        "summary": _summary(rows),
+        "summary": summary,
     }
+
+
+def _head_to_head(n: int, dim: int, pairs: int, *, gpu: bool, device: Any) -> dict[str, Any]:
+    """Forward+backward of ours and of the torch loop, alternated call by call, so that both
+    see the same load; the ratio of each adjacent pair, summarised."""
+    import torch
+
+    features, labels = _inputs(n, dim)
+    f, y = jax.device_put(features, device), jax.device_put(labels, device)
+    ours = jax.jit(jax.value_and_grad(rnc_loss))
+    ft = torch.tensor(features, device="cuda" if gpu else "cpu", requires_grad=True)
+    yt = torch.tensor(labels, device=ft.device)
+    sync = (lambda r: torch.cuda.synchronize()) if gpu else (lambda r: r)
+
+    def theirs() -> Any:
+        ft.grad = None
+        loss = torch_loop_loss(ft, yt)
+        loss.backward()
+        return loss
+
+    ratios = []
+    harness.time_call(lambda: ours(f, y), repeats=1)  # compile and warm both
+    harness.time_call(theirs, sync=sync, repeats=1)
+    for _ in range(pairs):
+        t_ours = harness.time_call(lambda: ours(f, y), repeats=1, warmup=0).median_s
+        t_theirs = harness.time_call(theirs, sync=sync, repeats=1, warmup=0).median_s
+        ratios.append(t_theirs / t_ours)
+    key = f"speedup_vs_torch_loop_n{n}_fwd_bwd_interleaved"
+    return {f"{key}_median": float(np.median(ratios)), f"{key}_min": min(ratios), f"{key}_max": max(ratios)}
 
 
 def _summary(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
@@ -284,6 +319,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--vmap-max-n", type=int, default=DEFAULT_VMAP_MAX_N)
     parser.add_argument("--ref-budget-s", type=float, default=DEFAULT_REF_BUDGET_S)
     parser.add_argument("--no-torch", action="store_true", help="skip the PyTorch loop")
+    parser.add_argument("--pairs", type=int, default=DEFAULT_PAIRS, help="alternated ours/torch calls at n = 512")
     parser.add_argument("--json", type=pathlib.Path, default=None, help="write the results here")
     args = parser.parse_args(argv)
     results = run(args)

@@ -49,6 +49,7 @@ MAX_ROWS = 1 << 15
 # Gram-matrix squared distances below this many ulps of ‖a‖² + ‖b‖² are rounding noise of
 # the Gram identity; they are set to exactly 0 so duplicated rows get distance 0 on any backend.
 _GRAM_NOISE_ULPS = 8.0
+_SORT_BLOCKS = 4  # row blocks sorted as independent operations (see _sort_rows)
 _EXCLUDED_KEY = 0  # sort key of the anchor itself and of masked rows: below every distance
 
 LabelDistance = Literal["l1", "l2"]
@@ -349,9 +350,17 @@ def _row_argsort(keys: jax.Array) -> jax.Array:
         digit = ((keys >> shift) & ((1 << width) - 1)).astype(jnp.uint32)
         if order is not None:
             digit = _take_rows(digit, order)
-        step = (jnp.sort((digit << bits) | pos, axis=-1) & low).astype(jnp.int32)
+        step = (_sort_rows((digit << bits) | pos) & low).astype(jnp.int32)
         order = step if order is None else _take_rows(order, step)
     return order
+
+
+def _sort_rows(x: jax.Array) -> jax.Array:
+    """``jnp.sort(x, axis=-1)`` as independent sorts of row blocks. One XLA sort runs on one
+    CPU core; the CPU runtime runs independent operations concurrently, so blocks use both."""
+    bounds = [round(k * x.shape[0] / _SORT_BLOCKS) for k in range(_SORT_BLOCKS + 1)]
+    blocks = [jnp.sort(x[lo:hi], axis=-1) for lo, hi in zip(bounds[:-1], bounds[1:]) if hi > lo]
+    return blocks[0] if len(blocks) == 1 else jnp.concatenate(blocks, axis=0)
 
 
 @jax.custom_vjp
