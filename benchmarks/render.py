@@ -12,10 +12,11 @@ same frames; medians are reported. Figures:
   2048² texture, so a frame's cost can also be quoted as a load-independent ratio.
 
 Geometry (``--poses FILE``, a KITTI pose file of 12 or 13 columns): its first ``--pose-frames``
-poses are replayed through a world built around them; for every consecutive pair, Shi–Tomasi
-corners are tracked with pyramidal Lucas–Kanade (forward–backward check), and
-``cv2.findEssentialMat`` (USAC_MAGSAC, and plain RANSAC for comparison; 0.5 px) with
-``cv2.recoverPose`` gives a rotation, compared with the true relative rotation.
+poses are replayed through a world built around them; for every consecutive pair the classical
+baseline's step (:func:`vocal_jax.baselines.pair_motion`: Shi–Tomasi corners tracked with
+pyramidal Lucas–Kanade and a forward–backward check, ``cv2.findEssentialMat`` with USAC_MAGSAC,
+and plain RANSAC for comparison, 0.5 px, then ``cv2.recoverPose``) gives a rotation, compared
+with the true relative rotation.
 
 Example::
 
@@ -42,19 +43,13 @@ import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
 from benchmarks import harness  # noqa: E402
-from vocal_jax import geometry  # noqa: E402
+from vocal_jax import baselines, geometry  # noqa: E402
 from vocal_jax.data import kitti, scene, synthetic  # noqa: E402
 from vocal_jax.data.paths import car_path  # noqa: E402
 from vocal_jax.data.render import render  # noqa: E402
 
 TARGET_FPS = 10.0
 """The issue's speed target at 1241×376 on one core."""
-CORNERS, CORNER_QUALITY, CORNER_SPACING = 1000, 0.01, 8
-"""Shi–Tomasi: at most this many corners, relative quality, minimum spacing (px)."""
-LK_WINDOW, LK_LEVELS, FB_MAX = 21, 3, 0.5
-"""Lucas–Kanade window (px) and pyramid levels; largest forward–backward error kept (px)."""
-ESSENTIAL_PROB, ESSENTIAL_THRESHOLD = 0.999, 0.5
-"""findEssentialMat confidence and inlier threshold (px)."""
 
 
 def speed(*, frames: int, repeats: int, size: tuple[int, int], seed: int, drive: int) -> dict[str, float]:
@@ -100,19 +95,11 @@ def speed(*, frames: int, repeats: int, size: tuple[int, int], seed: int, drive:
 
 
 def rotation_errors(images: list[np.ndarray], poses: np.ndarray, k: np.ndarray, *, method: int) -> np.ndarray:
-    """(n − 1,) degrees between the essential-matrix rotation and the true one, per pair."""
+    """(n − 1,) degrees between the classical baseline's essential-matrix rotation and the true one."""
     errors = []
     for a, b, rel in zip(images[:-1], images[1:], geometry.relative_motions(poses)):
-        pts = cv2.goodFeaturesToTrack(a, CORNERS, CORNER_QUALITY, CORNER_SPACING)
-        lk = {"winSize": (LK_WINDOW, LK_WINDOW), "maxLevel": LK_LEVELS}
-        nxt, ok, _ = cv2.calcOpticalFlowPyrLK(a, b, pts, None, **lk)
-        back, ok_back, _ = cv2.calcOpticalFlowPyrLK(b, a, nxt, None, **lk)
-        keep = (ok[:, 0] == 1) & (ok_back[:, 0] == 1) & (np.linalg.norm(back - pts, axis=2)[:, 0] < FB_MAX)
-        p1, p2 = pts[keep, 0], nxt[keep, 0]
-        e, inliers = cv2.findEssentialMat(p1, p2, k, method, ESSENTIAL_PROB, ESSENTIAL_THRESHOLD)
-        _, r, _, _ = cv2.recoverPose(e[:3], p1, p2, k, mask=inliers)
-        # recoverPose maps frame-i points into frame i+1, so r ≈ R_relᵀ.
-        errors.append(np.degrees(geometry.rotation_angle(r @ rel[:3, :3])))
+        est = baselines.pair_motion(a, b, k, method=method)
+        errors.append(np.degrees(geometry.rotation_angle(est.motion[:3, :3].T @ rel[:3, :3])))
     return np.array(errors)
 
 

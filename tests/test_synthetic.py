@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 import pytest
 
-from vocal_jax import geometry
+from vocal_jax import baselines, geometry
 from vocal_jax.data import kitti, scene, synthetic
 from vocal_jax.data.paths import car_path
 from vocal_jax.data.render import render
@@ -148,20 +148,14 @@ def test_farneback_flow_agrees_with_depth_and_pose(seed: int) -> None:
 
 
 def _rotation_errors(images: list[np.ndarray], poses: np.ndarray, k: np.ndarray) -> np.ndarray:
-    """Angle (deg) between the rotation of findEssentialMat + recoverPose on tracked corners
-    (Shi–Tomasi, pyramidal Lucas–Kanade, forward–backward check) and the true relative
-    rotation, per consecutive pair."""
+    """Angle (deg) between the rotation of the classical baseline's essential-matrix step
+    (Shi–Tomasi corners, pyramidal Lucas–Kanade with a forward–backward check, USAC_MAGSAC,
+    recoverPose) and the true relative rotation, per consecutive pair."""
     errors = []
     for a, b, rel in zip(images[:-1], images[1:], geometry.relative_motions(poses)):
-        pts = cv2.goodFeaturesToTrack(a, 1000, 0.01, 8)
-        nxt, ok, _ = cv2.calcOpticalFlowPyrLK(a, b, pts, None, winSize=(21, 21), maxLevel=3)
-        back, ok_back, _ = cv2.calcOpticalFlowPyrLK(b, a, nxt, None, winSize=(21, 21), maxLevel=3)
-        keep = (ok[:, 0] == 1) & (ok_back[:, 0] == 1) & (np.linalg.norm(back - pts, axis=2)[:, 0] < 0.5)
-        p1, p2 = pts[keep, 0], nxt[keep, 0]
-        e, inliers = cv2.findEssentialMat(p1, p2, k, cv2.USAC_MAGSAC, 0.999, 0.5)
-        _, r, _, _ = cv2.recoverPose(e, p1, p2, k, mask=inliers)
-        # recoverPose maps frame-i points into frame i+1: r ≈ R_relᵀ.
-        errors.append(np.degrees(geometry.rotation_angle(r @ rel[:3, :3])))
+        est = baselines.pair_motion(a, b, k)
+        assert est.ok
+        errors.append(np.degrees(geometry.rotation_angle(est.motion[:3, :3].T @ rel[:3, :3])))
     return np.array(errors)
 
 

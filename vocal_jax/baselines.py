@@ -22,13 +22,16 @@ import numpy as np
 from vocal_jax import geometry
 
 # Shi–Tomasi and LK settings sized for KITTI-like 1241×376 frames.
-MAX_CORNERS = 2000
+MAX_CORNERS = 1000
 CORNER_QUALITY = 0.01
 CORNER_DISTANCE = 8
 LK_WINDOW = (21, 21)
 LK_LEVELS = 3
-FORWARD_BACKWARD_PX = 1.0
+FORWARD_BACKWARD_PX = 0.5
 MIN_TRACKS = 8
+# MAGSAC refines its final model; plain RANSAC (cv2.RANSAC) does not and is ~4× less accurate
+# in rotation on our rendered KITTI replays (benchmarks/RESULTS.md, render section).
+ESSENTIAL_METHOD = cv2.USAC_MAGSAC
 RANSAC_PROB = 0.999
 RANSAC_THRESHOLD_PX = 0.5
 
@@ -58,15 +61,23 @@ def track_corners(prev: np.ndarray, nxt: np.ndarray) -> tuple[np.ndarray, np.nda
     return corners[good, 0], fwd[good, 0]
 
 
-def pair_motion(prev: np.ndarray, nxt: np.ndarray, intrinsics: np.ndarray) -> PairMotion:
-    """Relative motion of one grey frame pair from the essential matrix (unit translation)."""
+def pair_motion(prev: np.ndarray, nxt: np.ndarray, intrinsics: np.ndarray, *, method: int = ESSENTIAL_METHOD) -> PairMotion:
+    """Relative motion of one grey frame pair from the essential matrix (unit translation).
+
+    Args:
+      prev: (H, W) uint8 frame i.
+      nxt: (H, W) uint8 frame i+1.
+      intrinsics: (3, 3) camera matrix.
+      method: the robust estimator of ``cv2.findEssentialMat`` (USAC_MAGSAC by default).
+    """
     p0, p1 = track_corners(prev, nxt)
     if len(p0) < MIN_TRACKS:
         return PairMotion(np.eye(4), len(p0), 0, False)
-    e, mask = cv2.findEssentialMat(p0, p1, intrinsics, method=cv2.RANSAC, prob=RANSAC_PROB, threshold=RANSAC_THRESHOLD_PX)
-    if e is None or e.shape != (3, 3):
+    e, mask = cv2.findEssentialMat(p0, p1, intrinsics, method=method, prob=RANSAC_PROB, threshold=RANSAC_THRESHOLD_PX)
+    if e is None or e.shape[1:] != (3,) or e.shape[0] < 3:
         return PairMotion(np.eye(4), len(p0), 0, False)
-    inliers, r, t, _ = cv2.recoverPose(e, p0, p1, intrinsics, mask=mask)
+    # Some estimators return several stacked solutions; the first is the best supported.
+    inliers, r, t, _ = cv2.recoverPose(e[:3], p0, p1, intrinsics, mask=mask)
     # recoverPose maps points from camera i to camera i+1 (x₁ = R x₀ + t); the camera's own
     # motion is the inverse.
     m = np.eye(4)
