@@ -254,14 +254,14 @@ def read_pose_pair(gt_path: str | os.PathLike, est_path: str | os.PathLike) -> t
     """Read a ground-truth and an estimated KITTI pose file (12 or 13 columns) that must pair up.
 
     Raises:
-      ValueError: naming both files when their pose counts differ (KittiFormatError, a
-        ValueError, for a malformed file).
+      KittiFormatError: (a ValueError) naming both files when their pose counts differ, or
+        naming the file and line of a malformed one.
     """
-    from vocal_jax.data.kitti import read_poses
+    from vocal_jax.data.kitti import KittiFormatError, read_poses
 
     gt, est = read_poses(gt_path), read_poses(est_path)
     if gt.shape[0] != est.shape[0]:
-        raise ValueError(
+        raise KittiFormatError(
             f"pose count mismatch: ground truth {os.fspath(gt_path)} has {gt.shape[0]} poses, "
             f"estimate {os.fspath(est_path)} has {est.shape[0]}; KITTI evaluation pairs them frame for frame"
         )

@@ -1,0 +1,128 @@
+"""`vocal-jax eval` on a real (tiny) trained run, the results-folder mode, and the sweep."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from vocal_jax import DOF_NAMES, cli, geometry, metrics
+from vocal_jax import config as config_lib
+from vocal_jax.data import kitti, synthetic
+from vocal_jax.evaluate import evaluate_run, score_results
+from vocal_jax.train import train_and_evaluate
+
+SETS = [
+    "data.synthetic.enabled=False", "data.train_sequences=00,01", "data.val_sequences=02", "data.test_sequences=02",
+    "data.crop=112", "model.width=4", "model.decoder=(8, 4)", "train.steps=4", "train.checkpoint_every=2", "train.eval_every=2",
+]
+
+
+def _config(root: Path, cache: Path, *extra: str):
+    cfg = config_lib.load_config("synthetic:runlocal")
+    config_lib.apply_overrides(cfg, [f"data.root={root}", f"data.cache={cache}", *SETS, *extra])
+    return cfg
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    base = tmp_path_factory.mktemp("eval")
+    root = base / "data"
+    synthetic.synthesize(root, ["00", "01", "02"], frames=150, seed=5, size=(320, 120), progress=False)
+    run = base / "run"
+    train_and_evaluate(_config(root, base / "cache"), run, progress=False)
+    return root, run
+
+
+def _png_ok(path: Path) -> bool:
+    return path.is_file() and path.stat().st_size > 1000 and path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_evaluate_run_writes_everything(trained):
+    root, run = trained
+    res = evaluate_run(run, progress=False)
+    out = run / "eval"
+    gt = kitti.open_sequence(root, "02").poses
+    est = kitti.read_poses(out / "poses" / "02.txt")
+    assert est.shape == gt.shape
+    np.testing.assert_allclose(est[0], np.eye(4), atol=1e-12)
+    saved = json.loads((out / "metrics.json").read_text())
+    assert saved["checkpoint"]["step"] in (2, 4)
+    assert set(saved["kitti"]) == {"02", "all"} and saved["kitti"]["02"]["segments"] == metrics.kitti_drift(gt, est)["segments"] > 0
+    assert saved["kitti"]["02"]["t_rel"] == pytest.approx(metrics.kitti_drift(gt, est)["t_rel"], rel=1e-6)
+    assert set(saved["ranking"]["02"]) == set(DOF_NAMES) and set(saved["ranking"]["02"]["z"]) == {"spearman", "kendall"}
+    assert set(saved["ate"]["02"]) >= {"se3", "sim3"}
+    assert set(saved["baselines"]) == {"classical", "constant_mean"}
+    # The constant-mean row chains the training mean, as a hand-built product does.
+    mean = np.mean(np.concatenate([geometry.relative_6dof(kitti.open_sequence(root, n).poses) for n in ("00", "01")]), axis=0)
+    manual = np.eye(4)
+    for _ in range(len(gt) - 1):
+        manual = manual @ geometry.se3_from_6dof(mean)
+    const = metrics.kitti_drift(gt, geometry.chain(np.broadcast_to(geometry.se3_from_6dof(mean), (len(gt) - 1, 4, 4)).copy()))
+    assert saved["baselines"]["constant_mean"]["kitti"]["02"]["t_rel"] == pytest.approx(const["t_rel"], rel=1e-6)
+    text = (out / "report.md").read_text()
+    for needle in ("| VOCAL (this run) |", "| Classical VO (essential matrix, GT scale) |", "| Constant mean motion |", "x r_s", "pitch r_k", "Sim(3)", "ground truth"):
+        assert needle in text
+    for name in ("trajectory_02", "latent_02", "predictions_02", "drift_vs_length"):
+        assert _png_ok(out / "figures" / f"{name}.png"), name
+    assert res["kitti"]["all"]["segments"] == saved["kitti"]["all"]["segments"]
+
+
+def test_eval_cli_with_a_chosen_step(trained, capsys):
+    _, run = trained
+    assert cli.main(["eval", str(run), "--step", "2", "--no-classical", "--no-progress", "--out", str(run / "eval2")]) == 0
+    assert "report:" in capsys.readouterr().out
+    assert json.loads((run / "eval2" / "metrics.json").read_text())["checkpoint"]["step"] == 2
+    assert cli.main(["eval", str(run), "--step", "3", "--no-progress"]) == 2
+    assert "no checkpoint of step 3" in capsys.readouterr().err
+
+
+def test_score_a_results_folder(tmp_path, capsys):
+    rng = np.random.default_rng(0)
+    rel = np.zeros((300, 6))
+    rel[:, 2] = 1.0
+    rel[:, 4] = 0.01 * np.sin(np.arange(300) / 20)
+    gt = geometry.chain(geometry.se3_from_6dof(rel))
+    est = geometry.chain(geometry.se3_from_6dof(rel * [1, 1, 1.05, 1, 1, 1] + rng.normal(scale=1e-4, size=rel.shape)))
+    (tmp_path / "gt").mkdir()
+    kitti.write_poses(tmp_path / "gt" / "09.txt", gt)
+    results = tmp_path / "results"
+    results.mkdir()
+    # The 13-column form, with a leading frame index.
+    lines = [f"{i} " + " ".join(f"{v:.9e}" for v in p[:3].reshape(-1)) for i, p in enumerate(est)]
+    (results / "09.txt").write_text("\n".join(lines) + "\n")
+    assert cli.main(["eval", "--results", str(results), "--gt-poses", str(tmp_path / "gt")]) == 0
+    saved = json.loads((results / "eval" / "metrics.json").read_text())
+    expected = metrics.kitti_drift(kitti.read_poses(tmp_path / "gt" / "09.txt"), kitti.read_poses(results / "09.txt"))
+    assert saved["kitti"]["09"]["t_rel"] == pytest.approx(expected["t_rel"], rel=1e-9)
+    assert saved["kitti"]["09"]["t_rel"] == pytest.approx(5.0, abs=0.3)
+    assert "ranking" not in saved
+    assert _png_ok(results / "eval" / "figures" / "trajectory_09.png")
+    # A pose-count mismatch names both files.
+    (results / "09.txt").write_text("\n".join(lines[:-5]) + "\n")
+    assert cli.main(["eval", "--results", str(results), "--gt-poses", str(tmp_path / "gt")]) == 2
+    err = capsys.readouterr().err
+    assert "gt/09.txt" in err and "results/09.txt" in err
+
+
+def test_score_results_needs_matching_files(tmp_path):
+    (tmp_path / "r").mkdir()
+    (tmp_path / "g").mkdir()
+    with pytest.raises(FileNotFoundError, match="no NN.txt with a matching ground-truth file"):
+        score_results(tmp_path / "r", tmp_path / "g")
+
+
+@pytest.mark.slow
+def test_sweep_writes_table_and_figure(trained, tmp_path, capsys):
+    root, _ = trained
+    argv = ["sweep", "--config", "synthetic:runlocal", "--fractions", "0.5", "1.0", "--out", str(tmp_path / "sweep"), "--no-progress"]
+    for s in [f"data.root={root}", f"data.cache={tmp_path / 'cache'}", *SETS]:
+        argv += ["--set", s]
+    assert cli.main(argv) == 0
+    rows = json.loads((tmp_path / "sweep" / "sweep.json").read_text())
+    assert [r["fraction"] for r in rows] == [0.5, 1.0]
+    assert set(rows[0]["spearman"]) == set(DOF_NAMES)
+    assert "| 0.5 |" in (tmp_path / "sweep" / "sweep.md").read_text()
+    assert _png_ok(tmp_path / "sweep" / "sweep.png")
