@@ -32,6 +32,7 @@ import math
 import os
 import pathlib
 import sys
+import time
 from typing import Any, Callable, Sequence
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))  # run as a script from anywhere
@@ -49,6 +50,9 @@ DEFAULT_REF_MAX_N = 1024  # the reference loops' n×n×d tensor is 2 GiB at n = 
 DEFAULT_VMAP_MAX_N = 1024
 DEFAULT_REF_BUDGET_S = 60.0
 DEFAULT_PAIRS = 9  # head-to-head at RATIO_N: ours and the torch loop alternated call by call
+# Pause before each head-to-head call: a thread pool that has just finished keeps spinning
+# for a while (OpenMP's, XLA's), and would slow down the other framework's next call.
+SETTLE_S = 0.5
 TEMPERATURE = 2.0
 HEADS = 6
 RATIO_N = 512  # the issue's target: forward+backward at n = 512 against the torch loop
@@ -252,7 +256,9 @@ def _head_to_head(n: int, dim: int, pairs: int, *, gpu: bool, device: Any) -> di
     harness.time_call(lambda: ours(f, y), repeats=1)  # compile and warm both
     harness.time_call(theirs, sync=sync, repeats=1)
     for _ in range(pairs):
+        time.sleep(SETTLE_S)
         t_ours = harness.time_call(lambda: ours(f, y), repeats=1, warmup=0).median_s
+        time.sleep(SETTLE_S)
         t_theirs = harness.time_call(theirs, sync=sync, repeats=1, warmup=0).median_s
         ratios.append(t_theirs / t_ours)
     key = f"speedup_vs_torch_loop_n{n}_fwd_bwd_interleaved"
