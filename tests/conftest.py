@@ -2,7 +2,14 @@
 
 from __future__ import annotations
 
+import os
+import tempfile
 from pathlib import Path
+
+# One persistent XLA compilation cache for this test session and the processes it starts
+# (set before JAX is imported): the kill-and-resume and multi-process tests compile the same
+# step several times, which otherwise dominates the suite's run time.
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", tempfile.mkdtemp(prefix="vocal-jax-xla-"))
 
 import cv2
 import numpy as np

@@ -127,6 +127,18 @@ def _train(args: argparse.Namespace) -> None:
         print("last validation: " + ", ".join(f"{k}={v:.4g}" for k, v in summary.items() if v is not None))
 
 
+def _enable_compilation_cache() -> None:
+    """Keep compiled programs on disk, so a resumed or repeated run does not compile again.
+
+    ``JAX_COMPILATION_CACHE_DIR`` (JAX's own setting) wins; the default is the user cache.
+    """
+    import jax
+
+    if not jax.config.jax_compilation_cache_dir:
+        base = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache"))
+        jax.config.update("jax_compilation_cache_dir", str(base / "vocal-jax" / "xla"))
+
+
 def _expected_errors() -> tuple[type[BaseException], ...]:
     """Failures that are the user's input, not the program's bugs: reported in one line."""
     from vocal_jax.config import ConfigError
@@ -148,6 +160,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.command is None:
         parser.print_help()
         return EXIT_USAGE
+    if args.command in ("train", "eval", "sweep"):
+        _enable_compilation_cache()
     try:
         handler = COMMANDS.get(args.command) or args.handler
         handler(args)
