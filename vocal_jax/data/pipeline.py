@@ -57,8 +57,11 @@ class PairReader:
     sequences: tuple[str, ...]
 
     def __post_init__(self) -> None:
-        self._arrays: list[tuple[np.ndarray, np.ndarray]] | None = None
-        self.lengths = np.array([len(load_sequence(self.cache_dir, s)[1]) for s in self.sequences])
+        # Opened here, once, not lazily in __call__: grain calls readers from several threads,
+        # and np.load's header parsing (ast.literal_eval) is not thread-safe in CPython 3.11
+        # ("AST constructor recursion depth mismatch").
+        self._arrays = [load_sequence(self.cache_dir, s) for s in self.sequences]
+        self.lengths = np.array([len(labels) for _, labels in self._arrays])
         self.offsets = np.concatenate([[0], np.cumsum(self.lengths)])
 
     def __len__(self) -> int:
@@ -73,8 +76,6 @@ class PairReader:
         self.__post_init__()
 
     def __call__(self, indices: np.ndarray) -> Batch:
-        if self._arrays is None:
-            self._arrays = [load_sequence(self.cache_dir, s) for s in self.sequences]
         indices = np.asarray(indices, dtype=np.int64)
         seq = np.searchsorted(self.offsets, indices, side="right") - 1
         local = indices - self.offsets[seq]
