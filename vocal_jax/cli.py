@@ -121,6 +121,10 @@ def _train(args: argparse.Namespace) -> None:
     name = Path(str(args.config or config_lib.DEFAULT_CONFIG).partition(":")[0]).stem
     out = args.out or Path("runs") / name
     last = train_and_evaluate(cfg, out, restart=args.restart, progress=not args.no_progress)
+    import jax
+
+    if jax.process_index() != 0:
+        return
     summary = {k: v for k, v in last.items() if k.startswith("val/mae/") or k == "val_loss"}
     print(f"run folder: {out}  (metrics.jsonl, curves.png, checkpoints/)")
     if summary:

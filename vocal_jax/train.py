@@ -207,15 +207,16 @@ def train_step(
     total = jnp.sum(losses["loss"])
     norms = head_norms(grads)
     finite = jnp.all(jnp.isfinite(losses["loss"])) & jnp.all(jnp.isfinite(norms))
-    updates, opt_state = tx.update(grads, state.opt_state, state.params)
-    params = optax.apply_updates(state.params, updates)
-    keep = lambda new, old: jax.tree.map(lambda a, o: jnp.where(finite, a, o), new, old)
-    new_state = state.replace(
-        step=state.step + 1,
-        params=keep(params, state.params),
-        batch_stats=keep(new_stats, state.batch_stats),
-        opt_state=keep(opt_state, state.opt_state),
-    )
+
+    def update(s: TrainState) -> TrainState:
+        updates, opt_state = tx.update(grads, s.opt_state, s.params)
+        return s.replace(params=optax.apply_updates(s.params, updates), batch_stats=new_stats, opt_state=opt_state)
+
+    # A branch rather than jnp.where(finite, new, old) on every leaf: with the state donated,
+    # the where form made XLA:CPU copy every Adam moment first (the update reads each old
+    # moment in two fusions), 4× the cost of the update itself (benchmarks/RESULTS.md).
+    new_state = jax.lax.cond(finite, update, lambda s: s, state)
+    new_state = new_state.replace(step=state.step + 1)
     return new_state, {"loss": total, "head_loss": losses["loss"], "rnc": losses["rnc"], "l1": losses["l1"], "grad_norm": norms, "finite": finite}
 
 
@@ -466,6 +467,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | Path, *
     finally:
         bar.close()
         manager.wait_until_finished()
+        manager.close()
         if hasattr(iterator, "close"):
             iterator.close()
+    _sync("done")  # leave together: a process that exits early fails the cluster's shutdown
     return last
