@@ -16,7 +16,7 @@ from vocal_jax.train import train_and_evaluate
 
 SETS = [
     "data.synthetic.enabled=False", "data.train_sequences=00,01", "data.val_sequences=02", "data.test_sequences=02",
-    "data.crop=112", "model.width=4", "model.decoder=(8, 4)", "train.steps=4", "train.checkpoint_every=2", "train.eval_every=2",
+    "data.crop=112", "model.width=4", "model.decoder=(8, 4)", "train.steps=12", "train.checkpoint_every=6", "train.eval_every=6",
 ]
 
 
@@ -49,7 +49,7 @@ def test_evaluate_run_writes_everything(trained):
     assert est.shape == gt.shape
     np.testing.assert_allclose(est[0], np.eye(4), atol=1e-12)
     saved = json.loads((out / "metrics.json").read_text())
-    assert saved["checkpoint"]["step"] in (2, 4)
+    assert saved["checkpoint"]["step"] in (6, 12)
     assert set(saved["kitti"]) == {"02", "all"} and saved["kitti"]["02"]["segments"] == metrics.kitti_drift(gt, est)["segments"] > 0
     assert saved["kitti"]["02"]["t_rel"] == pytest.approx(metrics.kitti_drift(gt, est)["t_rel"], rel=1e-6)
     assert set(saved["ranking"]["02"]) == set(DOF_NAMES) and set(saved["ranking"]["02"]["z"]) == {"spearman", "kendall"}
@@ -72,9 +72,9 @@ def test_evaluate_run_writes_everything(trained):
 
 def test_eval_cli_with_a_chosen_step(trained, capsys):
     _, run = trained
-    assert cli.main(["eval", str(run), "--step", "2", "--no-classical", "--no-progress", "--out", str(run / "eval2")]) == 0
+    assert cli.main(["eval", str(run), "--step", "6", "--no-classical", "--no-progress", "--out", str(run / "eval6")]) == 0
     assert "report:" in capsys.readouterr().out
-    assert json.loads((run / "eval2" / "metrics.json").read_text())["checkpoint"]["step"] == 2
+    assert json.loads((run / "eval6" / "metrics.json").read_text())["checkpoint"]["step"] == 6
     assert cli.main(["eval", str(run), "--step", "3", "--no-progress"]) == 2
     assert "no checkpoint of step 3" in capsys.readouterr().err
 

@@ -86,6 +86,10 @@ def _random_batch(seed: int, b: int = 8, size: int = 32):
     return rng.normal(size=(b, size, size, 2)).astype(np.float32) * 3, rng.normal(size=(b, 6)).astype(np.float32)
 
 
+def _overfit_optimizer():
+    return train.make_optimizer(train.make_schedule(learning_rate=3e-3, warmup_steps=5, total_steps=300), weight_decay=0.0, grad_clip=0.0)
+
+
 def test_tiny_batch_overfit():
     """The regression term of every head falls by more than 10×, the total SupRNC loss by 3×.
 
@@ -95,7 +99,7 @@ def test_tiny_batch_overfit():
     with λ·L1 ≈ 1.7 that bounds the fall of the total at ≈ 5.7×. (Seen: L1 ÷ 300, total ÷ 3.4.)
     """
     mesh = make_mesh()
-    tx = train.make_optimizer(train.make_schedule(learning_rate=3e-3, warmup_steps=5, total_steps=300), weight_decay=0.0, grad_clip=0.0)
+    tx = _overfit_optimizer()
     state = train.create_train_state(jax.random.PRNGKey(0), TINY, tx, input_size=32, mesh=mesh)
     step = train.make_train_step(mesh, TINY, tx, temperature=2.0, weight=2.0, sigma=0.05)
     flow, label = global_batch(mesh, *_random_batch(0))
@@ -113,7 +117,7 @@ def test_tiny_batch_overfit():
 
 def test_step_is_traced_once():
     mesh = make_mesh()
-    tx = train.make_optimizer(train.make_schedule(learning_rate=1e-3, warmup_steps=1, total_steps=10), weight_decay=0.0, grad_clip=1.0)
+    tx = _overfit_optimizer()  # the overfit test's program: the compilation cache serves both
     state = train.create_train_state(jax.random.PRNGKey(0), TINY, tx, input_size=32, mesh=mesh)
     step = train.make_train_step(mesh, TINY, tx, temperature=2.0, weight=2.0, sigma=0.05)
     for seed in range(2):
@@ -273,7 +277,8 @@ def test_nan_stops_training_and_keeps_the_last_good_checkpoint(toy_data, tmp_pat
             self.it.set_state(s)
 
     monkeypatch.setattr(train.pipeline, "train_iterator", lambda ds, **kw: Poisoned(real(ds, **kw)))
-    cfg = tiny_config(toy_data, tmp_path / "cache", "train.steps=10", "train.checkpoint_every=2", "train.eval_every=100")
+    # train.steps as in the resume test: the same program, compiled once for both.
+    cfg = tiny_config(toy_data, tmp_path / "cache", "train.steps=12", "train.checkpoint_every=2", "train.eval_every=100")
     with pytest.raises(train.NonFiniteError, match=r"step 6: non-finite loss or gradient in head\(s\) pitch;.*step 4"):
         train.train_and_evaluate(cfg, tmp_path / "run", progress=False)
     assert sorted(int(p.name) for p in (tmp_path / "run" / "checkpoints").iterdir() if p.name.isdigit()) == [2, 4]
