@@ -19,51 +19,31 @@ predicting the training mean (the validation log in ``runs/synthetic/metrics.jso
 
 import ml_collections
 
+from vocal_jax.config import base_config
+
 
 def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
-    c = ml_collections.ConfigDict()
-    c.seed = 0
-    c.data = ml_collections.ConfigDict(
-        dict(
-            root="",
-            cache="",
-            train_sequences=("00", "01", "02", "03"),
-            test_sequences=("05", "06"),
-            # Its own held-out sequence, so checkpoint selection never sees the test drives.
-            val_sequences=("04",),
-            train_fraction=1.0,
-            flow_mode="crop_resize",
-            crop=224,
-            prepare_workers=2,
-            loader_workers=0,
-            synthetic=ml_collections.ConfigDict(dict(enabled=True, name="synthetic-v1", frames=400, size="1241x376", seed=0)),
-        )
+    c = base_config()
+    c.data.update(
+        train_sequences=("00", "01", "02", "03"),
+        test_sequences=("05", "06"),
+        # Its own held-out sequence, so checkpoint selection never sees the test drives.
+        val_sequences=("04",),
+        flow_mode="crop_resize",  # the centre 224 crop (SPEC §3), then resized to 64
+        prepare_workers=2,
+        loader_workers=0,
     )
+    c.data.synthetic.update(enabled=True, name="synthetic-v1", frames=400, size="1241x376", seed=0)
     # Width 8 (64-d features): on a 2-core CPU a step of six width-16 heads costs ~2×, and the
     # narrow heads already meet the learning target (z, pitch |error| < 0.5 × the mean's).
-    c.model = ml_collections.ConfigDict(dict(width=8, input_size=64, decoder=(64, 32), dtype="float32", bn_momentum=0.9))
-    c.loss = ml_collections.ConfigDict(dict(temperature=2.0, weight=2.0, augment_sigma=0.05))
-    c.train = ml_collections.ConfigDict(
-        dict(
-            steps=800,
-            batch_size=32,
-            learning_rate=2e-3,
-            warmup_steps=50,
-            weight_decay=1e-4,
-            grad_clip=1.0,
-            checkpoint_every=200,
-            log_every=20,
-            eval_every=100,
-            keep_checkpoints=2,
-            val_pairs=512,
-            pca_fit_pairs=512,
-        )
+    c.model.update(width=8, input_size=64, decoder=(64, 32))
+    c.train.update(
+        steps=800, batch_size=32, learning_rate=2e-3, warmup_steps=50, checkpoint_every=200,
+        log_every=20, eval_every=100, keep_checkpoints=2, val_pairs=512, pca_fit_pairs=512,
     )
-    c.eval = ml_collections.ConfigDict(dict(batch_size=64))
     if arg == "runlocal":
         c.data.synthetic.update(name="synthetic-runlocal", frames=40, size="621x188")
-        c.data.train_sequences, c.data.test_sequences, c.data.val_sequences = ("00", "01"), ("02",), ("02",)
-        c.data.crop, c.data.prepare_workers = 112, 1
+        c.data.update(train_sequences=("00", "01"), test_sequences=("02",), val_sequences=("02",), crop=112, prepare_workers=1)
         c.model.update(width=8, input_size=32, decoder=(16, 8))
         c.train.update(steps=6, batch_size=8, warmup_steps=1, checkpoint_every=3, log_every=1, eval_every=3, val_pairs=32, pca_fit_pairs=32)
         c.eval.batch_size = 8

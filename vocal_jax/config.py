@@ -32,6 +32,51 @@ class ConfigError(ValueError):
     """A configuration file, override or value is invalid; the message names it."""
 
 
+def base_config() -> ml_collections.ConfigDict:
+    """Every key a config has, with the paper's values where the paper gives them.
+
+    The experiment configs (``configs/*.py``) start from this and change what differs, so all
+    of them share one schema: ``--set`` can reach the same keys in every experiment.
+    """
+    c = ml_collections.ConfigDict()
+    c.seed = 0
+    c.data = ml_collections.ConfigDict(
+        dict(
+            root="",  # KITTI-layout root (synthetic: filled in from the user cache)
+            cache="",  # flow cache (default: ROOT/flow_cache, or the user cache for synthetic)
+            train_sequences=("00", "02", "08", "09"),  # SPEC §1, after DeepVO
+            test_sequences=("03", "04", "05", "06", "07", "10"),
+            val_sequences=("05",),  # periodic validation and the "best" checkpoint
+            train_fraction=1.0,  # the nested data-scale subset
+            flow_mode="crop",  # SPEC §3: the centre crop
+            crop=224,
+            prepare_workers=max(1, min(8, os.cpu_count() or 1)),
+            loader_workers=4,  # grain worker processes (0: in the training process)
+            synthetic=ml_collections.ConfigDict(dict(enabled=False, name="", frames=0, size="1241x376", seed=0)),
+        )
+    )
+    c.model = ml_collections.ConfigDict(dict(width=64, input_size=224, decoder=(256, 128), dtype="float32", bn_momentum=0.9))
+    c.loss = ml_collections.ConfigDict(dict(temperature=2.0, weight=2.0, augment_sigma=0.05))  # τ, λ, σ (paper)
+    c.train = ml_collections.ConfigDict(
+        dict(
+            steps=30_000,
+            batch_size=64,  # global, over all devices and processes
+            learning_rate=1e-3,
+            warmup_steps=1_000,
+            weight_decay=1e-4,
+            grad_clip=1.0,  # per head; 0 turns clipping off
+            checkpoint_every=1_000,
+            log_every=50,
+            eval_every=2_000,
+            keep_checkpoints=3,  # the last N, plus the best by validation loss
+            val_pairs=1_024,  # validation pairs, spread over the validation sequences
+            pca_fit_pairs=2_048,  # training pairs that fit the validation's principal directions
+        )
+    )
+    c.eval = ml_collections.ConfigDict(dict(batch_size=64))
+    return c
+
+
 def load_config(spec: str | os.PathLike | None = None) -> ml_collections.ConfigDict:
     """Load a config by file path or by built-in name (``"synthetic"``, ``"kitti"``).
 
