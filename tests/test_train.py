@@ -126,43 +126,10 @@ def test_step_is_traced_once():
         step(state, *global_batch(mesh, *_random_batch(0, b=4)))  # a new shape would recompile
 
 
-_DEVICES_SCRIPT = """
-import jax, numpy as np, optax
-from vocal_jax import models, train
-from vocal_jax.parallel import global_batch, make_mesh
-model = models.VocalHead(width=4, decoder=(8, 4))
-out = {}
-for n in (1, 2):
-    mesh = make_mesh(jax.devices()[:n])
-    # Plain SGD: Adam divides by √v, which turns float32 noise in near-zero gradients into
-    # full-size steps and would hide what this test checks (the data-parallel arithmetic).
-    tx = optax.chain(train.clip_by_head_norm(1.0), optax.sgd(0.05))
-    state = train.create_train_state(jax.random.PRNGKey(0), model, tx, input_size=32, mesh=mesh)
-    step = train.make_train_step(mesh, model, tx, temperature=2.0, weight=2.0, sigma=0.05)
-    rng = np.random.default_rng(0)
-    losses = []
-    for _ in range(3):
-        flow = rng.normal(size=(8, 32, 32, 2)).astype(np.float32)
-        label = rng.normal(size=(8, 6)).astype(np.float32)
-        state, m = step(state, *global_batch(mesh, flow, label))
-        losses.append(np.asarray(m["head_loss"]))
-    out[f"loss{n}"] = np.stack(losses)
-    leaves = jax.tree_util.tree_leaves((state.params, state.batch_stats))
-    out[f"params{n}"] = np.concatenate([np.asarray(x).ravel() for x in leaves])
-np.savez(OUT, **out)
-"""
-
-
-def test_two_devices_equal_one(tmp_path):
-    out = tmp_path / "devices.npz"
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
-    subprocess.run([sys.executable, "-c", f"OUT = {str(out)!r}\n" + _DEVICES_SCRIPT], env=env, check=True, cwd=REPO, timeout=600)
-    r = np.load(out)
-    np.testing.assert_allclose(r["loss2"], r["loss1"], rtol=2e-5)
-    np.testing.assert_allclose(r["params2"], r["params1"], rtol=1e-4, atol=2e-6)
-
-
-_PROCESS_SCRIPT = """
+# Three steps of the real step on the same global batches, in a fresh process: with
+# ``PID N PORT OUT``, process PID of N joins a cluster at 127.0.0.1:PORT first (gloo); every
+# device of the cluster (all processes', all local ones) is on the mesh.
+_STEPS_SCRIPT = """
 import sys, jax, numpy as np, optax
 from vocal_jax.parallel import initialize_distributed
 pid, n, port, out = int(sys.argv[1]), int(sys.argv[2]), sys.argv[3], sys.argv[4]
@@ -172,7 +139,9 @@ from vocal_jax import models, train
 from vocal_jax.parallel import global_batch, make_mesh, to_host
 model = models.VocalHead(width=4, decoder=(8, 4))
 mesh = make_mesh()
-tx = optax.chain(train.clip_by_head_norm(1.0), optax.sgd(0.05))  # SGD: see the two-device test
+# Plain SGD: Adam divides by √v, which turns float32 noise in near-zero gradients into
+# full-size steps and would hide what these tests check (the data-parallel arithmetic).
+tx = optax.chain(train.clip_by_head_norm(1.0), optax.sgd(0.05))
 state = train.create_train_state(jax.random.PRNGKey(0), model, tx, input_size=32, mesh=mesh)
 step = train.make_train_step(mesh, model, tx, temperature=2.0, weight=2.0, sigma=0.05)
 rng = np.random.default_rng(0)
@@ -189,25 +158,38 @@ if pid == 0:
 """
 
 
+def _run_steps(out: Path, *, processes: int = 1, local_devices: int = 1) -> dict[str, np.ndarray]:
+    env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS=f"--xla_force_host_platform_device_count={local_devices}")
+    port = str(_free_port())
+    procs = [subprocess.Popen([sys.executable, "-c", _STEPS_SCRIPT, str(p), str(processes), port, str(out)], env=env, cwd=REPO) for p in range(processes)]
+    assert [p.wait(timeout=600) for p in procs] == [0] * processes
+    return dict(np.load(out))
+
+
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
 
 
-@pytest.mark.slow
-def test_two_processes_equal_one(tmp_path):
-    env = dict(os.environ, JAX_PLATFORMS="cpu")
-    env.pop("XLA_FLAGS", None)
-    one = tmp_path / "one.npz"
-    subprocess.run([sys.executable, "-c", _PROCESS_SCRIPT, "0", "1", "0", str(one)], env=env, check=True, cwd=REPO, timeout=600)
-    two, port = tmp_path / "two.npz", str(_free_port())
-    procs = [subprocess.Popen([sys.executable, "-c", _PROCESS_SCRIPT, str(p), "2", port, str(two)], env=env, cwd=REPO) for p in range(2)]
-    assert [p.wait(timeout=600) for p in procs] == [0, 0]
-    a, b = np.load(one), np.load(two)
-    assert int(b["devices"]) == 2
+def _assert_same_training(a: dict[str, np.ndarray], b: dict[str, np.ndarray]) -> None:
     np.testing.assert_allclose(b["loss"], a["loss"], rtol=2e-5)
     np.testing.assert_allclose(b["params"], a["params"], rtol=1e-4, atol=2e-6)
+
+
+def test_two_devices_equal_one(tmp_path):
+    one = _run_steps(tmp_path / "one.npz")
+    two = _run_steps(tmp_path / "two.npz", local_devices=2)
+    assert int(one["devices"]) == 1 and int(two["devices"]) == 2
+    _assert_same_training(one, two)
+
+
+@pytest.mark.slow
+def test_two_processes_equal_one(tmp_path):
+    one = _run_steps(tmp_path / "one.npz")  # compiled already by the two-device test (cache)
+    two = _run_steps(tmp_path / "two.npz", processes=2)
+    assert int(two["devices"]) == 2
+    _assert_same_training(one, two)
 
 
 def _losses(run: Path) -> dict[int, list]:
