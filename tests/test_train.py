@@ -115,6 +115,33 @@ def test_tiny_batch_overfit():
     assert int(state.step) == 300
 
 
+def test_bfloat16_compute_trains():
+    """``model.dtype=bfloat16``: bf16 convolutions, float32 parameters, moments and loss; it learns."""
+    model = models.VocalHead(width=8, decoder=(32, 16), dtype=jnp.bfloat16)
+    mesh = make_mesh()
+    tx = _overfit_optimizer()
+    state = train.create_train_state(jax.random.PRNGKey(0), model, tx, input_size=32, mesh=mesh)
+    flow, label = global_batch(mesh, *_random_batch(0))
+    variables = {"params": state.params, "batch_stats": state.batch_stats}
+    jaxpr = str(jax.make_jaxpr(lambda v, x: models.apply_heads(model, v, x, train=True))(variables, flow))
+    convs = [line for line in jaxpr.splitlines() if "conv_general_dilated[" in line]
+    assert convs and all("bf16[" in line for line in convs), "every convolution computes in bfloat16"
+    features, predictions, _ = models.apply_heads(model, variables, flow, train=False)
+    assert features.dtype == predictions.dtype == jnp.float32, "outputs handed to the loss in float32"
+    step = train.make_train_step(mesh, model, tx, temperature=2.0, weight=2.0, sigma=0.05)
+    history = []
+    for _ in range(150):
+        state, m = step(state, flow, label)
+        history.append(jax.device_get(m))
+    first, last = history[0], history[-1]
+    assert all(bool(h["finite"]) for h in history)
+    assert last["loss"].dtype == np.float32
+    for leaf in jax.tree_util.tree_leaves((state.params, state.batch_stats, state.opt_state)):
+        assert leaf.dtype in (jnp.float32, jnp.int32), leaf.dtype
+    assert np.all(last["l1"] < first["l1"] / 5), (first["l1"], last["l1"])
+    assert np.all(last["rnc"] < first["rnc"] - 0.3), (first["rnc"], last["rnc"])
+
+
 def test_step_is_traced_once():
     mesh = make_mesh()
     tx = _overfit_optimizer()  # the overfit test's program: the compilation cache serves both

@@ -16,7 +16,7 @@ from jax.sharding import Mesh
 from jax.sharding import PartitionSpec as P
 
 from vocal_jax.data.pipeline import Batch
-from vocal_jax.models import VocalHead, apply_heads
+from vocal_jax.models import VocalHead, apply_heads, compiler_options
 from vocal_jax.parallel import DATA_AXIS, global_batch, to_host
 
 Predict = Callable[[Any, jax.Array], tuple[jax.Array, jax.Array]]
@@ -32,7 +32,8 @@ def make_predict(mesh: Mesh, model: VocalHead) -> Predict:
         f, p, _ = apply_heads(model, variables, flow, train=False)
         return f, p
 
-    return jax.jit(jax.shard_map(local, mesh=mesh, in_specs=(P(), P(DATA_AXIS)), out_specs=(P(None, DATA_AXIS), P(None, DATA_AXIS))))
+    sharded = jax.shard_map(local, mesh=mesh, in_specs=(P(), P(DATA_AXIS)), out_specs=(P(None, DATA_AXIS), P(None, DATA_AXIS)))
+    return jax.jit(sharded, compiler_options=compiler_options(model.lowering))
 
 
 def predict_rows(

@@ -56,6 +56,21 @@ def default_lowering() -> Lowering:
     return "cpu" if jax.default_backend() == "cpu" else "xla"
 
 
+# YNNPACK for dots and reductions only: XLA:CPU's own (Eigen) convolutions beat YNNPACK's on
+# every ResNet-18 layer here, 1.1–1.9× fwd+bwd at 224² (benchmarks/RESULTS.md, "train_step").
+CPU_YNN_FUSIONS = "LIBRARY_FUSION_TYPE_DOT,LIBRARY_FUSION_TYPE_REDUCE"
+
+
+def compiler_options(lowering: Lowering | None = None) -> dict[str, str] | None:
+    """XLA options for the programs that run the model (``jax.jit(..., compiler_options=…)``).
+
+    With the "cpu" lowering, convolutions stay with XLA:CPU's Eigen kernels instead of YNNPACK
+    (``xla_cpu_experimental_ynn_fusion_type`` without convolutions); the six-head step at
+    224² then takes ~0.8× the time. None elsewhere.
+    """
+    return {"xla_cpu_experimental_ynn_fusion_type": CPU_YNN_FUSIONS} if (lowering or default_lowering()) == "cpu" else None
+
+
 def _needs_patches(x_shape: tuple[int, ...], kernel_shape: tuple[int, ...], strides: Sequence[int]) -> bool:
     """True where XLA:CPU's convolution is slow: an output no larger than the window.
 

@@ -35,7 +35,7 @@ from vocal_jax.data import kitti, pipeline
 from vocal_jax.data.cache import load_sequence, prepare
 from vocal_jax.flow import FlowWindow, augment
 from vocal_jax.inference import Predict, make_predict, predict_rows, to_metric
-from vocal_jax.models import VocalHead, apply_heads, init_heads
+from vocal_jax.models import VocalHead, apply_heads, compiler_options, init_heads
 from vocal_jax.parallel import DATA_AXIS, global_batch, make_mesh, replicated
 from vocal_jax.rnc_loss import rnc_loss
 from vocal_jax.workdir import BEST_METRIC, MetricsLog, abstract_like, make_manager, prepare_run_dir, restore, save
@@ -244,7 +244,7 @@ def make_train_step(
         view = augment(jax.random.fold_in(state.key, state.step), flow, sigma)
         return sharded(state, flow, view, label)
 
-    return jax.jit(step, donate_argnums=0)
+    return jax.jit(step, donate_argnums=0, compiler_options=compiler_options(model.lowering))
 
 
 # ---------------------------------------------------------------------------------------------

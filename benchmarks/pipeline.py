@@ -1,0 +1,129 @@
+"""Can the input pipeline keep the training step fed? grain batches/s against steps/s.
+
+Both rates are measured in one run on the built-in default (``configs/synthetic.py``, or any
+``--config``): the loader is the one ``vocal-jax train`` uses (``pipeline.train_dataset`` +
+``pipeline.train_iterator``, global batch, shuffled, from the memory-mapped flow cache), read
+with 0 (in this process), 1 and 2 grain workers; the step is the real jit-compiled step of the
+same config (``train.build_model`` + ``make_train_step``) on one batch of that loader. The
+figure of merit is ``loader batches/s ÷ step steps/s``; the target is at least 3.
+
+The data are the config's own: rendered and flow-prepared on first use exactly as
+``vocal-jax train`` does (``train.ensure_data``), then reused from the cache.
+
+    python benchmarks/pipeline.py --json out.json
+    python benchmarks/pipeline.py --config kitti --set data.root=/data/kitti   # real KITTI
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import pathlib
+import sys
+from collections.abc import Sequence
+from typing import Any
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))  # run as a script from anywhere
+
+import jax  # noqa: E402
+
+from benchmarks import harness  # noqa: E402
+from vocal_jax import config as config_lib  # noqa: E402
+from vocal_jax import train  # noqa: E402
+from vocal_jax.config import parse_size  # noqa: E402
+from vocal_jax.data import pipeline  # noqa: E402
+from vocal_jax.flow import FlowWindow  # noqa: E402
+from vocal_jax.parallel import global_batch, make_mesh  # noqa: E402
+
+PACKAGES = ("jax", "jaxlib", "grain", "numpy")
+TARGET = 3.0
+
+
+def loader_rate(dataset: Any, *, workers: int, batches: int, repeats: int) -> harness.Timing:
+    """Seconds to draw ``batches`` batches from a fresh iterator with ``workers`` workers.
+
+    A fresh iterator per repeat would time the worker start-up; instead one iterator is warmed
+    (its first batches include the start-up) and consecutive slices of it are timed.
+    """
+    iterator = pipeline.train_iterator(dataset, workers=workers)
+
+    def draw() -> None:
+        for batch in itertools.islice(iterator, batches):
+            assert batch["flow"].shape[0] > 0
+
+    return harness.time_call(draw, repeats=repeats, warmup=1, sync=lambda r: r)
+
+
+def step_rate(config: Any, dataset: Any, *, repeats: int) -> harness.Timing:
+    """Seconds per real training step of ``config``, on one batch of its loader."""
+    mesh = make_mesh()
+    model, _, tx = train.build_model(config)
+    state = train.create_train_state(jax.random.PRNGKey(0), model, tx, input_size=config.model.input_size, mesh=mesh)
+    batch = dataset[0]
+    flow, label = global_batch(mesh, batch["flow"], batch["label"])
+    step = train.make_train_step(mesh, model, tx, temperature=config.loss.temperature, weight=config.loss.weight, sigma=config.loss.augment_sigma)
+    box = [state]
+
+    def run() -> Any:
+        box[0], metrics = step(box[0], flow, label)
+        return metrics
+
+    return harness.time_call(run, repeats=repeats, warmup=2)
+
+
+def run(args: argparse.Namespace) -> dict[str, Any]:
+    config = config_lib.load_config(args.config)
+    config_lib.apply_overrides(config, args.set)
+    config_lib.resolve_paths(config)
+    root, cache_dir = pathlib.Path(config.data.root).expanduser(), pathlib.Path(config.data.cache).expanduser()
+    synth = config.data.synthetic
+    synthetic = train.SynthOptions(synth.frames, parse_size(synth.size), synth.seed) if synth.enabled else None
+    spec = FlowWindow(config.data.flow_mode, config.data.crop, config.model.input_size)
+    names = tuple(config.data.train_sequences)
+    train.ensure_data(root, cache_dir, names, synthetic=synthetic, spec=spec, workers=config.data.prepare_workers, progress=True)
+    batch_size = int(config.train.batch_size)
+    dataset = pipeline.train_dataset(cache_dir, names, batch_size=batch_size, seed=0)
+    step = step_rate(config, dataset, repeats=args.repeats)
+    steps_per_s = 1.0 / step.median_s
+    rows, loaders = [], {}
+    for workers in args.workers:
+        t = loader_rate(dataset, workers=workers, batches=args.batches, repeats=args.repeats)
+        rate = args.batches / t.median_s
+        loaders[str(workers)] = {"batches_per_s": rate, "ratio_to_step": rate / steps_per_s, "timing": t.as_dict()}
+        rows.append({"what": f"loader, {workers} workers", "rate": rate, "x": rate / steps_per_s})
+    rows.insert(0, {"what": "training step", "rate": steps_per_s, "x": 1.0})
+    payload = {
+        "config": {"config": args.config, "set": args.set, "batch_size": batch_size, "input_size": config.model.input_size,
+                   "width": config.model.width, "batches": args.batches, "repeats": args.repeats, "target_ratio": TARGET},
+        "step": {"steps_per_s": steps_per_s, "samples_per_s": steps_per_s * batch_size, "timing": step.as_dict()},
+        "loader": loaders,
+        "machine": harness.machine_info(PACKAGES),
+    }
+    payload["table"] = harness.format_table(rows, [("what", "", "s"), ("rate", "batches/s", ".2f"), ("x", "× step", ".1f")])
+    return payload
+
+
+def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--config", default="synthetic", help="config NAME[:ARG] (default: the built-in default)")
+    p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="config overrides")
+    p.add_argument("--workers", type=int, nargs="+", default=[0, 1, 2], help="grain worker counts to time")
+    p.add_argument("--batches", type=int, default=50, help="batches per timed repeat")
+    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--json", type=pathlib.Path, help="write the figures here")
+    return p.parse_args(argv)
+
+
+def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
+    args = parse_args(argv)
+    payload = run(args)
+    print(f"{payload['config']['config']}: batch {payload['config']['batch_size']}, "
+          f"{payload['config']['input_size']}², width {payload['config']['width']}, load {payload['machine']['load_average_1m']}")
+    print(payload["table"])
+    if args.json:
+        harness.write_json(args.json, payload)
+    return payload
+
+
+if __name__ == "__main__":
+    main()
