@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import os
 import pathlib
+import statistics
 import sys
 import tempfile
 import time
@@ -36,17 +37,14 @@ PACKAGES = ("numpy", "opencv-python-headless")
 TARGET = 0.9
 
 
-def time_prepare(root: pathlib.Path, sequences: Sequence[str], *, workers: int, chunk: int, spec: FlowWindow, repeats: int) -> tuple[float, int]:
-    """(median seconds, pairs) of a from-scratch ``cache.prepare`` with ``workers`` workers."""
-    pairs = sum(len(kitti.open_sequence(root, s)) - 1 for s in sequences)
-    times = []
-    for _ in range(repeats):
-        with tempfile.TemporaryDirectory(prefix="vocal-prepare-") as tmp:
-            start = time.perf_counter()
-            status = cache.prepare(root, tmp, sequences, spec=spec, workers=workers, chunk=chunk, progress=False)
-            times.append(time.perf_counter() - start)
-            assert set(status.values()) == {"computed"}, status
-    return sorted(times)[len(times) // 2], pairs
+def time_prepare(root: pathlib.Path, sequences: Sequence[str], *, workers: int, chunk: int, spec: FlowWindow) -> float:
+    """Seconds of one from-scratch ``cache.prepare`` of ``sequences`` with ``workers`` workers."""
+    with tempfile.TemporaryDirectory(prefix="vocal-prepare-") as tmp:
+        start = time.perf_counter()
+        status = cache.prepare(root, tmp, sequences, spec=spec, workers=workers, chunk=chunk, progress=False)
+        seconds = time.perf_counter() - start
+    assert set(status.values()) == {"computed"}, status
+    return seconds
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
@@ -57,14 +55,21 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             root = pathlib.Path(tmp)
             width, height = (int(v) for v in args.size.split("x"))
             synthesize(root, args.sequences, frames=args.frames, seed=0, size=(width, height), progress=False)
+        pairs = sum(len(kitti.open_sequence(root, s)) - 1 for s in args.sequences)
         workers = args.workers or list(range(1, len(os.sched_getaffinity(0)) + 1))
-        results: dict[str, Any] = {}
-        base = None
-        for k in workers:
-            seconds, pairs = time_prepare(root, args.sequences, workers=k, chunk=args.chunk, spec=spec, repeats=args.repeats)
-            rate = pairs / seconds
-            base = base or rate / k  # the first count is the reference (1 unless told otherwise)
-            results[str(k)] = {"pairs": pairs, "seconds": seconds, "pairs_per_s": rate, "efficiency": rate / (k * base)}
+        # Rounds interleave the worker counts, so a drift in the machine's speed (a shared VM)
+        # touches every count alike; the median round is reported.
+        times: dict[int, list[float]] = {k: [] for k in workers}
+        for _ in range(args.repeats):
+            for k in workers:
+                times[k].append(time_prepare(root, args.sequences, workers=k, chunk=args.chunk, spec=spec))
+    results: dict[str, Any] = {}
+    base = None
+    for k in workers:
+        seconds = statistics.median(times[k])
+        rate = pairs / seconds
+        base = base or rate / k  # the first count is the reference (1 unless told otherwise)
+        results[str(k)] = {"pairs": pairs, "seconds": seconds, "seconds_all": times[k], "pairs_per_s": rate, "efficiency": rate / (k * base)}
     rows = [{"k": int(k), "rate": r["pairs_per_s"], "eff": r["efficiency"], "s": r["seconds"]} for k, r in results.items()]
     table = harness.format_table(rows, [("k", "workers", "d"), ("rate", "pairs/s", ".2f"), ("eff", "efficiency", ".2f"), ("s", "seconds", ".1f")])
     return {
@@ -79,7 +84,7 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data", type=pathlib.Path, help="KITTI-layout root to read (default: render frames)")
     p.add_argument("--sequences", nargs="+", default=["00", "01"])
-    p.add_argument("--frames", type=int, default=81, help="frames per rendered sequence")
+    p.add_argument("--frames", type=int, default=201, help="frames per rendered sequence")
     p.add_argument("--size", default="1241x376", help="rendered frame size WxH")
     p.add_argument("--workers", type=int, nargs="+", help="worker counts (default 1 … usable cores)")
     p.add_argument("--chunk", type=int, default=20, help="pairs per work item")

@@ -13,6 +13,11 @@ Run::
 Expected on our 2-core CPU: rendering + flow about 3 minutes on first use, training under 10
 minutes; on the held-out sequences the mean |error| of z and of pitch is at most half that of
 predicting the training mean (the validation log in ``runs/synthetic/metrics.jsonl`` shows it).
+Seen (commit c39f978, 2026-12-13, a quiet machine): ``vocal-jax train`` 391 s in all (render,
+flow and 800 steps at ~3.5 steps/s); validation |error| ÷ the mean's at step 800: z 0.08, pitch
+0.08 (x 0.10, roll 0.09, y 0.61, yaw 0.81); ``vocal-jax eval`` 47 s, on 05 + 06 t_rel 6.87 % /
+r_rel 6.87 deg/100 m against 52.8 / 51.9 for constant mean motion (classical VO with the
+ground-truth scale: 0.24 / 0.33), feature–DoF Spearman 0.97–0.98 for z and pitch.
 
 ``--config synthetic:runlocal``: a seconds-long smoke variant (tiny data and network).
 """

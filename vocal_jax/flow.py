@@ -9,12 +9,13 @@ contrastive loss is the flow plus N(0, σ²) noise in the units the network sees
 from __future__ import annotations
 
 import dataclasses
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import cv2
-import jax
-import jax.numpy as jnp
 import numpy as np
+
+if TYPE_CHECKING:
+    import jax
 
 CROP_SIZE = 224
 AUGMENT_SIGMA = 0.05
@@ -138,6 +139,10 @@ def augment(key: jax.Array, flow: jax.Array, sigma: float = AUGMENT_SIGMA) -> ja
     >>> augment(jax.random.key(0), jnp.zeros((2, 8, 8, 2))).shape
     (2, 8, 8, 2)
     """
+    # Imported here: flow-preparation workers import this module and need no JAX (1.4 s each).
+    import jax
+    import jax.numpy as jnp
+
     flow = jnp.asarray(flow)
     # Drawn with the flow's own sharding: with threefry's partitionable mode the values do
     # not depend on how the batch is split over devices.

@@ -12,7 +12,6 @@ Everything here is a pure function of explicit pytrees (:class:`TrainState`); th
 
 from __future__ import annotations
 
-import dataclasses
 import json
 from collections.abc import Callable, Sequence
 from functools import partial
@@ -31,8 +30,8 @@ from tqdm.auto import tqdm
 
 from vocal_jax import DOF_NAMES, metrics
 from vocal_jax.config import parse_size, to_json, validate
-from vocal_jax.data import kitti, pipeline
-from vocal_jax.data.cache import load_sequence, prepare
+from vocal_jax.data import cache, pipeline
+from vocal_jax.data.cache import load_sequence
 from vocal_jax.flow import FlowWindow, augment
 from vocal_jax.inference import Predict, make_predict, predict_rows, to_metric
 from vocal_jax.models import VocalHead, apply_heads, compiler_options, init_heads
@@ -259,41 +258,12 @@ class NonFiniteError(FloatingPointError):
     """Training produced a non-finite loss or gradient; the last good checkpoint is kept."""
 
 
-@dataclasses.dataclass(frozen=True)
-class SynthOptions:
-    """How to render the synthetic dataset on first use."""
-
-    frames: int
-    size: tuple[int, int]
-    seed: int
-
-
-def ensure_data(
-    root: Path, cache_dir: Path, sequences: Sequence[str], *, synthetic: SynthOptions | None, spec: FlowWindow, workers: int, progress: bool
-) -> None:
-    """Render missing synthetic sequences (when asked), then bring the flow cache up to date."""
-    if synthetic is not None:
-        missing = [n for n in sequences if not _complete_sequence(root, n, synthetic.frames)]
-        if missing:
-            from vocal_jax.data.synthetic import synthesize
-
-            synthesize(root, missing, frames=synthetic.frames, seed=synthetic.seed, size=synthetic.size, progress=progress)
-    prepare(root, cache_dir, sequences, spec=spec, workers=workers, progress=progress)
-
-
 def _sync(name: str) -> None:
     """Wait for every process (multi-host: the primary prepares data for all)."""
     if jax.process_count() > 1:
         from jax.experimental import multihost_utils
 
         multihost_utils.sync_global_devices(name)
-
-
-def _complete_sequence(root: Path, name: str, frames: int) -> bool:
-    try:
-        return len(kitti.open_sequence(root, name)) == frames
-    except kitti.KittiFormatError:
-        return False
 
 
 def label_statistics(cache_dir: Path, sequences: Sequence[str], fraction: float) -> tuple[np.ndarray, np.ndarray]:
@@ -381,7 +351,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | Path, *
     fraction = float(config.data.train_fraction)
     spec = FlowWindow(config.data.flow_mode, config.data.crop, config.model.input_size)
     synth = config.data.synthetic
-    synthetic = SynthOptions(synth.frames, parse_size(synth.size), synth.seed) if synth.enabled else None
+    synthetic = cache.SynthOptions(synth.frames, parse_size(synth.size), synth.seed) if synth.enabled else None
     steps, batch_size, log_every = config.train.steps, config.train.batch_size, config.train.log_every
     checkpoint_every, eval_every = config.train.checkpoint_every, config.train.eval_every
     temperature, weight, sigma = config.loss.temperature, config.loss.weight, config.loss.augment_sigma
@@ -391,7 +361,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | Path, *
 
     all_names = tuple(dict.fromkeys(train_names + val_names + tuple(config.data.test_sequences)))
     if primary:
-        ensure_data(root, cache_dir, all_names, synthetic=synthetic, spec=spec, workers=config.data.prepare_workers, progress=progress)
+        cache.ensure_data(root, cache_dir, all_names, synthetic=synthetic, spec=spec, workers=config.data.prepare_workers, progress=progress)
         resume = prepare_run_dir(workdir, config_json, restart=restart)
     _sync("data")
     if not primary:
@@ -437,8 +407,10 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | Path, *
                 f"the last good checkpoint (step {manager.latest_step()}) is kept in {workdir / 'checkpoints'}"
             )
         if done % log_every == 0 or done == steps:
-            last = log.train(done, m, rate=bar.format_dict.get("rate"), batch_size=batch_size, lr=float(schedule(done)))
-            bar.set_postfix_str(" ".join(f"{k}={m['head_loss'][h]:.3f}" for h, k in enumerate(DOF_NAMES)))
+            rate = bar.format_dict.get("rate")
+            last = log.train(done, m, rate=rate, batch_size=batch_size, lr=float(schedule(done)))
+            samples = f"{rate * batch_size:.0f} samples/s " if rate else ""
+            bar.set_postfix_str(samples + " ".join(f"{k}={m['head_loss'][h]:.3f}" for h, k in enumerate(DOF_NAMES)))
 
     try:
         for step in range(start, steps):

@@ -240,3 +240,32 @@ def load_sequence(cache_dir: str | os.PathLike, name: str) -> tuple[np.ndarray, 
     if flows.shape != (manifest["pairs"], size, size, 2) or labels.shape != (manifest["pairs"], 6):
         raise CacheError(f"{folder}: flows {flows.shape} / labels {labels.shape} disagree with the manifest ({manifest['pairs']} pairs of {size}×{size})")
     return flows, labels
+
+
+@dataclasses.dataclass(frozen=True)
+class SynthOptions:
+    """How to render the synthetic dataset on first use."""
+
+    frames: int
+    size: tuple[int, int]
+    seed: int
+
+
+def ensure_data(
+    root: Path, cache_dir: Path, sequences: Sequence[str], *, synthetic: SynthOptions | None, spec: FlowWindow, workers: int, progress: bool
+) -> None:
+    """Render missing synthetic sequences (when asked), then bring the flow cache up to date."""
+    if synthetic is not None:
+        missing = [n for n in sequences if not _complete_sequence(root, n, synthetic.frames)]
+        if missing:
+            from vocal_jax.data.synthetic import synthesize
+
+            synthesize(root, missing, frames=synthetic.frames, seed=synthetic.seed, size=synthetic.size, progress=progress)
+    prepare(root, cache_dir, sequences, spec=spec, workers=workers, progress=progress)
+
+
+def _complete_sequence(root: Path, name: str, frames: int) -> bool:
+    try:
+        return len(kitti.open_sequence(root, name)) == frames
+    except kitti.KittiFormatError:
+        return False
