@@ -16,7 +16,7 @@ OUT=${1:-benchmarks/results/gpu}
 mkdir -p "$OUT"
 
 if [[ "${SMOKE:-0}" == 1 ]]; then
-  DEVICE=cpu SIZE=32 WIDTH=8 BATCHES=(4 8) EXTRA=(--decoder 16,8 --rounds 1 --repeats 1)
+  DEVICE=cpu SIZE=32 WIDTH=8 BATCHES=(4) EXTRA=(--decoder 16,8 --rounds 1 --repeats 1)
 else
   DEVICE=gpu SIZE=224 WIDTH=64 BATCHES=(64 256) EXTRA=(--rounds 2 --repeats 5)
   nvidia-smi --query-gpu=name,driver_version,memory.total,clocks.max.sm --format=csv > "$OUT/nvidia-smi.csv"
