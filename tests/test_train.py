@@ -90,6 +90,16 @@ def _overfit_optimizer():
     return train.make_optimizer(train.make_schedule(learning_rate=3e-3, warmup_steps=5, total_steps=300), weight_decay=0.0, grad_clip=0.0)
 
 
+def _steps_on_one_batch(step, state, flow, label, n: int):
+    """``n`` steps on one batch; (state, first metrics, last metrics), every step finite."""
+    history = []
+    for _ in range(n):
+        state, m = step(state, flow, label)
+        history.append(jax.device_get(m))
+    assert all(bool(h["finite"]) for h in history)
+    return state, history[0], history[-1]
+
+
 def test_tiny_batch_overfit():
     """The regression term of every head falls by more than 10×, the total SupRNC loss by 3×.
 
@@ -103,12 +113,7 @@ def test_tiny_batch_overfit():
     state = train.create_train_state(jax.random.PRNGKey(0), TINY, tx, input_size=32, mesh=mesh)
     step = train.make_train_step(mesh, TINY, tx, temperature=2.0, weight=2.0, sigma=0.05)
     flow, label = global_batch(mesh, *_random_batch(0))
-    history = []
-    for _ in range(300):
-        state, m = step(state, flow, label)
-        history.append(jax.device_get(m))
-    first, last = history[0], history[-1]
-    assert all(bool(h["finite"]) for h in history)
+    state, first, last = _steps_on_one_batch(step, state, flow, label, 300)
     assert np.all(last["l1"] < first["l1"] / 10), (first["l1"], last["l1"])
     assert last["loss"] < first["loss"] / 3, (first["loss"], last["loss"])
     assert np.all(last["rnc"] < first["rnc"] - 0.5)
@@ -129,12 +134,7 @@ def test_bfloat16_compute_trains():
     features, predictions, _ = models.apply_heads(model, variables, flow, train=False)
     assert features.dtype == predictions.dtype == jnp.float32, "outputs handed to the loss in float32"
     step = train.make_train_step(mesh, model, tx, temperature=2.0, weight=2.0, sigma=0.05)
-    history = []
-    for _ in range(150):
-        state, m = step(state, flow, label)
-        history.append(jax.device_get(m))
-    first, last = history[0], history[-1]
-    assert all(bool(h["finite"]) for h in history)
+    state, first, last = _steps_on_one_batch(step, state, flow, label, 150)
     assert last["loss"].dtype == np.float32
     for leaf in jax.tree_util.tree_leaves((state.params, state.batch_stats, state.opt_state)):
         assert leaf.dtype in (jnp.float32, jnp.int32), leaf.dtype
