@@ -21,7 +21,6 @@ import json
 from pathlib import Path
 from typing import Any
 
-import jax
 import ml_collections
 import numpy as np
 from tqdm.auto import tqdm
