@@ -1,8 +1,8 @@
 """Every convolution shape of one ResNet-18 head, fwd+bwd, under each CPU lowering (GFLOP/s).
 
 The lowerings compared: XLA's convolution on YNNPACK (jaxlib's default on CPU), XLA's
-convolution on its own Eigen kernels (``models.compiler_options``: what the project uses on
-CPU), and the patch-matrix product ``models.patches_conv``. ``--parts`` splits the Eigen
+convolution on its own Eigen kernels (``lowering.CPU.compiler_options``: what the project uses on
+CPU), and the patch-matrix product ``lowering.patches_conv``. ``--parts`` splits the Eigen
 figure into forward, input gradient and weight gradient. This is the table behind the
 choice in ``vocal_jax.models`` (benchmarks/RESULTS.md, "train_step").
 
@@ -25,10 +25,10 @@ import numpy as np  # noqa: E402
 from jax import lax  # noqa: E402
 
 from benchmarks import harness  # noqa: E402
-from vocal_jax import models  # noqa: E402
+from vocal_jax import lowering  # noqa: E402
 
 DN = ("NHWC", "HWIO", "NHWC")
-LOWERINGS: dict[str, dict[str, str] | None] = {"ynnpack": None, "eigen": models.compiler_options("cpu")}
+LOWERINGS: dict[str, dict[str, str] | None] = {"ynnpack": None, "eigen": lowering.CPU.compiler_options}
 
 
 def layers(size: int, width: int) -> list[tuple[int, int, int, int, int, int, bool]]:
@@ -47,7 +47,7 @@ def layers(size: int, width: int) -> list[tuple[int, int, int, int, int, int, bo
 def _conv(kind: str, k: int, s: int) -> Callable[[jax.Array, jax.Array], jax.Array]:
     pad = [(3, 3), (3, 3)] if k == 7 else "SAME"
     if kind == "patches":
-        return lambda x, w: models.patches_conv(x, w, (s, s), pad)
+        return lambda x, w: lowering.patches_conv(x, w, (s, s), pad)
     return lambda x, w: lax.conv_general_dilated(x, w, (s, s), pad, dimension_numbers=DN)
 
 

@@ -4,7 +4,7 @@ Both rates are measured in one run on the built-in default (``configs/synthetic.
 ``--config``): the loader is the one ``vocal-jax train`` uses (``pipeline.train_dataset`` +
 ``pipeline.train_iterator``, global batch, shuffled, from the memory-mapped flow cache), read
 with 0 (in this process), 1 and 2 grain workers; the step is the real jit-compiled step of the
-same config (``train.build_model`` + ``make_train_step``) on one batch of that loader. The
+same config (``state.build_model`` + ``train.make_train_step``) on one batch of that loader. The
 figure of merit is ``loader batches/s ÷ step steps/s``; the target is at least 3.
 
 The data are the config's own: rendered and flow-prepared on first use exactly as
@@ -29,7 +29,8 @@ import jax  # noqa: E402
 
 from benchmarks import harness  # noqa: E402
 from vocal_jax import config as config_lib  # noqa: E402
-from vocal_jax import train  # noqa: E402
+from vocal_jax import lowering, train  # noqa: E402
+from vocal_jax import state as state_lib  # noqa: E402
 from vocal_jax.config import parse_size  # noqa: E402
 from vocal_jax.data import cache, pipeline  # noqa: E402
 from vocal_jax.flow import FlowWindow  # noqa: E402
@@ -57,11 +58,14 @@ def loader_rate(dataset: Any, *, workers: int, batches: int, repeats: int) -> ha
 def step_rate(config: Any, dataset: Any, *, repeats: int) -> harness.Timing:
     """Seconds per real training step of ``config``, on one batch of its loader."""
     mesh = make_mesh()
-    model, _, tx = train.build_model(config)
-    state = train.create_train_state(jax.random.PRNGKey(0), model, tx, input_size=config.model.input_size, mesh=mesh)
+    kernels = lowering.for_backend()
+    model, _, tx = state_lib.build_model(config, kernels)
+    state = state_lib.create_train_state(jax.random.PRNGKey(0), model, tx, input_size=config.model.input_size, mesh=mesh)
     batch = dataset[0]
     flow, label = global_batch(mesh, batch["flow"], batch["label"])
-    step = train.make_train_step(mesh, model, tx, temperature=config.loss.temperature, weight=config.loss.weight, sigma=config.loss.augment_sigma)
+    step = train.make_train_step(
+        mesh, model, tx, kernels=kernels, temperature=config.loss.temperature, weight=config.loss.weight, sigma=config.loss.augment_sigma
+    )
     box = [state]
 
     def run() -> Any:

@@ -1,7 +1,7 @@
 """Flow preparation throughput: Farneback flow pairs/s for 1…K worker processes.
 
 The code timed is ``vocal_jax.data.cache.prepare`` (what ``vocal-jax prepare`` and the first
-``vocal-jax train`` run): read the PNGs, Farneback flow (SPEC §3 parameters) at full frame
+``vocal-jax train`` run): read the PNGs, Farneback flow (docs/conventions.md §3 parameters) at full frame
 size, centre crop + resize to the network window, chunked ``.npy`` files, assembly and
 manifest. Each worker count prepares the same rendered sequences into a fresh cache folder,
 so nothing is reused between counts. Scaling efficiency is ``rate(K) / (K · rate(1))``;

@@ -40,7 +40,7 @@ DEFAULT_L1_WEIGHT = 2.0
 DEFAULT_SIGMA = 0.05
 DEFAULT_WEIGHT_DECAY = 1e-4
 DEFAULT_GRAD_CLIP = 1.0
-FINAL_LR_FRACTION = 0.01  # as vocal_jax.train.make_schedule
+FINAL_LR_FRACTION = 0.01  # as vocal_jax.state.make_schedule
 
 
 class BasicBlock(nn.Module):
@@ -120,7 +120,7 @@ def rnc_loss(features: torch.Tensor, labels: torch.Tensor, *, temperature: float
       temperature: τ.
 
     Returns:
-      The scalar loss (SPEC §5).
+      The scalar loss (docs/conventions.md §5).
     """
     n = features.shape[0]
     labels = labels.reshape(n, -1)

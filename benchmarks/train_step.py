@@ -44,10 +44,10 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from benchmarks import harness  # noqa: E402
-from vocal_jax import models, train  # noqa: E402
+from vocal_jax import lowering, models, paper, state, train  # noqa: E402
 from vocal_jax.parallel import global_batch, make_mesh, replicated  # noqa: E402
 
-TEMPERATURE, L1_WEIGHT, SIGMA = 2.0, 2.0, 0.05  # SPEC §5, §3
+TEMPERATURE, L1_WEIGHT, SIGMA = paper.TEMPERATURE, paper.L1_WEIGHT, paper.AUGMENT_SIGMA
 LEARNING_RATE, WARMUP_STEPS, TOTAL_STEPS = 1e-3, 10, 10_000
 WEIGHT_DECAY, GRAD_CLIP = 1e-4, 1.0
 STAGE_SIZES = (2, 2, 2, 2)
@@ -97,54 +97,42 @@ def step_flops(*, size: int, batch: int, width: int, decoder: Sequence[int], hea
 # The JAX step.
 
 
-@contextlib.contextmanager
-def head_strategy(strategy: str | None) -> Iterator[None]:
-    """Benchmark-only override of :func:`vocal_jax.models.default_strategy` while tracing."""
-    if strategy is None:
-        yield
-        return
-    saved = models.default_strategy
-    models.default_strategy = lambda: strategy
-    try:
-        yield
-    finally:
-        models.default_strategy = saved
-
-
-def _state(model: models.VocalHead, tx: Any, *, size: int, mesh: Any, heads: int) -> train.TrainState:
+def _state(model: models.VocalHead, tx: Any, *, size: int, mesh: Any, heads: int) -> state.TrainState:
     """The project's train state; for ``heads`` ≠ 6 the same construction with H stacked heads."""
     if heads == models.NUM_HEADS:
-        return train.create_train_state(jax.random.PRNGKey(0), model, tx, input_size=size, mesh=mesh)
+        return state.create_train_state(jax.random.PRNGKey(0), model, tx, input_size=size, mesh=mesh)
     init_key, step_key = jax.random.split(jax.random.PRNGKey(0))
     variables = models.init_heads(model, init_key, size, heads=heads)
-    state = train.TrainState(
+    ts = state.TrainState(
         step=jnp.zeros((), jnp.int32), params=variables["params"], batch_stats=variables["batch_stats"],
         opt_state=tx.init(variables["params"]), key=step_key,
     )
-    return jax.device_put(state, replicated(mesh))
+    return jax.device_put(ts, replicated(mesh))
 
 
 def jax_step(
     *, size: int, batch: int, width: int, decoder: Sequence[int], heads: int, dtype: str,
-    lowering: str | None = None, strategy: str | None = None, xla_options: dict[str, Any] | None = None, seed: int = 0,
+    lowering_name: str | None = None, strategy: str | None = None, xla_options: dict[str, Any] | None = None, seed: int = 0,
 ) -> Callable[[], Any]:
     """A no-argument call that runs one real training step (state carried between calls)."""
     rng = np.random.default_rng(seed)
     flow_np = rng.normal(size=(batch, size, size, 2)).astype(np.float32)
     label_np = rng.normal(size=(batch, heads)).astype(np.float32)
     mesh = make_mesh()
-    model = models.VocalHead(width=width, decoder=tuple(decoder), dtype=jnp.dtype(dtype), lowering=lowering)
-    tx = train.make_optimizer(
-        train.make_schedule(learning_rate=LEARNING_RATE, warmup_steps=WARMUP_STEPS, total_steps=TOTAL_STEPS),
+    kernels = lowering.by_name(lowering_name) if lowering_name else lowering.for_backend()
+    if strategy:
+        kernels = kernels.replace(strategy=strategy)
+    # --xla-option adds to (or overrides) the options the project compiles the step with.
+    kernels = kernels.replace(compiler_options={**(kernels.compiler_options or {}), **(xla_options or {})} or None)
+    model = models.VocalHead(width=width, decoder=tuple(decoder), dtype=jnp.dtype(dtype), conv=kernels.conv, pool=kernels.pool)
+    tx = state.make_optimizer(
+        state.make_schedule(learning_rate=LEARNING_RATE, warmup_steps=WARMUP_STEPS, total_steps=TOTAL_STEPS),
         weight_decay=WEIGHT_DECAY, grad_clip=GRAD_CLIP,
     )
     box = [_state(model, tx, size=size, mesh=mesh, heads=heads)]
     flow, label = global_batch(mesh, flow_np, label_np)
-    step = train.make_train_step(mesh, model, tx, temperature=TEMPERATURE, weight=L1_WEIGHT, sigma=SIGMA)
-    with head_strategy(strategy):
-        # --xla-option adds to (or overrides) the options the project compiles the step with.
-        options = {**(models.compiler_options(model.lowering) or {}), **(xla_options or {})}
-        compiled = step.lower(box[0], flow, label).compile(compiler_options=options or None)
+    step = train.make_train_step(mesh, model, tx, kernels=kernels, temperature=TEMPERATURE, weight=L1_WEIGHT, sigma=SIGMA)
+    compiled = step.lower(box[0], flow, label).compile()
 
     def run() -> list[Any]:
         box[0], metrics = compiled(box[0], flow, label)
@@ -235,7 +223,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     common = dict(size=args.size, batch=args.batch, width=args.width, decoder=args.decoder, heads=args.heads, dtype=args.dtype)
     xla_options = dict(kv.split("=", 1) for kv in args.xla_option)
     impls: dict[str, tuple[Callable[[], Any], Callable[[Any], Any]]] = {
-        "jax": (jax_step(**common, lowering=args.lowering, strategy=args.head_strategy, xla_options=xla_options), harness.block)
+        "jax": (jax_step(**common, lowering_name=args.lowering, strategy=args.head_strategy, xla_options=xla_options), harness.block)
     }
     params = {"jax": jax_param_count(size=args.size, width=args.width, decoder=args.decoder)}
     if args.torch or args.torch_compile:

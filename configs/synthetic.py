@@ -1,7 +1,7 @@
 """The built-in default: VOCAL on rendered KITTI-layout sequences, small enough for a CPU.
 
 On first use it renders the sequences below into the user cache folder
-(``~/.cache/vocal-jax/<data.synthetic.name>/``), computes their Farneback flow (SPEC §3, centre
+(``~/.cache/vocal-jax/<data.synthetic.name>/``), computes their Farneback flow (docs/conventions.md §3, centre
 crop then resize to ``model.input_size``) and trains six narrow ResNet-18 heads. Everything
 downstream (labels, loss, checkpoints, evaluation) is the code path that real KITTI takes.
 
@@ -34,7 +34,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
         test_sequences=("05", "06"),
         # Its own held-out sequence, so checkpoint selection never sees the test drives.
         val_sequences=("04",),
-        flow_mode="crop_resize",  # the centre 224 crop (SPEC §3), then resized to 64
+        flow_mode="crop_resize",  # the centre 224 crop (docs/conventions.md §3), then resized to 64
         prepare_workers=2,
         loader_workers=0,
     )

@@ -12,7 +12,7 @@ from vocal_jax import DOF_NAMES, cli, geometry, metrics
 from vocal_jax import config as config_lib
 from vocal_jax.data import kitti, synthetic
 from vocal_jax.evaluate import evaluate_run, score_results
-from vocal_jax.train import train_and_evaluate
+from vocal_jax.loop import train_and_evaluate
 
 SETS = [
     "data.synthetic.enabled=False", "data.train_sequences=00,01", "data.val_sequences=02", "data.test_sequences=02",

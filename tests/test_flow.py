@@ -10,7 +10,7 @@ from tests.conftest import smooth_texture
 from vocal_jax import flow
 
 
-def test_spec_parameters():
+def test_farneback_parameters():
     p = flow.FarnebackParams()
     assert (p.pyr_scale, p.levels, p.winsize, p.iterations, p.poly_n, p.poly_sigma, p.flags) == (0.5, 3, 15, 3, 5, 1.2, 0)
 
@@ -23,7 +23,7 @@ def test_farneback_recovers_a_known_shift():
     np.testing.assert_allclose(np.median(f.reshape(-1, 2), axis=0), [1.75, -0.5], atol=0.05)
 
 
-def test_center_crop_anchor_is_spec():
+def test_center_crop_anchor():
     h, w = 376, 1241
     field = np.stack(np.meshgrid(np.arange(w), np.arange(h)), -1).astype(np.float32)  # (x, y) per pixel
     crop = flow.center_crop(field, 224)

@@ -19,11 +19,12 @@ import pytest
 
 from tests.conftest import make_toy_sequence
 from vocal_jax import config as config_lib
-from vocal_jax import models, train
+from vocal_jax import lowering, loop, models, state, train
 from vocal_jax.parallel import global_batch, make_mesh
 
 REPO = Path(__file__).resolve().parents[1]
-TINY = models.VocalHead(width=8, decoder=(32, 16))
+KERNELS = lowering.for_backend()
+TINY = models.VocalHead(width=8, decoder=(32, 16), conv=KERNELS.conv, pool=KERNELS.pool)
 
 
 @pytest.fixture(scope="module")
@@ -65,7 +66,7 @@ def test_encoder_parameter_count_at_paper_width():
 def test_heads_are_independent_and_vmapped():
     variables = models.init_heads(TINY, jax.random.key(1), 32)
     x = jax.random.normal(jax.random.key(2), (5, 32, 32, 2))
-    f, p, _ = models.apply_heads(TINY, variables, x, train=False)
+    f, p, _ = models.apply_heads(TINY, variables, x, train=False, strategy=KERNELS.strategy)
     assert f.shape == (6, 5, 64) and p.shape == (6, 5)
     assert bool(jnp.all(f >= 0)), "features follow a ReLU and the pool"
     for h in (0, 4):
@@ -87,17 +88,17 @@ def _random_batch(seed: int, b: int = 8, size: int = 32):
 
 
 def _overfit_optimizer():
-    return train.make_optimizer(train.make_schedule(learning_rate=3e-3, warmup_steps=5, total_steps=300), weight_decay=0.0, grad_clip=0.0)
+    return state.make_optimizer(state.make_schedule(learning_rate=3e-3, warmup_steps=5, total_steps=300), weight_decay=0.0, grad_clip=0.0)
 
 
-def _steps_on_one_batch(step, state, flow, label, n: int):
+def _steps_on_one_batch(step, train_state, flow, label, n: int):
     """``n`` steps on one batch; (state, first metrics, last metrics), every step finite."""
     history = []
     for _ in range(n):
-        state, m = step(state, flow, label)
+        train_state, m = step(train_state, flow, label)
         history.append(jax.device_get(m))
     assert all(bool(h["finite"]) for h in history)
-    return state, history[0], history[-1]
+    return train_state, history[0], history[-1]
 
 
 def test_tiny_batch_overfit():
@@ -110,33 +111,33 @@ def test_tiny_batch_overfit():
     """
     mesh = make_mesh()
     tx = _overfit_optimizer()
-    state = train.create_train_state(jax.random.PRNGKey(0), TINY, tx, input_size=32, mesh=mesh)
-    step = train.make_train_step(mesh, TINY, tx, temperature=2.0, weight=2.0, sigma=0.05)
+    ts = state.create_train_state(jax.random.PRNGKey(0), TINY, tx, input_size=32, mesh=mesh)
+    step = train.make_train_step(mesh, TINY, tx, kernels=KERNELS, temperature=2.0, weight=2.0, sigma=0.05)
     flow, label = global_batch(mesh, *_random_batch(0))
-    state, first, last = _steps_on_one_batch(step, state, flow, label, 300)
+    ts, first, last = _steps_on_one_batch(step, ts, flow, label, 300)
     assert np.all(last["l1"] < first["l1"] / 10), (first["l1"], last["l1"])
     assert last["loss"] < first["loss"] / 3, (first["loss"], last["loss"])
     assert np.all(last["rnc"] < first["rnc"] - 0.5)
-    assert int(state.step) == 300
+    assert int(ts.step) == 300
 
 
 def test_bfloat16_compute_trains():
     """``model.dtype=bfloat16``: bf16 convolutions, float32 parameters, moments and loss; it learns."""
-    model = models.VocalHead(width=8, decoder=(32, 16), dtype=jnp.bfloat16)
+    model = TINY.clone(dtype=jnp.bfloat16)
     mesh = make_mesh()
     tx = _overfit_optimizer()
-    state = train.create_train_state(jax.random.PRNGKey(0), model, tx, input_size=32, mesh=mesh)
+    ts = state.create_train_state(jax.random.PRNGKey(0), model, tx, input_size=32, mesh=mesh)
     flow, label = global_batch(mesh, *_random_batch(0))
-    variables = {"params": state.params, "batch_stats": state.batch_stats}
-    jaxpr = str(jax.make_jaxpr(lambda v, x: models.apply_heads(model, v, x, train=True))(variables, flow))
+    variables = {"params": ts.params, "batch_stats": ts.batch_stats}
+    jaxpr = str(jax.make_jaxpr(lambda v, x: models.apply_heads(model, v, x, train=True, strategy=KERNELS.strategy))(variables, flow))
     convs = [line for line in jaxpr.splitlines() if "conv_general_dilated[" in line]
     assert convs and all("bf16[" in line for line in convs), "every convolution computes in bfloat16"
-    features, predictions, _ = models.apply_heads(model, variables, flow, train=False)
+    features, predictions, _ = models.apply_heads(model, variables, flow, train=False, strategy=KERNELS.strategy)
     assert features.dtype == predictions.dtype == jnp.float32, "outputs handed to the loss in float32"
-    step = train.make_train_step(mesh, model, tx, temperature=2.0, weight=2.0, sigma=0.05)
-    state, first, last = _steps_on_one_batch(step, state, flow, label, 150)
+    step = train.make_train_step(mesh, model, tx, kernels=KERNELS, temperature=2.0, weight=2.0, sigma=0.05)
+    ts, first, last = _steps_on_one_batch(step, ts, flow, label, 150)
     assert last["loss"].dtype == np.float32
-    for leaf in jax.tree_util.tree_leaves((state.params, state.batch_stats, state.opt_state)):
+    for leaf in jax.tree_util.tree_leaves((ts.params, ts.batch_stats, ts.opt_state)):
         assert leaf.dtype in (jnp.float32, jnp.int32), leaf.dtype
     assert np.all(last["l1"] < first["l1"] / 5), (first["l1"], last["l1"])
     assert np.all(last["rnc"] < first["rnc"] - 0.3), (first["rnc"], last["rnc"])
@@ -145,12 +146,12 @@ def test_bfloat16_compute_trains():
 def test_step_is_traced_once():
     mesh = make_mesh()
     tx = _overfit_optimizer()  # the overfit test's program: the compilation cache serves both
-    state = train.create_train_state(jax.random.PRNGKey(0), TINY, tx, input_size=32, mesh=mesh)
-    step = train.make_train_step(mesh, TINY, tx, temperature=2.0, weight=2.0, sigma=0.05)
+    ts = state.create_train_state(jax.random.PRNGKey(0), TINY, tx, input_size=32, mesh=mesh)
+    step = train.make_train_step(mesh, TINY, tx, kernels=KERNELS, temperature=2.0, weight=2.0, sigma=0.05)
     for seed in range(2):
-        state, _ = step(state, *global_batch(mesh, *_random_batch(seed)))
+        ts, _ = step(ts, *global_batch(mesh, *_random_batch(seed)))
     with pytest.raises(train.RetraceError, match="traced again"):
-        step(state, *global_batch(mesh, *_random_batch(0, b=4)))  # a new shape would recompile
+        step(ts, *global_batch(mesh, *_random_batch(0, b=4)))  # a new shape would recompile
 
 
 # Three steps of the real step on the same global batches, in a fresh process: with
@@ -162,15 +163,16 @@ from vocal_jax.parallel import initialize_distributed
 pid, n, port, out = int(sys.argv[1]), int(sys.argv[2]), sys.argv[3], sys.argv[4]
 if n > 1:
     initialize_distributed(f"127.0.0.1:{port}", n, pid)
-from vocal_jax import models, train
+from vocal_jax import lowering, models, state as state_lib, train
 from vocal_jax.parallel import global_batch, make_mesh, to_host
-model = models.VocalHead(width=4, decoder=(8, 4))
+kernels = lowering.for_backend()
+model = models.VocalHead(width=4, decoder=(8, 4), conv=kernels.conv, pool=kernels.pool)
 mesh = make_mesh()
 # Plain SGD: Adam divides by √v, which turns float32 noise in near-zero gradients into
 # full-size steps and would hide what these tests check (the data-parallel arithmetic).
-tx = optax.chain(train.clip_by_head_norm(1.0), optax.sgd(0.05))
-state = train.create_train_state(jax.random.PRNGKey(0), model, tx, input_size=32, mesh=mesh)
-step = train.make_train_step(mesh, model, tx, temperature=2.0, weight=2.0, sigma=0.05)
+tx = optax.chain(state_lib.clip_by_head_norm(1.0), optax.sgd(0.05))
+state = state_lib.create_train_state(jax.random.PRNGKey(0), model, tx, input_size=32, mesh=mesh)
+step = train.make_train_step(mesh, model, tx, kernels=kernels, temperature=2.0, weight=2.0, sigma=0.05)
 rng = np.random.default_rng(0)
 losses = []
 for _ in range(3):
@@ -240,7 +242,7 @@ def test_exact_resume_after_kill_9(toy_data, tmp_path):
     # Slow every step down a little so that the kill lands between checkpoints 4 and 12.
     slow = env | {"PYTHONPATH": str(tmp_path)}
     (tmp_path / "sitecustomize.py").write_text(textwrap.dedent("""
-        import time, vocal_jax.train as t
+        import time, vocal_jax.loop as t
         real = t.global_batch
         def slow(*a):
             time.sleep(0.5)
@@ -263,7 +265,7 @@ def test_exact_resume_after_kill_9(toy_data, tmp_path):
 
 
 def test_nan_stops_training_and_keeps_the_last_good_checkpoint(toy_data, tmp_path, monkeypatch):
-    real = train.pipeline.train_iterator
+    real = loop.pipeline.train_iterator
 
     class Poisoned:
         """Feeds a NaN pitch label into the 6th batch."""
@@ -285,11 +287,11 @@ def test_nan_stops_training_and_keeps_the_last_good_checkpoint(toy_data, tmp_pat
         def set_state(self, s):
             self.it.set_state(s)
 
-    monkeypatch.setattr(train.pipeline, "train_iterator", lambda ds, **kw: Poisoned(real(ds, **kw)))
+    monkeypatch.setattr(loop.pipeline, "train_iterator", lambda ds, **kw: Poisoned(real(ds, **kw)))
     # train.steps as in the resume test: the same program, compiled once for both.
     cfg = tiny_config(toy_data, tmp_path / "cache", "train.steps=12", "train.checkpoint_every=2", "train.eval_every=100")
-    with pytest.raises(train.NonFiniteError, match=r"step 6: non-finite loss or gradient in head\(s\) pitch;.*step 4"):
-        train.train_and_evaluate(cfg, tmp_path / "run", progress=False)
+    with pytest.raises(loop.NonFiniteError, match=r"step 6: non-finite loss or gradient in head\(s\) pitch;.*step 4"):
+        loop.train_and_evaluate(cfg, tmp_path / "run", progress=False)
     assert sorted(int(p.name) for p in (tmp_path / "run" / "checkpoints").iterdir() if p.name.isdigit()) == [2, 4]
 
 

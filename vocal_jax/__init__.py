@@ -1,14 +1,29 @@
 """vocal-jax: VOCAL (Visual Odometry via ContrAstive Learning) in JAX/Flax.
 
-Modules, one concept each:
+Modules, one concept each (the map, with what each may import: docs/architecture.md;
+the conventions they implement: docs/conventions.md):
 
-- ``vocal_jax.geometry``: the 6-DoF label convention (SPEC §2), SE(3) helpers.
-- ``vocal_jax.data``: KITTI-layout I/O, the synthetic renderer, the flow cache, the grain pipeline.
-- ``vocal_jax.flow``: Farneback flow, crop/resize, the on-device augmentation.
+- ``vocal_jax.paper``: the paper's values (τ, λ, σ, the 224 window, width, split), once.
+- ``vocal_jax.geometry``: the 6-DoF label convention, SE(3) helpers.
+- ``vocal_jax.flow``: Farneback flow, the crop/resize window, the on-device noise view.
+- ``vocal_jax.data``: ``kitti`` (KITTI-layout I/O and validation), ``paths``, ``scene`` and
+  ``render`` (the synthetic street world), ``synthetic`` (``vocal-jax synth``), ``cache``
+  (the flow cache), ``pipeline`` (the grain input pipeline, label statistics).
 - ``vocal_jax.rnc_loss``: the Rank-N-Contrast and SupRNC losses.
+- ``vocal_jax.lowering``: backend kernels (the CPU lowering, head strategy, XLA options).
 - ``vocal_jax.models``: the stacked six-head ResNet-18 + MLP model.
-- ``vocal_jax.train``: the data-parallel training step and loop.
-- ``vocal_jax.metrics`` / ``vocal_jax.evaluate`` / ``vocal_jax.plots``: KITTI drift, rankings, figures.
+- ``vocal_jax.state``: the train state, the optimizer, the model a config describes.
+- ``vocal_jax.parallel``: the device mesh, global batches, multi-host.
+- ``vocal_jax.train``: the pure, jit-compiled, data-parallel training step.
+- ``vocal_jax.loop``: the training run (``train_and_evaluate``).
+- ``vocal_jax.inference``: prediction on all devices.
+- ``vocal_jax.workdir``: the run folder: config, checkpoints, metric log.
+- ``vocal_jax.metrics``: KITTI drift, ATE/RPE, feature rankings.
+- ``vocal_jax.baselines``: classical VO and constant motion.
+- ``vocal_jax.evaluate``: ``vocal-jax eval``: predict, chain, score.
+- ``vocal_jax.report`` / ``vocal_jax.plots``: metrics.json and report.md; the figures.
+- ``vocal_jax.progress``: progress bars for terminals and logs.
+- ``vocal_jax.config``: configs as code, overrides, validation.
 - ``vocal_jax.cli``: the ``vocal-jax`` command.
 """
 

@@ -9,80 +9,81 @@
     vocal-jax eval    --results DIR --gt-poses DIR [--sequences …] [--out DIR]
     vocal-jax sweep   [--config …] [--set …] --fractions 0.2 0.4 0.6 0.8 1.0 [--out DIR]
 
-Expected problems (bad files, bad config, a run folder of another config, a non-finite loss)
-end with one line ``vocal-jax: error: …`` and exit status 2; anything else is a bug and keeps
-its traceback.
+Every subcommand has one handler (``set_defaults(handler=…)``); the config options and the
+load → override → resolve sequence are written once (:func:`load_experiment`). Wrong usage is
+an argparse error; expected problems (bad files, bad config, a run folder of another config,
+a non-finite loss) end with one line ``vocal-jax: error: …``; both exit with status 2.
+Anything else is a bug and keeps its traceback. Library chatter (orbax, absl) is hidden
+unless ``--verbose``.
 """
 
 from __future__ import annotations
 
 import argparse
+import logging
 import os
 import sys
-from collections.abc import Sequence
+import warnings
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
+from vocal_jax.config import DEFAULT_CONFIG, ConfigError, apply_overrides, load_config, parse_size, resolve_paths
+from vocal_jax.flow import CROP_SIZE, FLOW_MODES
+
 EXIT_USAGE = 2
+Handler = Callable[[argparse.Namespace], None]
 
 
-def _size(text: str) -> tuple[int, int]:
-    from vocal_jax.config import parse_size
-
-    return parse_size(text)
+# ---------------------------------------------------------------------------------------------
+# Shared options.
 
 
-def _add_synth(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("synth", help="render KITTI-layout synthetic sequences", description="Render synthetic sequences in the KITTI odometry layout.")
-    p.add_argument("--out", required=True, type=Path, help="dataset root to write (ROOT/sequences, ROOT/poses)")
-    p.add_argument("--sequences", nargs="+", default=["00"], help="sequence names (default: 00)")
-    p.add_argument("--frames", type=int, default=None, help="frames per sequence (default 200; with --poses: all poses)")
-    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    p.add_argument("--poses", type=Path, help="replay this KITTI pose file as the first sequence")
-    p.add_argument("--size", default=(1241, 376), type=_size, help="image size WIDTHxHEIGHT (default 1241x376; intrinsics scale with it)")
-    p.add_argument("--depth", action="store_true", help="also write depth maps (sequences/NN/depth/*.npy)")
+def _common_options() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(add_help=False)
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.add_argument("--verbose", action="store_true", help="show the libraries' own log lines (orbax, absl, JAX)")
+    return p
 
 
-def _add_prepare(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("prepare", help="compute the Farneback flow cache", description="Compute the flow and labels of every consecutive pair into a cache.")
-    p.add_argument("--data", required=True, type=Path, help="KITTI-layout root")
-    p.add_argument("--cache", required=True, type=Path, help="cache folder")
-    p.add_argument("--sequences", nargs="+", help="sequences (default: every sequence with a pose file)")
-    p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="worker processes (default: all cores)")
-    p.add_argument("--size", type=int, default=224, help="network input side (default 224)")
-    p.add_argument("--crop", type=int, default=224, help="centre window side in source pixels (default 224)")
-    p.add_argument("--mode", choices=("crop", "resize", "crop_resize"), default="crop", help="crop (SPEC default), resize, or crop then resize")
-
-
-def _add_train(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("train", help="train VOCAL (default: the built-in synthetic config)", description="Train the six-head VOCAL model.")
+def _config_options() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(add_help=False)
     p.add_argument("--config", default=None, help="config file or built-in name (synthetic, kitti), optionally NAME:ARG (e.g. kitti:runlocal)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE", help="override a config value (repeatable)")
-    p.add_argument("--out", type=Path, default=None, help="run folder (default runs/<config name>); an existing run of the same config resumes")
-    p.add_argument("--restart", action="store_true", help="discard the run in --out and start over")
-    p.add_argument("--no-progress", action="store_true", help="no progress bars")
-    _add_cluster(p)
+    return p
 
 
-def _add_cluster(p: argparse.ArgumentParser) -> None:
+def _cluster_options(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("multi-host (or set JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES, JAX_PROCESS_ID)")
     g.add_argument("--coordinator", default=None, help="host:port of process 0")
     g.add_argument("--num-processes", type=int, default=None, help="number of processes")
     g.add_argument("--process-id", type=int, default=None, help="this process's id")
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="vocal-jax", description="VOCAL: Visual Odometry via ContrAstive Learning, in JAX.")
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    _add_synth(sub)
-    _add_prepare(sub)
-    _add_train(sub)
-    try:
-        from vocal_jax import evaluate  # noqa: F401  (eval and sweep register when present)
+def load_experiment(config: str | None, overrides: Sequence[str], *extra: str):
+    """Load a config by name or path, apply ``--set`` overrides (then ``extra``), resolve paths."""
+    cfg = load_config(config)
+    apply_overrides(cfg, [*overrides, *extra])
+    return resolve_paths(cfg)
 
-        evaluate.add_commands(sub)
-    except ImportError:
-        pass
-    return parser
+
+def _size(text: str) -> tuple[int, int]:
+    try:
+        return parse_size(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+
+
+def _step(text: str) -> str | int:
+    if text in ("best", "latest"):
+        return text
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected best, latest or a step number; got {text!r}") from None
+
+
+# ---------------------------------------------------------------------------------------------
+# The commands.
 
 
 def _synth(args: argparse.Namespace) -> None:
@@ -91,7 +92,7 @@ def _synth(args: argparse.Namespace) -> None:
 
     poses = kitti.read_poses(args.poses) if args.poses else None
     frames = args.frames if args.frames is not None or poses is not None else 200
-    synthesize(args.out, args.sequences, frames=frames, seed=args.seed, poses=poses, size=args.size, depth=args.depth)
+    synthesize(args.out, args.sequences, frames=frames, seed=args.seed, poses=poses, size=args.size, depth=args.depth, progress=not args.no_progress)
     print(f"wrote {', '.join(args.sequences if poses is None else args.sequences[:1])} to {args.out}")
 
 
@@ -103,7 +104,7 @@ def _prepare(args: argparse.Namespace) -> None:
     if not names:
         raise kitti.KittiFormatError(f"{args.data}: no sequence with a pose file under poses/")
     spec = FlowWindow(args.mode, args.crop, args.size if args.mode != "crop" else args.crop)
-    status = cache.prepare(args.data, args.cache, names, spec=spec, workers=args.workers)
+    status = cache.prepare(args.data, args.cache, names, spec=spec, workers=args.workers, progress=not args.no_progress)
     for name, what in status.items():
         print(f"{name}: {what} → {args.cache / name}")
 
@@ -112,23 +113,113 @@ def _train(args: argparse.Namespace) -> None:
     from vocal_jax.parallel import initialize_distributed
 
     initialize_distributed(args.coordinator, args.num_processes, args.process_id)
-    from vocal_jax import config as config_lib
-    from vocal_jax.train import train_and_evaluate
-
-    cfg = config_lib.load_config(args.config)
-    config_lib.apply_overrides(cfg, args.overrides)
-    config_lib.resolve_paths(cfg)
-    name = Path(str(args.config or config_lib.DEFAULT_CONFIG).partition(":")[0]).stem
-    out = args.out or Path("runs") / name
-    last = train_and_evaluate(cfg, out, restart=args.restart, progress=not args.no_progress)
     import jax
 
+    from vocal_jax.loop import train_and_evaluate
+
+    cfg = load_experiment(args.config, args.overrides)
+    name = Path(str(args.config or DEFAULT_CONFIG).partition(":")[0]).stem
+    out = args.out or Path("runs") / name
+    last = train_and_evaluate(cfg, out, restart=args.restart, progress=not args.no_progress)
     if jax.process_index() != 0:
         return
     summary = {k: v for k, v in last.items() if k.startswith("val/mae/") or k == "val_loss"}
     print(f"run folder: {out}  (metrics.jsonl, curves.png, checkpoints/)")
     if summary:
         print("last validation: " + ", ".join(f"{k}={v:.4g}" for k, v in summary.items() if v is not None))
+
+
+def _eval(args: argparse.Namespace) -> None:
+    from vocal_jax.evaluate import evaluate_run, score_results
+
+    if args.results:
+        if not args.gt_poses or args.run_dir:
+            args.parser.error("--results needs --gt-poses, and no RUN_DIR")
+        out = args.out or args.results / "eval"
+        res = score_results(args.results, args.gt_poses, sequences=args.sequences, out=out)
+    else:
+        if not args.run_dir:
+            args.parser.error("give a RUN_DIR, or --results DIR --gt-poses DIR")
+        out = args.out or args.run_dir / "eval"
+        res = evaluate_run(args.run_dir, data_root=args.data, cache_dir=args.cache, sequences=args.sequences, out=out, step=args.step,
+                           classical=not args.no_classical, progress=not args.no_progress)
+    overall = res["kitti"]["all"]
+    print(f"t_rel {overall['t_rel']:.2f} %  r_rel {overall['r_rel']:.2f} deg/100 m over {overall['segments']} segments")
+    print(f"report: {out / 'report.md'}  figures: {out / 'figures'}  metrics: {out / 'metrics.json'}")
+
+
+def _sweep(args: argparse.Namespace) -> None:
+    from vocal_jax import report
+    from vocal_jax.evaluate import evaluate_run
+    from vocal_jax.loop import train_and_evaluate
+
+    rows = []
+    for fraction in sorted(args.fractions):
+        config = load_experiment(args.config, args.overrides, f"data.train_fraction={fraction}")
+        run_dir = args.out / f"fraction_{fraction:g}"
+        train_and_evaluate(config, run_dir, progress=not args.no_progress)
+        rows.append((fraction, evaluate_run(run_dir, classical=False, progress=not args.no_progress)))
+    report.write_sweep(args.out, rows)
+    print(f"sweep: {args.out / 'sweep.md'}  figure: {args.out / 'sweep.png'}")
+
+
+# ---------------------------------------------------------------------------------------------
+# The parser.
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``vocal-jax`` parser; each subcommand's ``handler`` default runs it."""
+    parser = argparse.ArgumentParser(prog="vocal-jax", description="VOCAL: Visual Odometry via ContrAstive Learning, in JAX.")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    common, configured = _common_options(), _config_options()
+
+    def command(name: str, handler: Handler, help: str, *, parents: Sequence[argparse.ArgumentParser] = ()) -> argparse.ArgumentParser:
+        p = sub.add_parser(name, help=help, description=help[0].upper() + help[1:] + ".", parents=[*parents, common])
+        p.set_defaults(handler=handler, parser=p)
+        return p
+
+    p = command("synth", _synth, "render synthetic sequences in the KITTI odometry layout")
+    p.add_argument("--out", required=True, type=Path, help="dataset root to write (ROOT/sequences, ROOT/poses)")
+    p.add_argument("--sequences", nargs="+", default=["00"], help="sequence names (default: 00)")
+    p.add_argument("--frames", type=int, default=None, help="frames per sequence (default 200; with --poses: all poses)")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--poses", type=Path, help="replay this KITTI pose file as the first sequence")
+    p.add_argument("--size", default=(1241, 376), type=_size, help="image size WIDTHxHEIGHT (default 1241x376; intrinsics scale with it)")
+    p.add_argument("--depth", action="store_true", help="also write depth maps (sequences/NN/depth/*.npy)")
+
+    p = command("prepare", _prepare, "compute the flow and labels of every consecutive pair into a cache")
+    p.add_argument("--data", required=True, type=Path, help="KITTI-layout root")
+    p.add_argument("--cache", required=True, type=Path, help="cache folder")
+    p.add_argument("--sequences", nargs="+", help="sequences (default: every sequence with a pose file)")
+    p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="worker processes (default: all cores)")
+    p.add_argument("--size", type=int, default=CROP_SIZE, help=f"network input side (default {CROP_SIZE})")
+    p.add_argument("--crop", type=int, default=CROP_SIZE, help=f"centre window side in source pixels (default {CROP_SIZE})")
+    p.add_argument("--mode", choices=FLOW_MODES, default="crop", help="crop (the default window), resize, or crop then resize")
+
+    p = command("train", _train, "train the six-head VOCAL model (default: the built-in synthetic config)", parents=[configured])
+    p.add_argument("--out", type=Path, default=None, help="run folder (default runs/<config name>); an existing run of the same config resumes")
+    p.add_argument("--restart", action="store_true", help="discard the run in --out and start over")
+    _cluster_options(p)
+
+    p = command("eval", _eval, "evaluate a trained run, or score a folder of KITTI-format results")
+    p.add_argument("run_dir", nargs="?", type=Path, help="a run folder written by `vocal-jax train`")
+    p.add_argument("--data", type=Path, help="KITTI-layout root (default: the run's data.root)")
+    p.add_argument("--cache", type=Path, help="flow cache (default: the run's data.cache, or DATA/flow_cache with --data)")
+    p.add_argument("--sequences", nargs="+", help="sequences (default: the run's test sequences)")
+    p.add_argument("--out", type=Path, help="output folder (default RUN_DIR/eval, or RESULTS/eval)")
+    p.add_argument("--step", default="best", type=_step, help="checkpoint: best (default), latest, or a step number")
+    p.add_argument("--no-classical", action="store_true", help="skip the classical VO baseline")
+    p.add_argument("--results", type=Path, help="score this folder of NN.txt pose files instead of a run")
+    p.add_argument("--gt-poses", type=Path, help="ground-truth pose folder (with --results)")
+
+    p = command("sweep", _sweep, "the data-scale study: train on nested fractions of the training pairs and evaluate each", parents=[configured])
+    p.add_argument("--fractions", nargs="+", type=float, required=True, help="e.g. 0.2 0.4 0.6 0.8 1.0")
+    p.add_argument("--out", type=Path, default=Path("runs/sweep"), help="sweep folder (default runs/sweep)")
+    return parser
+
+
+# ---------------------------------------------------------------------------------------------
+# Running a command.
 
 
 def _enable_compilation_cache() -> None:
@@ -143,32 +234,41 @@ def _enable_compilation_cache() -> None:
         jax.config.update("jax_compilation_cache_dir", str(base / "vocal-jax" / "xla"))
 
 
+def _quiet_libraries() -> None:
+    """Hide the libraries' informational chatter (orbax's read-only notes, absl warnings)."""
+    import absl.logging
+
+    absl.logging.set_verbosity(absl.logging.ERROR)
+    for name in ("absl", "orbax", "jax", "grain"):
+        logging.getLogger(name).setLevel(logging.ERROR)
+    warnings.filterwarnings("ignore", module=r"orbax\..*")
+
+
 def _expected_errors() -> tuple[type[BaseException], ...]:
     """Failures that are the user's input, not the program's bugs: reported in one line."""
-    from vocal_jax.config import ConfigError
     from vocal_jax.data.cache import CacheError
     from vocal_jax.data.kitti import KittiFormatError
-    from vocal_jax.train import NonFiniteError
+    from vocal_jax.loop import NonFiniteError
     from vocal_jax.workdir import RunDirError
 
     return (ConfigError, KittiFormatError, CacheError, RunDirError, NonFiniteError, FileNotFoundError)
 
 
-COMMANDS = {"synth": _synth, "prepare": _prepare, "train": _train}
-
-
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of the ``vocal-jax`` console script."""
+    """Entry point of the ``vocal-jax`` console script; returns the exit status."""
     parser = build_parser()
-    args = parser.parse_args(argv)
-    if args.command is None:
-        parser.print_help()
-        return EXIT_USAGE
-    if args.command in ("train", "eval", "sweep"):
-        _enable_compilation_cache()
     try:
-        handler = COMMANDS.get(args.command) or args.handler
-        handler(args)
+        args = parser.parse_args(argv)
+        if args.command is None:
+            parser.print_help()
+            return EXIT_USAGE
+        if not args.verbose:
+            _quiet_libraries()
+        if args.command in ("train", "eval", "sweep"):
+            _enable_compilation_cache()
+        args.handler(args)
+    except SystemExit as e:  # argparse's usage errors and --help
+        return e.code if isinstance(e.code, int) else EXIT_USAGE
     except _expected_errors() as e:
         print(f"vocal-jax: error: {e}", file=sys.stderr)
         return EXIT_USAGE

@@ -1,8 +1,11 @@
 """Experiment configuration: configs as code, ``--set`` overrides, validation before any work.
 
 A config is a Python file with ``get_config() -> ml_collections.ConfigDict`` (``configs/*.py``;
-installed as ``vocal_jax.configs``). It is read ONCE, at the top of a command: the training and
-evaluation code receive plain values, never the config object.
+installed as ``vocal_jax.configs``). It is read once, at the top of each command: the CLI
+loads and validates it; :func:`vocal_jax.loop.train_and_evaluate` and
+:func:`vocal_jax.evaluate.load_run` read it at their top (with
+:func:`vocal_jax.state.build_model`, which turns it into the model and optimizer), and
+everything below them receives plain values, never the config object.
 
 Overrides ``KEY=VALUE`` use dotted keys (``train.steps=500``). VALUE is a Python literal
 (``3``, ``1e-3``, ``'00'``, ``('00', '02')``); anything that is not a literal is a string, and a
@@ -23,9 +26,11 @@ from typing import Any
 
 import ml_collections
 
+from vocal_jax import paper
+from vocal_jax.flow import FLOW_MODES
+
 DEFAULT_CONFIG = "synthetic"
 DTYPES = ("float32", "bfloat16")
-FLOW_MODES = ("crop", "resize", "crop_resize")
 
 
 class ConfigError(ValueError):
@@ -44,19 +49,21 @@ def base_config() -> ml_collections.ConfigDict:
         dict(
             root="",  # KITTI-layout root (synthetic: filled in from the user cache)
             cache="",  # flow cache (default: ROOT/flow_cache, or the user cache for synthetic)
-            train_sequences=("00", "02", "08", "09"),  # SPEC §1, after DeepVO
-            test_sequences=("03", "04", "05", "06", "07", "10"),
+            train_sequences=paper.TRAIN_SEQUENCES,  # docs/conventions.md §1
+            test_sequences=paper.TEST_SEQUENCES,
             val_sequences=("05",),  # periodic validation and the "best" checkpoint
             train_fraction=1.0,  # the nested data-scale subset
-            flow_mode="crop",  # SPEC §3: the centre crop
-            crop=224,
+            flow_mode="crop",  # docs/conventions.md §3: the centre window
+            crop=paper.CROP_SIZE,
             prepare_workers=max(1, min(8, os.cpu_count() or 1)),
             loader_workers=4,  # grain worker processes (0: in the training process)
             synthetic=ml_collections.ConfigDict(dict(enabled=False, name="", frames=0, size="1241x376", seed=0)),
         )
     )
-    c.model = ml_collections.ConfigDict(dict(width=64, input_size=224, decoder=(256, 128), dtype="float32", bn_momentum=0.9))
-    c.loss = ml_collections.ConfigDict(dict(temperature=2.0, weight=2.0, augment_sigma=0.05))  # τ, λ, σ (paper)
+    c.model = ml_collections.ConfigDict(
+        dict(width=paper.WIDTH, input_size=paper.CROP_SIZE, decoder=paper.DECODER, dtype="float32", bn_momentum=0.9)
+    )
+    c.loss = ml_collections.ConfigDict(dict(temperature=paper.TEMPERATURE, weight=paper.L1_WEIGHT, augment_sigma=paper.AUGMENT_SIGMA))
     c.train = ml_collections.ConfigDict(
         dict(
             steps=30_000,
@@ -70,7 +77,7 @@ def base_config() -> ml_collections.ConfigDict:
             eval_every=2_000,
             keep_checkpoints=3,  # the last N, plus the best by validation loss
             val_pairs=1_024,  # validation pairs, spread over the validation sequences
-            pca_fit_pairs=2_048,  # training pairs that fit the validation's principal directions
+            pca_fit_pairs=2_048,  # training pairs that fit the ranking's principal directions (validation and eval)
         )
     )
     c.eval = ml_collections.ConfigDict(dict(batch_size=64))

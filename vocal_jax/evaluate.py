@@ -15,7 +15,6 @@ Both write ``OUT/metrics.json``, ``OUT/report.md`` and ``OUT/figures/*.png``
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 from pathlib import Path
@@ -23,20 +22,15 @@ from typing import Any
 
 import ml_collections
 import numpy as np
-from tqdm.auto import tqdm
 
-from vocal_jax import DOF_NAMES, baselines, geometry, metrics, plots, report
-from vocal_jax.config import apply_overrides, load_config, resolve_paths
+from vocal_jax import DOF_NAMES, baselines, geometry, lowering, metrics, plots, report
 from vocal_jax.data import cache, kitti, pipeline
 from vocal_jax.flow import FlowWindow
 from vocal_jax.inference import make_predict, predict_rows, to_metric
 from vocal_jax.parallel import make_mesh
-from vocal_jax.train import abstract_train_state, build_model
+from vocal_jax.progress import bar as progress_bar
+from vocal_jax.state import abstract_train_state, build_model
 from vocal_jax.workdir import choose_step, make_manager, restore
-
-# Training pairs whose features fit the principal direction of the ranking figures (SPEC §6);
-# spread evenly over the training split, so the cap costs accuracy only on huge splits.
-FIT_PAIRS = 4096
 
 
 @dataclasses.dataclass
@@ -62,7 +56,8 @@ def load_run(run_dir: str | Path, *, step: str | int = "best") -> LoadedRun:
     manager = make_manager(run_dir, keep=1, read_only=True)
     chosen = choose_step(manager, step)
     mesh = make_mesh()
-    model, _, tx = build_model(config)
+    kernels = lowering.for_backend()
+    model, _, tx = build_model(config, kernels)
     abstract = abstract_train_state(model, tx, input_size=config.model.input_size, mesh=mesh)
     state, _, meta = restore(manager, chosen, abstract)
     return LoadedRun(
@@ -71,7 +66,7 @@ def load_run(run_dir: str | Path, *, step: str | int = "best") -> LoadedRun:
         variables={"params": state.params, "batch_stats": state.batch_stats},
         label_mean=np.asarray(meta["label_mean"]),
         label_std=np.asarray(meta["label_std"]),
-        predict=make_predict(mesh, model),
+        predict=make_predict(mesh, model, kernels=kernels),
         mesh=mesh,
     )
 
@@ -88,11 +83,14 @@ def evaluate_run(
     sequences: list[str] | None = None,
     out: str | Path | None = None,
     step: str | int = "best",
-    fit_pairs: int = FIT_PAIRS,
+    fit_pairs: int | None = None,
     classical: bool = True,
     progress: bool = True,
 ) -> dict[str, Any]:
     """Evaluate a trained run on its test sequences (or ``sequences``); see the module docstring.
+
+    ``fit_pairs``: training pairs whose features fit the ranking's principal directions
+    (default: the run's ``train.pca_fit_pairs``, as its validation used).
 
     Returns:
       The metrics written to ``OUT/metrics.json`` (default OUT: ``RUN_DIR/eval``).
@@ -108,14 +106,14 @@ def evaluate_run(
     cache.prepare(root, cache_path, list(dict.fromkeys(train_names + names)), spec=spec, workers=c.data.prepare_workers, progress=progress)
     batch = _batch_size(c.eval.batch_size, run.mesh.size)
 
-    fit_idx = np.linspace(0, pipeline.sequence_length(cache_path, train_names) - 1, fit_pairs).round().astype(np.int64)
-    fitted = predict_rows(run.predict, run.variables, run.mesh, pipeline.fixed_batches(cache_path, train_names, np.unique(fit_idx), batch_size=batch))
+    fit_idx = pipeline.spread_indices(pipeline.sequence_length(cache_path, train_names), fit_pairs or c.train.pca_fit_pairs)
+    fitted = predict_rows(run.predict, run.variables, run.mesh, pipeline.fixed_batches(cache_path, train_names, fit_idx, batch_size=batch))
     directions = [metrics.fit_principal_direction(fitted["features"][h], fitted["labels"][:, h]) for h in range(len(DOF_NAMES))]
 
     results: dict[str, Any] = {"checkpoint": {"run": str(run_dir), "step": run.step}, "kitti": {}, "ate": {}, "rpe": {}, "ranking": {}}
     methods = {"classical": {}, "constant_mean": {}} if classical else {"constant_mean": {}}
     segments: dict[str, list] = {"vocal": [], **{m: [] for m in methods}}
-    for name in tqdm(names, desc="eval", unit="seq", disable=not progress):
+    for name in progress_bar(names, desc="eval", unit="seq", enabled=progress):
         seq = kitti.open_sequence(root, name)
         rows = predict_rows(run.predict, run.variables, run.mesh, pipeline.eval_batches(cache_path, name, batch_size=batch))
         motion = to_metric(rows["predictions"], run.label_mean, run.label_std)
@@ -185,60 +183,3 @@ def score_results(results_dir: str | Path, gt_dir: str | Path, *, sequences: lis
     plots.drift_vs_length({"estimate": results["kitti"]["all"]}, out / "figures" / "drift_vs_length.png")
     report.write(out, results, notes=[f"Results: {results_dir}; ground truth: {gt_dir}."], method="estimate")
     return results
-
-
-def add_commands(sub: argparse._SubParsersAction) -> None:
-    """Register ``eval`` and ``sweep`` with the CLI."""
-    p = sub.add_parser("eval", help="evaluate a run (or score a results folder)", description="Evaluate a trained run, or score KITTI-format results.")
-    p.add_argument("run_dir", nargs="?", type=Path, help="a run folder written by `vocal-jax train`")
-    p.add_argument("--data", type=Path, help="KITTI-layout root (default: the run's data.root)")
-    p.add_argument("--cache", type=Path, help="flow cache (default: the run's data.cache, or DATA/flow_cache with --data)")
-    p.add_argument("--sequences", nargs="+", help="sequences (default: the run's test sequences)")
-    p.add_argument("--out", type=Path, help="output folder (default RUN_DIR/eval, or RESULTS/eval)")
-    p.add_argument("--step", default="best", help="checkpoint: best (default), latest, or a step number")
-    p.add_argument("--no-classical", action="store_true", help="skip the classical VO baseline")
-    p.add_argument("--results", type=Path, help="score this folder of NN.txt pose files instead of a run")
-    p.add_argument("--gt-poses", type=Path, help="ground-truth pose folder (with --results)")
-    p.add_argument("--no-progress", action="store_true", help="no progress bars")
-    p.set_defaults(handler=_eval_command)
-    s = sub.add_parser("sweep", help="the data-scale study", description="Train on nested fractions of the training pairs and evaluate each.")
-    s.add_argument("--config", default=None, help="config file or built-in name")
-    s.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE", help="override a config value (repeatable)")
-    s.add_argument("--fractions", nargs="+", type=float, required=True, help="e.g. 0.2 0.4 0.6 0.8 1.0")
-    s.add_argument("--out", type=Path, default=Path("runs/sweep"), help="sweep folder (default runs/sweep)")
-    s.add_argument("--no-progress", action="store_true", help="no progress bars")
-    s.set_defaults(handler=_sweep_command)
-
-
-def _eval_command(args: argparse.Namespace) -> None:
-    if args.results:
-        if not args.gt_poses or args.run_dir:
-            raise FileNotFoundError("--results needs --gt-poses (and no RUN_DIR)")
-        out = args.out or args.results / "eval"
-        res = score_results(args.results, args.gt_poses, sequences=args.sequences, out=out)
-    else:
-        if not args.run_dir:
-            raise FileNotFoundError("give a RUN_DIR, or --results DIR --gt-poses DIR")
-        out = args.out or args.run_dir / "eval"
-        step = args.step if args.step in ("best", "latest") else int(args.step)
-        res = evaluate_run(args.run_dir, data_root=args.data, cache_dir=args.cache, sequences=args.sequences, out=out, step=step,
-                           classical=not args.no_classical, progress=not args.no_progress)
-    overall = res["kitti"]["all"]
-    print(f"t_rel {overall['t_rel']:.2f} %  r_rel {overall['r_rel']:.2f} deg/100 m over {overall['segments']} segments")
-    print(f"report: {out / 'report.md'}  figures: {out / 'figures'}  metrics: {out / 'metrics.json'}")
-
-
-def _sweep_command(args: argparse.Namespace) -> None:
-    from vocal_jax.train import train_and_evaluate
-
-    rows = []
-    for fraction in sorted(args.fractions):
-        config = load_config(args.config)
-        apply_overrides(config, [*args.overrides, f"data.train_fraction={fraction}"])
-        resolve_paths(config)
-        run_dir = args.out / f"fraction_{fraction:g}"
-        train_and_evaluate(config, run_dir, progress=not args.no_progress)
-        res = evaluate_run(run_dir, classical=False, progress=not args.no_progress)
-        rows.append((fraction, res))
-    report.write_sweep(args.out, rows)
-    print(f"sweep: {args.out / 'sweep.md'}  figure: {args.out / 'sweep.png'}")

@@ -1,6 +1,6 @@
 """Optical flow: Farneback between consecutive frames, the 224×224 window, the noise view.
 
-SPEC §3: OpenCV Gunnar–Farneback with the paper's values, two channels (dx, dy) in pixels of
+docs/conventions.md §3: OpenCV Gunnar–Farneback with the paper's values, two channels (dx, dy) in pixels of
 the source image; then the centre 224×224 window (top-left at row (H − 224) // 2, column
 (W − 224) // 2), or a resize that scales the vectors with the image. The second view for the
 contrastive loss is the flow plus N(0, σ²) noise in the units the network sees, drawn on device.
@@ -14,17 +14,18 @@ from typing import TYPE_CHECKING, Literal
 import cv2
 import numpy as np
 
+from vocal_jax.paper import AUGMENT_SIGMA, CROP_SIZE
+
 if TYPE_CHECKING:
     import jax
 
-CROP_SIZE = 224
-AUGMENT_SIGMA = 0.05
 FlowMode = Literal["crop", "resize", "crop_resize"]
+FLOW_MODES: tuple[str, ...] = ("crop", "resize", "crop_resize")
 
 
 @dataclasses.dataclass(frozen=True)
 class FarnebackParams:
-    """``cv2.calcOpticalFlowFarneback`` settings; the defaults are SPEC §3 (the paper's)."""
+    """``cv2.calcOpticalFlowFarneback`` settings; the defaults are the paper's (docs/conventions.md §3)."""
 
     pyr_scale: float = 0.5
     levels: int = 3
@@ -40,7 +41,7 @@ class FlowWindow:
     """How full-resolution flow becomes the network input.
 
     Attributes:
-      mode: ``"crop"``: the centre ``crop``×``crop`` window (SPEC default); ``"resize"``: the whole
+      mode: ``"crop"``: the centre ``crop``×``crop`` window (the default); ``"resize"``: the whole
         flow field resized to ``size``×``size`` (vectors scaled by the resize factors);
         ``"crop_resize"``: the centre crop, then resized to ``size`` (small CPU models).
       crop: side of the centre window in source pixels.
@@ -52,7 +53,7 @@ class FlowWindow:
     size: int = CROP_SIZE
 
     def __post_init__(self) -> None:
-        if self.mode not in ("crop", "resize", "crop_resize"):
+        if self.mode not in FLOW_MODES:
             raise ValueError(f"flow mode must be 'crop', 'resize' or 'crop_resize'; got {self.mode!r}")
         if self.mode == "crop" and self.size != self.crop:
             raise ValueError(f"in 'crop' mode the output size ({self.size}) must equal the crop ({self.crop})")
@@ -66,7 +67,7 @@ def farneback(prev: np.ndarray, nxt: np.ndarray, params: FarnebackParams = Farne
     Args:
       prev: (H, W) uint8 grey frame i.
       nxt: (H, W) uint8 grey frame i+1.
-      params: the Farneback settings (SPEC §3 by default).
+      params: the Farneback settings (the paper's by default).
 
     Returns:
       (H, W, 2) float32 flow (dx, dy) in pixels: pixel (u, v) of ``prev`` moves to
@@ -85,7 +86,7 @@ def farneback(prev: np.ndarray, nxt: np.ndarray, params: FarnebackParams = Farne
 
 
 def center_crop(flow: np.ndarray, size: int = CROP_SIZE) -> np.ndarray:
-    """The centre ``size``×``size`` window of an (H, W, C) field (SPEC §3's anchor).
+    """The centre ``size``×``size`` window of an (H, W, C) field (docs/conventions.md §3's anchor).
 
     Raises:
       ValueError: when the field is smaller than the window.
@@ -130,7 +131,7 @@ def augment(key: jax.Array, flow: jax.Array, sigma: float = AUGMENT_SIGMA) -> ja
     Args:
       key: a PRNG key.
       flow: (..., H, W, 2) flow in the units the network sees.
-      sigma: the noise standard deviation (SPEC §3: 0.05).
+      sigma: the noise standard deviation (the paper's 0.05, docs/conventions.md §3).
 
     Returns:
       An array of the same shape and dtype.

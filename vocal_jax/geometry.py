@@ -1,4 +1,4 @@
-"""The 6-DoF camera-state convention of SPEC §2 and the SE(3) helpers built on it.
+"""The 6-DoF camera-state convention (docs/conventions.md §2) and the SE(3) helpers built on it.
 
 A pose is a 4×4 world-from-camera matrix ``T_w←c`` (KITTI: world = camera 0; camera frame x
 right, y down, z forward). The label of the pair (i, i+1) is the relative motion
@@ -138,7 +138,7 @@ def relative_motions(poses: np.ndarray) -> np.ndarray:
 
 
 def relative_6dof(poses: np.ndarray) -> np.ndarray:
-    """The labels of SPEC §2: six numbers per consecutive pair.
+    """The labels (docs/conventions.md §2): six numbers per consecutive pair.
 
     Args:
       poses: (n, 4, 4) world-from-camera poses.

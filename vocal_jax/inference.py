@@ -1,6 +1,6 @@
 """Inference with the stacked model: features and predictions for many pairs, on all devices.
 
-Used by the periodic validation in :mod:`vocal_jax.train` and by ``vocal-jax eval``.
+Used by the periodic validation in :mod:`vocal_jax.loop` and by ``vocal-jax eval``.
 Predictions come out standardised (the units the heads were trained in); :func:`to_metric`
 maps them back with the training split's label statistics before any pose is made.
 """
@@ -16,24 +16,26 @@ from jax.sharding import Mesh
 from jax.sharding import PartitionSpec as P
 
 from vocal_jax.data.pipeline import Batch
-from vocal_jax.models import VocalHead, apply_heads, compiler_options
+from vocal_jax.lowering import Kernels
+from vocal_jax.models import VocalHead, apply_heads
 from vocal_jax.parallel import DATA_AXIS, global_batch, to_host
 
 Predict = Callable[[Any, jax.Array], tuple[jax.Array, jax.Array]]
 
 
-def make_predict(mesh: Mesh, model: VocalHead) -> Predict:
+def make_predict(mesh: Mesh, model: VocalHead, *, kernels: Kernels) -> Predict:
     """Jitted ``(variables, flow (B, S, S, 2)) → (features (6, B, D), predictions (6, B))``.
 
-    Batch norm uses the running averages; ``flow`` is sharded along the batch over ``mesh``.
+    Batch norm uses the running averages; ``flow`` is sharded along the batch over ``mesh``;
+    ``kernels`` gives the head strategy and compiler options.
     """
 
     def local(variables: Any, flow: jax.Array) -> tuple[jax.Array, jax.Array]:
-        f, p, _ = apply_heads(model, variables, flow, train=False)
+        f, p, _ = apply_heads(model, variables, flow, train=False, strategy=kernels.strategy)
         return f, p
 
     sharded = jax.shard_map(local, mesh=mesh, in_specs=(P(), P(DATA_AXIS)), out_specs=(P(None, DATA_AXIS), P(None, DATA_AXIS)))
-    return jax.jit(sharded, compiler_options=compiler_options(model.lowering))
+    return jax.jit(sharded, compiler_options=kernels.compiler_options)
 
 
 def predict_rows(

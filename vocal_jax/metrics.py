@@ -1,6 +1,6 @@
 """Evaluation metrics: KITTI drift exactly as the official devkit computes it, ATE/RPE, rankings.
 
-KITTI drift (SPEC §6; the devkit's ``evaluate_odometry.cpp``, reproduced step by step):
+KITTI drift (docs/conventions.md §6; the devkit's ``evaluate_odometry.cpp``, reproduced step by step):
 
 1. ``dist[i]``: cumulative length of the *ground-truth* path, ``Σ_{k≤i} ‖t_k − t_{k−1}‖``.
 2. Start frames ``0, 10, 20, …`` (every ``step``-th frame); segment lengths 100, 200, …, 800 m.
@@ -364,7 +364,7 @@ def fit_principal_direction(train_features: np.ndarray, train_values: np.ndarray
     """First principal component of one head's training features, signed by the labels.
 
     The sign makes the training Spearman correlation between the projection and the DoF value
-    positive (SPEC §6). Where that correlation is undefined or 0 (constant labels or features),
+    positive (docs/conventions.md §7). Where that correlation is undefined or 0 (constant labels or features),
     the sign instead makes the component's largest-magnitude entry positive.
 
     Args:

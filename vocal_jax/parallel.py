@@ -68,6 +68,18 @@ def replicated(mesh: Mesh) -> NamedSharding:
     return NamedSharding(mesh, P())
 
 
+def sync_processes(name: str) -> None:
+    """Wait until every process reaches the barrier ``name`` (a no-op on one process).
+
+    Multi-host runs need it where the primary process prepares data for all, and at the end,
+    where a process that exits early fails the cluster's shutdown.
+    """
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        multihost_utils.sync_global_devices(name)
+
+
 def to_host(x: jax.Array) -> np.ndarray:
     """A (possibly multi-process) array as a numpy array on this host."""
     if isinstance(x, jax.Array) and not x.is_fully_addressable:

@@ -1,4 +1,4 @@
-"""The Rank-N-Contrast (RNC) and SupRNC losses of SPEC §5, exact and vectorised.
+"""The Rank-N-Contrast (RNC) and SupRNC losses (docs/conventions.md §5), exact and vectorised.
 
 For n features f_i with labels y_i, s_ij = sim(f_i, f_j) / τ and d_ij = dist(y_i, y_j):
 
@@ -39,8 +39,11 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-DEFAULT_TEMPERATURE = 2.0  # τ of SPEC §5
-DEFAULT_L1_WEIGHT = 2.0  # λ of SPEC §5
+from vocal_jax import paper
+
+# The paper's τ and λ (docs/conventions.md §5), the defaults of both losses.
+DEFAULT_TEMPERATURE = paper.TEMPERATURE
+DEFAULT_L1_WEIGHT = paper.L1_WEIGHT
 LABEL_DISTANCES: tuple[str, ...] = ("l1", "l2")
 FEATURE_SIMILARITIES: tuple[str, ...] = ("l2", "cosine")
 # n² memory: each (n, n) float32 array is 4 GiB at this n (the radix digit · 2^b + position
@@ -65,7 +68,7 @@ def rnc_loss(
     feature_similarity: FeatureSimilarity = "l2",
     where: jax.Array | None = None,
 ) -> jax.Array:
-    r"""The Rank-N-Contrast loss (SPEC §5; Zha et al., NeurIPS 2023).
+    r"""The Rank-N-Contrast loss (docs/conventions.md §5; Zha et al., NeurIPS 2023).
 
     .. math::
         l = \frac{1}{n(n-1)} \sum_i \sum_{j \ne i}
@@ -120,7 +123,7 @@ def sup_rnc_loss(
     feature_similarity: FeatureSimilarity = "l2",
     where: jax.Array | None = None,
 ) -> jax.Array:
-    r"""L_SupRNC = l_RNC + λ · mean |ŷ − y| (SPEC §5; Zha et al., NeurIPS 2023).
+    r"""L_SupRNC = l_RNC + λ · mean |ŷ − y| (docs/conventions.md §5; Zha et al., NeurIPS 2023).
 
     Args:
       features: (n, d) or (b, 2, d), as in :func:`rnc_loss`.
@@ -135,7 +138,7 @@ def sup_rnc_loss(
         valid rows' entries (0 when none is valid).
 
     Returns:
-      The scalar loss.
+      The scalar loss; :func:`sup_rnc_terms` gives its two terms too.
 
     >>> import jax, jax.numpy as jnp
     >>> f = jnp.array([[0.0], [1.0], [3.0]])
@@ -144,6 +147,32 @@ def sup_rnc_loss(
     >>> round(float(loss), 6)
     1.210236
     """
+    return sup_rnc_terms(
+        features, predictions, labels, temperature=temperature, weight=weight,
+        label_distance=label_distance, feature_similarity=feature_similarity, where=where,
+    )["loss"]
+
+
+def sup_rnc_terms(
+    features: jax.Array,
+    predictions: jax.Array,
+    labels: jax.Array,
+    *,
+    temperature: float | jax.Array = DEFAULT_TEMPERATURE,
+    weight: float | jax.Array = DEFAULT_L1_WEIGHT,
+    label_distance: LabelDistance = "l1",
+    feature_similarity: FeatureSimilarity = "l2",
+    where: jax.Array | None = None,
+) -> dict[str, jax.Array]:
+    """:func:`sup_rnc_loss` and its two terms, for logging: ``{"rnc", "l1", "loss"}``.
+
+    Arguments as in :func:`sup_rnc_loss`; ``loss = rnc + weight · l1``, each a scalar.
+
+    >>> import jax.numpy as jnp
+    >>> t = sup_rnc_terms(jnp.array([[0.0], [1.0], [3.0]]), jnp.array([0.5, 1.5, 3.5]), jnp.array([0.0, 1.0, 3.0]))
+    >>> [round(float(t[k]), 6) for k in ("rnc", "l1", "loss")]
+    [0.210236, 0.5, 1.210236]
+    """
     feats, labs, valid = _flatten_layout(features, labels, where, name="sup_rnc_loss")
     _check_options(temperature, label_distance, feature_similarity, name="sup_rnc_loss")
     preds = _flatten_predictions(jnp.asarray(predictions), jnp.asarray(features).ndim, labs.shape)
@@ -151,7 +180,8 @@ def sup_rnc_loss(
         feats, labs, valid, jnp.asarray(temperature),
         label_distance=label_distance, feature_similarity=feature_similarity,
     )
-    return rnc + jnp.asarray(weight) * _masked_l1(preds, labs, valid)
+    l1 = _masked_l1(preds, labs, valid)
+    return {"rnc": rnc, "l1": l1, "loss": rnc + jnp.asarray(weight) * l1}
 
 
 def _check_options(temperature: object, label_distance: str, feature_similarity: str, *, name: str) -> None:

@@ -120,11 +120,6 @@ def restore(manager: ocp.CheckpointManager, step: int, abstract_state: Any) -> t
     return out["state"], out["loader"], out["meta"]
 
 
-def restore_meta(manager: ocp.CheckpointManager, step: int) -> dict:
-    """Only the JSON metadata of a checkpoint (label statistics, config)."""
-    return manager.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
-
-
 def choose_step(manager: ocp.CheckpointManager, which: str | int = "best") -> int:
     """``"best"`` (lowest validation loss; the latest if none was validated), ``"latest"``, or a step."""
     steps = manager.all_steps()

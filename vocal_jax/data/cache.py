@@ -5,7 +5,7 @@ Layout, one folder per sequence::
     CACHE/NN/manifest.json   parameters + source fingerprints; written last, so its presence
                              means the folder is complete
     CACHE/NN/flows.npy       (n−1, S, S, 2) float16, memory-mapped on load
-    CACHE/NN/labels.npy      (n−1, 6) float64, SPEC §2 order x, y, z, roll, pitch, yaw
+    CACHE/NN/labels.npy      (n−1, 6) float64, in the order of docs/conventions.md §2: x, y, z, roll, pitch, yaw
     CACHE/NN/.work-<key>/    chunk files while a preparation is running
 
 Every file is written to a temporary name and renamed, so a run killed at any moment (even by
@@ -28,11 +28,11 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from tqdm.auto import tqdm
 
 from vocal_jax import geometry
 from vocal_jax.data import kitti
 from vocal_jax.flow import FarnebackParams, FlowWindow, pair_flow
+from vocal_jax.progress import bar as progress_bar
 
 CACHE_VERSION = 1
 FLOW_DTYPE = np.float16
@@ -126,7 +126,7 @@ def prepare(
       data_root: KITTI-layout root.
       cache_dir: where the cache lives.
       sequences: names such as ``["00", "02"]``.
-      spec: the network window (crop / resize) of SPEC §3.
+      spec: the network window (crop / resize) (docs/conventions.md §3).
       params: the Farneback settings.
       workers: worker processes (1 computes in this process).
       chunk: pairs per work item.
@@ -156,7 +156,7 @@ def prepare(
                 jobs.append((seq.name, [str(p) for p in seq.images[start : stop + 1]], str(out)))
     total = sum(len(seq) - 1 for seq, _ in todo)
     done_already = total - sum(len(images) - 1 for _, images, _ in jobs)
-    with tqdm(total=total, initial=done_already, unit="pair", desc="flow", disable=not progress or not total) as bar:
+    with progress_bar(total=total, initial=done_already, unit="pair", desc="flow", enabled=progress and bool(total)) as bar:
         for pairs in _run_jobs(jobs, spec, params, workers):
             bar.update(pairs)
     for seq, manifest in todo:
@@ -227,7 +227,7 @@ def load_sequence(cache_dir: str | os.PathLike, name: str) -> tuple[np.ndarray, 
 
     Returns:
       ``(flows, labels)``: flows (n−1, S, S, 2) float16, memory-mapped read-only; labels
-      (n−1, 6) float64 in SPEC §2 order.
+      (n−1, 6) float64 in the order of docs/conventions.md §2.
 
     Raises:
       CacheError: when the sequence has no complete cache or its files disagree.

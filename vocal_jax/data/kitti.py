@@ -1,6 +1,6 @@
 """KITTI odometry layout: read, write and validate it before any work is done.
 
-Layout (SPEC §1)::
+Layout (docs/conventions.md §1)::
 
     ROOT/sequences/NN/image_0/000000.png …   grey left camera (image_2: colour left)
     ROOT/sequences/NN/calib.txt              P0: … P3: (3×4, row-major), Tr: (3×4)

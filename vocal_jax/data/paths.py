@@ -5,7 +5,7 @@ speed follows a target with limited acceleration and braking, the curvature foll
 through a steering lag, and the target comes from a shuffled deck of manoeuvres so that every
 minute or so of driving holds cruising, gentle curves, turns of both signs and a stop. The
 road has gentle grades; the camera nods with braking and acceleration, banks a little in turns
-and carries small smooth suspension jitter. The labels (SPEC §2) then look like driving:
+and carries small smooth suspension jitter. The labels (docs/conventions.md §2) then look like driving:
 ``z`` 0–1.5 m/frame, ``pitch`` (heading change) up to about ±0.09 rad/frame, ``x``/``y`` a few
 centimetres, ``roll``/``yaw`` about 1e-3 rad.
 

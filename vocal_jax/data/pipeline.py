@@ -30,6 +30,8 @@ from vocal_jax.data.cache import load_sequence
 # The nested subsets of the data-scale study are drawn with this fixed seed, independent of
 # the training seed, so that fraction 0.4 contains fraction 0.2 in every experiment.
 FRACTION_SEED = 20260
+# Below this a DoF's spread is treated as zero (tiny data sets) rather than divided by.
+LABEL_STD_FLOOR = 1e-6
 Batch = dict[str, np.ndarray]
 
 
@@ -42,6 +44,29 @@ def nested_subset(n: int, fraction: float, *, seed: int = FRACTION_SEED) -> np.n
         raise ValueError(f"train_fraction must be in (0, 1]; got {fraction}")
     order = np.random.default_rng(seed).permutation(n)
     return np.sort(order[: math.ceil(fraction * n)])
+
+
+def spread_indices(n: int, k: int) -> np.ndarray:
+    """k distinct indices evenly spread over range(n), in order (all of them when k >= n).
+
+    >>> spread_indices(10, 4)
+    array([0, 3, 6, 9])
+    """
+    return np.arange(n) if k >= n else np.unique(np.linspace(0, n - 1, k).round().astype(np.int64))
+
+
+def label_statistics(cache_dir: str | os.PathLike, sequences: Sequence[str], fraction: float) -> tuple[np.ndarray, np.ndarray]:
+    """Per-DoF mean and std of the training pairs (the nested subset the loader reads).
+
+    The labels are standardised with these (docs/conventions.md §5); a DoF that never varies
+    (possible on tiny data) gets the floor :data:`LABEL_STD_FLOOR` instead of a zero std.
+
+    Returns:
+      ``(mean (6,), std (6,))`` float64.
+    """
+    labels = np.concatenate([load_sequence(cache_dir, n)[1] for n in sequences])
+    labels = labels[nested_subset(len(labels), fraction)]
+    return labels.mean(axis=0), np.maximum(labels.std(axis=0), LABEL_STD_FLOOR)
 
 
 @dataclasses.dataclass

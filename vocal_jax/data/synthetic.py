@@ -16,12 +16,12 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
 
 from vocal_jax.data import kitti
 from vocal_jax.data.paths import car_path
 from vocal_jax.data.render import render
 from vocal_jax.data.scene import build_world, check_poses
+from vocal_jax.progress import bar as progress_bar
 
 KITTI_SIZE = (1241, 376)
 """KITTI odometry's image size (width, height)."""
@@ -113,7 +113,7 @@ def synthesize(
         kitti.write_times(seq / "times.txt", len(path))
         kitti.write_poses(root / "poses" / f"{name}.txt", path)
         _remove_stale(seq, len(path))
-        for i in tqdm(range(len(path)), desc=f"synth {name}", unit="frame", disable=not progress):
+        for i in progress_bar(range(len(path)), desc=f"synth {name}", unit="frame", enabled=progress):
             image, z = render(world, path[i], k, size)
             kitti.write_image(seq / "image_0" / f"{i:06d}.png", image)
             if depth:

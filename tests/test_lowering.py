@@ -1,4 +1,4 @@
-"""The CPU lowering of the model: same parameters, same numbers as XLA's own convolutions."""
+"""The backend kernels: the CPU lowering gives the same parameters and numbers as XLA's own."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from jax import lax
 
-from vocal_jax import models
+from vocal_jax import lowering, models
 
 DN = ("NHWC", "HWIO", "NHWC")
 
@@ -27,7 +27,7 @@ def test_patches_conv_equals_xla_convolution_and_its_gradients(shape, kernel, st
     x = jax.random.normal(jax.random.key(0), shape)
     w = jax.random.normal(jax.random.key(1), kernel)
     ref = lambda x, w: lax.conv_general_dilated(x, w, strides, padding, dimension_numbers=DN)
-    ours = lambda x, w: models.patches_conv(x, w, strides, padding)
+    ours = lambda x, w: lowering.patches_conv(x, w, strides, padding)
     np.testing.assert_allclose(ours(x, w), ref(x, w), rtol=1e-5, atol=1e-5)
     loss = lambda f: lambda x, w: jnp.sum(jnp.sin(f(x, w)))
     for g_ours, g_ref in zip(jax.grad(loss(ours), (0, 1))(x, w), jax.grad(loss(ref), (0, 1))(x, w)):
@@ -38,7 +38,8 @@ def test_max_pool_equals_flax_max_pool_with_ties_in_the_gradient():
     # Integers: many equal maxima in a window, so the tie rule of the gradient is exercised.
     x = jnp.floor(jax.random.uniform(jax.random.key(0), (2, 9, 8, 3)) * 4)
     ref = lambda x: nn.max_pool(x, (3, 3), strides=(2, 2), padding="SAME")
-    ours = lambda x: models.max_pool(x, (3, 3), (2, 2))
+    ours = lambda x: lowering.max_pool(x, (3, 3), (2, 2))
+    np.testing.assert_array_equal(lowering.xla_max_pool(x, (3, 3), (2, 2)), ref(x))
     np.testing.assert_array_equal(ours(x), ref(x))
     g = jax.random.normal(jax.random.key(1), ref(x).shape)
     # Overlapping windows add their gradients in another order: equal up to float rounding; a
@@ -48,8 +49,8 @@ def test_max_pool_equals_flax_max_pool_with_ties_in_the_gradient():
 
 def test_cpu_lowering_and_compiler_options_keep_the_numbers():
     """A 64×64 input puts the last stage at 2×2 (the patch-matrix path) and runs the max-pool."""
-    cpu = models.VocalHead(width=4, decoder=(8, 4), lowering="cpu")
-    xla = cpu.clone(lowering="xla")
+    cpu = models.VocalHead(width=4, decoder=(8, 4), conv=lowering.CPU.conv, pool=lowering.CPU.pool)
+    xla = models.VocalHead(width=4, decoder=(8, 4), conv=lowering.XLA.conv, pool=lowering.XLA.pool)
     variables = jax.jit(lambda k: cpu.init(k, jnp.zeros((1, 64, 64, 2)), train=False))(jax.random.key(0))
     assert jax.tree.structure(variables) == jax.tree.structure(jax.eval_shape(lambda k: xla.init(k, jnp.zeros((1, 64, 64, 2)), train=False), jax.random.key(0)))
     x = jax.random.normal(jax.random.key(1), (4, 64, 64, 2))
@@ -60,9 +61,10 @@ def test_cpu_lowering_and_compiler_options_keep_the_numbers():
             return jnp.sum(feat**2) + jnp.sum(pred)
         return f
 
-    assert models.compiler_options("cpu") == {"xla_cpu_experimental_ynn_fusion_type": models.CPU_YNN_FUSIONS}
-    assert models.compiler_options("xla") is None
-    ours = jax.jit(jax.value_and_grad(loss(cpu)), compiler_options=models.compiler_options("cpu"))(variables["params"])
+    assert lowering.CPU.compiler_options == {"xla_cpu_experimental_ynn_fusion_type": lowering.CPU_YNN_FUSIONS}
+    assert lowering.XLA.compiler_options is None
+    assert lowering.for_backend("cpu") is lowering.CPU and lowering.for_backend("gpu") is lowering.XLA
+    ours = jax.jit(jax.value_and_grad(loss(cpu)), compiler_options=lowering.CPU.compiler_options)(variables["params"])
     ref = jax.jit(jax.value_and_grad(loss(xla)))(variables["params"])
     for a, b in zip(jax.tree_util.tree_leaves(ours), jax.tree_util.tree_leaves(ref)):
         np.testing.assert_allclose(a, b, rtol=2e-4, atol=2e-4)
@@ -70,4 +72,6 @@ def test_cpu_lowering_and_compiler_options_keep_the_numbers():
 
 def test_unknown_lowering_is_refused():
     with pytest.raises(ValueError, match="lowering must be"):
-        models.conv_general("gpu")
+        lowering.conv_general("gpu")
+    with pytest.raises(ValueError, match="lowering must be"):
+        lowering.by_name("tpu")

@@ -1,0 +1,220 @@
+"""The training run: data, state, the step loop, validation, checkpoints and logs.
+
+:func:`train_and_evaluate` is the one entry point (``vocal-jax train``): it reads the config
+once, at its top, and hands plain values to everything below. The step itself is the pure
+function of :mod:`vocal_jax.train`; the run folder is :mod:`vocal_jax.workdir`.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from functools import partial
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+import optax
+import orbax.checkpoint as ocp
+from jax.sharding import Mesh
+
+from vocal_jax import DOF_NAMES, lowering, metrics
+from vocal_jax.config import parse_size, to_json, validate
+from vocal_jax.data import cache, pipeline
+from vocal_jax.flow import FlowWindow
+from vocal_jax.inference import Predict, make_predict, predict_rows, to_metric
+from vocal_jax.parallel import global_batch, make_mesh, sync_processes
+from vocal_jax.progress import bar as progress_bar
+from vocal_jax.state import build_model, create_train_state
+from vocal_jax.train import head_losses, make_train_step
+from vocal_jax.workdir import BEST_METRIC, MetricsLog, abstract_like, make_manager, prepare_run_dir, restore, save
+
+
+class NonFiniteError(FloatingPointError):
+    """Training produced a non-finite loss or gradient; the last good checkpoint is kept."""
+
+
+def validate_model(
+    predict: Predict,
+    variables: Any,
+    mesh: Mesh,
+    *,
+    fit: Callable[[], Any],
+    val: Callable[[], Any],
+    label_mean: np.ndarray,
+    label_std: np.ndarray,
+    temperature: float,
+    weight: float,
+    sigma: float,
+    seed: int,
+) -> dict[str, float]:
+    """Validation on held-out pairs: SupRNC, mean |error| per DoF, PC-1 Spearman per DoF.
+
+    The loss uses the training loss's two views (noise seeded, so it is comparable across
+    steps) over all validation pairs at once. The first principal component is fitted on
+    training pairs' features (docs/conventions.md §7). ``mae_mean/…`` is the error of always
+    predicting the training mean, the bar a model must clear.
+    """
+    fitted = predict_rows(predict, variables, mesh, fit())
+    rows = predict_rows(predict, variables, mesh, val(), noise=(seed, sigma))
+    labels = rows["labels"]
+    std_labels = (labels - label_mean) / label_std
+    losses = head_losses(
+        np.concatenate([rows["features"], rows["view_features"]], axis=1),
+        np.concatenate([rows["predictions"], rows["view_predictions"]], axis=1),
+        np.concatenate([std_labels, std_labels]).astype(np.float32),
+        temperature=temperature,
+        weight=weight,
+    )
+    error = np.abs(to_metric(rows["predictions"], label_mean, label_std) - labels)
+    out = {"val_loss": float(jnp.sum(losses["loss"]))}
+    for h, name in enumerate(DOF_NAMES):
+        mean, direction = metrics.fit_principal_direction(fitted["features"][h], fitted["labels"][:, h])
+        out[f"val/loss/{name}"] = float(losses["loss"][h])
+        out[f"val/mae/{name}"] = float(error[:, h].mean())
+        out[f"val/mae_mean/{name}"] = float(np.abs(labels[:, h] - label_mean[h]).mean())
+        out[f"val/spearman/{name}"] = metrics.rank_correlations(rows["features"][h], labels[:, h], mean, direction)["spearman"]
+    return out
+
+
+class StepMetrics:
+    """Reads each step's metrics one step late, so the host never waits for the device.
+
+    :meth:`push` hands over step k's (still running) metrics and settles step k−1's: stops the
+    run on a non-finite step, logs every ``log_every`` steps, and updates the progress bar.
+    """
+
+    def __init__(
+        self, *, log: MetricsLog, bar: Any, manager: ocp.CheckpointManager, workdir: Path,
+        steps: int, log_every: int, batch_size: int, schedule: optax.Schedule,
+    ) -> None:
+        self.log, self.bar, self.manager, self.workdir = log, bar, manager, workdir
+        self.steps, self.log_every, self.batch_size, self.schedule = steps, log_every, batch_size, schedule
+        self.pending: tuple[int, dict] | None = None
+        self.last: dict[str, Any] = {}
+
+    def push(self, step: int, step_metrics: dict) -> None:
+        """Settle the previous step, then hold ``step``'s metrics until the next call."""
+        self.settle()
+        self.pending = (step, step_metrics)
+
+    def settle(self) -> None:
+        """Read and act on the held metrics, if any (waits for that step to finish)."""
+        if self.pending is None:
+            return
+        done, m = self.pending
+        self.pending = None
+        m = jax.device_get(m)
+        if not bool(m["finite"]):
+            self.manager.wait_until_finished()
+            bad = [DOF_NAMES[h] for h in range(len(DOF_NAMES)) if not (np.isfinite(m["head_loss"][h]) and np.isfinite(m["grad_norm"][h]))]
+            raise NonFiniteError(
+                f"step {done}: non-finite loss or gradient in head(s) {', '.join(bad)}; training stopped, "
+                f"the last good checkpoint (step {self.manager.latest_step()}) is kept in {self.workdir / 'checkpoints'}"
+            )
+        if done % self.log_every == 0 or done == self.steps:
+            rate = self.bar.format_dict.get("rate")
+            self.last = self.log.train(done, m, rate=rate, batch_size=self.batch_size, lr=float(self.schedule(done)))
+            samples = f"{rate * self.batch_size:.0f} samples/s " if rate else ""
+            self.bar.set_postfix_str(samples + " ".join(f"{k}={m['head_loss'][h]:.3f}" for h, k in enumerate(DOF_NAMES)), refresh=False)
+
+
+def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | Path, *, restart: bool = False, progress: bool = True) -> dict[str, Any]:
+    """Train VOCAL as ``config`` says, in the run folder ``workdir``; resume if it holds a run.
+
+    The config is read here, once (and by :func:`vocal_jax.state.build_model`); everything
+    below receives plain values.
+
+    Returns:
+      The last logged training metrics and the last validation metrics.
+
+    Raises:
+      ConfigError: invalid config (before anything is computed or compiled).
+      RunDirError: ``workdir`` holds a run of another config.
+      NonFiniteError: a non-finite loss or gradient (naming the step and the head).
+    """
+    mesh = make_mesh()
+    validate(config, device_count=mesh.size)
+    workdir, primary = Path(workdir), jax.process_index() == 0
+    seed = int(config.seed)
+    root, cache_dir = Path(config.data.root).expanduser(), Path(config.data.cache).expanduser()
+    train_names, val_names = tuple(config.data.train_sequences), tuple(config.data.val_sequences)
+    fraction = float(config.data.train_fraction)
+    spec = FlowWindow(config.data.flow_mode, config.data.crop, config.model.input_size)
+    synth = config.data.synthetic
+    synthetic = cache.SynthOptions(synth.frames, parse_size(synth.size), synth.seed) if synth.enabled else None
+    steps, batch_size, log_every = config.train.steps, config.train.batch_size, config.train.log_every
+    checkpoint_every, eval_every = config.train.checkpoint_every, config.train.eval_every
+    temperature, weight, sigma = config.loss.temperature, config.loss.weight, config.loss.augment_sigma
+    eval_batch, fit_pairs, val_pairs = config.eval.batch_size, config.train.pca_fit_pairs, config.train.val_pairs
+    kernels = lowering.for_backend()
+    model, schedule, tx = build_model(config, kernels)
+    config_json = to_json(config)
+
+    all_names = tuple(dict.fromkeys(train_names + val_names + tuple(config.data.test_sequences)))
+    if primary:
+        cache.ensure_data(root, cache_dir, all_names, synthetic=synthetic, spec=spec, workers=config.data.prepare_workers, progress=progress)
+        resume = prepare_run_dir(workdir, config_json, restart=restart)
+    sync_processes("data")
+    if not primary:
+        resume = (workdir / "checkpoints").is_dir()
+    label_mean, label_std = pipeline.label_statistics(cache_dir, train_names, fraction)
+    dataset = pipeline.train_dataset(
+        cache_dir, train_names, batch_size=batch_size, seed=seed, fraction=fraction,
+        process_index=jax.process_index(), process_count=jax.process_count(),
+    )
+    state = create_train_state(jax.random.PRNGKey(seed), model, tx, input_size=spec.size, mesh=mesh)
+    manager = make_manager(workdir, keep=config.train.keep_checkpoints)
+    iterator = pipeline.train_iterator(dataset, workers=config.data.loader_workers)
+    start = 0
+    if resume and manager.latest_step() is not None:
+        start = manager.latest_step()
+        state, loader_state, _ = restore(manager, start, abstract_like(state))
+        iterator.set_state(loader_state)
+    log = MetricsLog(workdir, enabled=primary, start=start)
+    meta = {"label_mean": label_mean.tolist(), "label_std": label_std.tolist(), "config": json.loads(config_json), "dof": list(DOF_NAMES)}
+    step_fn = make_train_step(mesh, model, tx, kernels=kernels, temperature=temperature, weight=weight, sigma=sigma)
+    predict = make_predict(mesh, model, kernels=kernels)
+    fit_idx = pipeline.spread_indices(pipeline.sequence_length(cache_dir, train_names), fit_pairs)
+    fit = partial(pipeline.fixed_batches, cache_dir, train_names, fit_idx, batch_size=eval_batch)
+    val = None
+    if val_names:
+        val_idx = pipeline.spread_indices(pipeline.sequence_length(cache_dir, val_names), val_pairs)
+        val = partial(pipeline.fixed_batches, cache_dir, val_names, val_idx, batch_size=eval_batch)
+
+    bar = progress_bar(total=steps, initial=start, unit="step", desc="train", enabled=progress and primary)
+    pending = StepMetrics(log=log, bar=bar, manager=manager, workdir=workdir, steps=steps, log_every=log_every, batch_size=batch_size, schedule=schedule)
+    try:
+        for step in range(start, steps):
+            batch = next(iterator)
+            flow, label = global_batch(mesh, batch["flow"], ((batch["label"] - label_mean) / label_std).astype(np.float32))
+            state, step_metrics = step_fn(state, flow, label)
+            pending.push(step + 1, step_metrics)  # settles the previous step while this one runs
+            bar.update(1)
+            done = step + 1
+            evaluate_now = val is not None and (done % eval_every == 0 or done == steps)
+            if evaluate_now or done % checkpoint_every == 0 or done == steps:
+                pending.settle()
+                scores = None
+                if evaluate_now:
+                    variables = {"params": state.params, "batch_stats": state.batch_stats}
+                    scores = validate_model(
+                        predict, variables, mesh, fit=fit, val=val, label_mean=label_mean, label_std=label_std,
+                        temperature=temperature, weight=weight, sigma=sigma, seed=seed,
+                    )
+                    pending.last.update(log.validation(done, scores))
+                save(manager, done, state, loader=iterator.get_state(), meta={**meta, "step": done},
+                     metrics={BEST_METRIC: scores["val_loss"]} if scores else None)
+                log.plot()
+        pending.settle()
+    finally:
+        bar.close()
+        manager.wait_until_finished()
+        manager.close()
+        if hasattr(iterator, "close"):
+            iterator.close()
+    sync_processes("done")  # leave together: a process that exits early fails the cluster's shutdown
+    return pending.last
