@@ -33,6 +33,7 @@ import math
 import os
 import warnings
 from collections.abc import Iterable, Sequence
+from typing import Any
 
 import numpy as np
 from scipy import stats
@@ -212,22 +213,13 @@ def drift_summary(segments: SegmentErrors | Iterable[SegmentErrors], *, lengths:
     return out
 
 
-def kitti_drift(
-    gt_poses: np.ndarray,
-    est_poses: np.ndarray,
-    *,
-    step: int = DEVKIT_STEP,
-    lengths: Sequence[float] = DEVKIT_LENGTHS,
-    devkit_float32: bool = True,
-) -> dict:
+def kitti_drift(gt_poses: np.ndarray, est_poses: np.ndarray, **options: Any) -> dict:
     """KITTI t_rel (%) and r_rel (deg/100 m) of one sequence, as the official devkit.
 
     Args:
       gt_poses: (n, 4, 4) ground-truth poses.
       est_poses: (n, 4, 4) estimated poses, same n.
-      step: start-frame step (devkit: 10).
-      lengths: segment lengths in metres (devkit: 100 … 800).
-      devkit_float32: the devkit's float32 arithmetic (see :func:`segment_errors`).
+      **options: ``step``, ``lengths`` and ``devkit_float32``, as in :func:`segment_errors`.
 
     Returns:
       See :func:`drift_summary`; NaN figures with ``segments = 0`` for a path shorter than
@@ -246,8 +238,8 @@ def kitti_drift(
     10.1 %, not 10 %: a segment ends at the first frame *past* start + 100 m (here 101 m on),
     and the devkit divides the error by the nominal length.
     """
-    seg = segment_errors(gt_poses, est_poses, step=step, lengths=lengths, devkit_float32=devkit_float32)
-    return drift_summary(seg, lengths=lengths)
+    seg = segment_errors(gt_poses, est_poses, **options)
+    return drift_summary(seg, lengths=options.get("lengths", DEVKIT_LENGTHS))
 
 
 def read_pose_pair(gt_path: str | os.PathLike, est_path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:

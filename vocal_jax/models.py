@@ -60,38 +60,28 @@ class ResNet(nn.Module):
       stage_sizes: blocks per stage ([2, 2, 2, 2] for ResNet-18).
       width: channels of the first stage (64 in the paper); stage k has width·2^k.
       dtype: computation dtype (parameters stay float32).
-      bn_momentum: batch-norm running-average momentum.
-      bn_axis_name: mesh axis to average batch statistics over (None: local batch only).
       conv: the convolution module (``nn.Conv`` or a lowering's).
+      norm: the batch-norm module, its mode and momentum set (:class:`VocalHead` builds it).
       pool: the "SAME" max pool ``(x, window, strides) → y``.
     """
 
     stage_sizes: Sequence[int]
-    width: int = paper.WIDTH
-    dtype: Any = jnp.float32
-    bn_momentum: float = 0.9
-    bn_axis_name: str | None = None
-    conv: ModuleDef = nn.Conv
-    pool: Pool = xla_max_pool
+    width: int
+    dtype: Any
+    conv: ModuleDef
+    norm: ModuleDef
+    pool: Pool
 
     @nn.compact
-    def __call__(self, x: jax.Array, *, train: bool) -> jax.Array:
+    def __call__(self, x: jax.Array) -> jax.Array:
         conv = partial(self.conv, use_bias=False, dtype=self.dtype, padding="SAME")
-        norm = partial(
-            nn.BatchNorm,
-            use_running_average=not train,
-            momentum=self.bn_momentum,
-            epsilon=BN_EPSILON,
-            dtype=self.dtype,
-            axis_name=self.bn_axis_name if train else None,
-        )
         x = conv(self.width, (7, 7), (2, 2), padding=[(3, 3), (3, 3)], name="conv_init")(x.astype(self.dtype))
-        x = nn.relu(norm(name="bn_init")(x))
+        x = nn.relu(self.norm(name="bn_init")(x))
         x = self.pool(x, (3, 3), (2, 2))
         for i, blocks in enumerate(self.stage_sizes):
             for j in range(blocks):
                 strides = (2, 2) if i > 0 and j == 0 else (1, 1)
-                x = BasicBlock(self.width * 2**i, conv=conv, norm=norm, strides=strides)(x)
+                x = BasicBlock(self.width * 2**i, conv=conv, norm=self.norm, strides=strides)(x)
         return jnp.mean(x, axis=(1, 2))
 
 
@@ -111,8 +101,16 @@ class Decoder(nn.Module):
 class VocalHead(nn.Module):
     """One degree of freedom: encoder features and the decoder's prediction.
 
-    ``dtype`` is the computation dtype (bfloat16: mixed precision, parameters stay float32);
-    ``bn_momentum``, ``bn_axis_name``, ``conv`` and ``pool`` as in :class:`ResNet`.
+    Attributes:
+      width: channels of the encoder's first stage (64 in the paper).
+      stage_sizes: encoder blocks per stage (ResNet-18: [2, 2, 2, 2]).
+      decoder: the decoder's hidden layers.
+      dtype: computation dtype (bfloat16: mixed precision, parameters stay float32).
+      bn_momentum: batch-norm running-average momentum.
+      bn_axis_name: mesh axis to average batch statistics over in training (None: the local
+        batch only); set by the training step that owns the mesh.
+      conv: the convolution module (default ``nn.Conv``; :mod:`vocal_jax.lowering` has others).
+      pool: the "SAME" max pool (default XLA's).
 
     Returns:
       ``(features (B, 8·width) float32, prediction (B,) float32)``.
@@ -134,10 +132,15 @@ class VocalHead(nn.Module):
 
     @nn.compact
     def __call__(self, x: jax.Array, *, train: bool) -> tuple[jax.Array, jax.Array]:
-        f = ResNet(
-            self.stage_sizes, self.width, self.dtype, bn_momentum=self.bn_momentum, bn_axis_name=self.bn_axis_name,
-            conv=self.conv, pool=self.pool, name="encoder",
-        )(x, train=train)
+        norm = partial(
+            nn.BatchNorm,
+            use_running_average=not train,
+            momentum=self.bn_momentum,
+            epsilon=BN_EPSILON,
+            dtype=self.dtype,
+            axis_name=self.bn_axis_name if train else None,
+        )
+        f = ResNet(self.stage_sizes, self.width, self.dtype, conv=self.conv, norm=norm, pool=self.pool, name="encoder")(x)
         pred = Decoder(self.decoder, self.dtype, name="decoder")(f)
         return f.astype(jnp.float32), pred.astype(jnp.float32)
 

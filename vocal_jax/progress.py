@@ -18,12 +18,32 @@ from tqdm.auto import tqdm as _live_tqdm
 LOG_INTERVAL_S = 10.0
 
 
+LINE_FORMAT = "{desc}: {n_fmt}/{total_fmt} ({percentage:.0f}%) [{elapsed}<{remaining}, {rate_fmt}]{postfix}"
+LINE_FORMAT_OPEN = "{desc}: {n_fmt} [{elapsed}, {rate_fmt}]{postfix}"  # no known total
+
+
+class _Lines:
+    """A stream that passes whole lines and drops tqdm's bare "\n" and "\r" between them."""
+
+    def __init__(self, stream: IO[str]) -> None:
+        self.stream = stream
+
+    def write(self, text: str) -> None:
+        if text.strip():
+            self.stream.write(text)
+
+    def flush(self) -> None:
+        self.stream.flush()
+
+
 class _LineBar(_plain_tqdm):
     """tqdm writing whole lines, at most every ``mininterval`` seconds."""
 
     def display(self, msg: str | None = None, pos: int | None = None) -> bool:
-        self.fp.write((self.__str__() if msg is None else msg).strip() + "\n")
-        self.fp.flush()
+        text = (self.__str__() if msg is None else msg).strip()
+        if text:
+            self.fp.write(text + "\n")
+            self.fp.flush()
         return True
 
 
@@ -59,6 +79,6 @@ def bar(
     if _interactive(stream):
         return _live_tqdm(iterable, total=total, desc=desc, unit=unit, disable=not enabled, initial=initial, file=stream, dynamic_ncols=True)
     return _LineBar(
-        iterable, total=total, desc=desc, unit=unit, disable=not enabled, initial=initial, file=stream,
-        mininterval=LOG_INTERVAL_S, ncols=100,
+        iterable, total=total, desc=desc, unit=unit, disable=not enabled, initial=initial, file=_Lines(stream),
+        mininterval=LOG_INTERVAL_S, bar_format=LINE_FORMAT if total is not None or hasattr(iterable, "__len__") else LINE_FORMAT_OPEN,
     )

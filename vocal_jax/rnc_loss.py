@@ -32,8 +32,9 @@ and huge features included). Computation is in float32 at least (bf16 features a
 
 from __future__ import annotations
 
+import inspect
 import math
-from typing import Literal
+from typing import Any, Literal
 
 import jax
 import jax.numpy as jnp
@@ -147,39 +148,33 @@ def sup_rnc_loss(
     >>> round(float(loss), 6)
     1.210236
     """
-    return sup_rnc_terms(
-        features, predictions, labels, temperature=temperature, weight=weight,
-        label_distance=label_distance, feature_similarity=feature_similarity, where=where,
-    )["loss"]
+    return _sup_rnc(features, predictions, labels, temperature, weight, label_distance, feature_similarity, where)["loss"]
 
 
-def sup_rnc_terms(
-    features: jax.Array,
-    predictions: jax.Array,
-    labels: jax.Array,
-    *,
-    temperature: float | jax.Array = DEFAULT_TEMPERATURE,
-    weight: float | jax.Array = DEFAULT_L1_WEIGHT,
-    label_distance: LabelDistance = "l1",
-    feature_similarity: FeatureSimilarity = "l2",
-    where: jax.Array | None = None,
-) -> dict[str, jax.Array]:
+def sup_rnc_terms(features: jax.Array, predictions: jax.Array, labels: jax.Array, **options: Any) -> dict[str, jax.Array]:
     """:func:`sup_rnc_loss` and its two terms, for logging: ``{"rnc", "l1", "loss"}``.
 
-    Arguments as in :func:`sup_rnc_loss`; ``loss = rnc + weight · l1``, each a scalar.
+    Takes exactly :func:`sup_rnc_loss`'s arguments and keyword options (same defaults);
+    ``loss = rnc + weight · l1``, each a scalar.
 
     >>> import jax.numpy as jnp
     >>> t = sup_rnc_terms(jnp.array([[0.0], [1.0], [3.0]]), jnp.array([0.5, 1.5, 3.5]), jnp.array([0.0, 1.0, 3.0]))
     >>> [round(float(t[k]), 6) for k in ("rnc", "l1", "loss")]
     [0.210236, 0.5, 1.210236]
     """
+    bound = inspect.signature(sup_rnc_loss).bind(features, predictions, labels, **options)
+    bound.apply_defaults()
+    return _sup_rnc(*bound.arguments.values())
+
+
+def _sup_rnc(
+    features: jax.Array, predictions: jax.Array, labels: jax.Array, temperature: float | jax.Array, weight: float | jax.Array,
+    label_distance: LabelDistance, feature_similarity: FeatureSimilarity, where: jax.Array | None,
+) -> dict[str, jax.Array]:
     feats, labs, valid = _flatten_layout(features, labels, where, name="sup_rnc_loss")
     _check_options(temperature, label_distance, feature_similarity, name="sup_rnc_loss")
     preds = _flatten_predictions(jnp.asarray(predictions), jnp.asarray(features).ndim, labs.shape)
-    rnc = _rnc_flat(
-        feats, labs, valid, jnp.asarray(temperature),
-        label_distance=label_distance, feature_similarity=feature_similarity,
-    )
+    rnc = _rnc_flat(feats, labs, valid, jnp.asarray(temperature), label_distance=label_distance, feature_similarity=feature_similarity)
     l1 = _masked_l1(preds, labs, valid)
     return {"rnc": rnc, "l1": l1, "loss": rnc + jnp.asarray(weight) * l1}
 

@@ -258,6 +258,14 @@ def _bbox(uv: np.ndarray, width: int, height: int) -> tuple[int, int, int, int] 
     return u0, u1, v0, v1
 
 
+def _project_box(poly: list[np.ndarray], k: np.ndarray, width: int, height: int) -> tuple[np.ndarray, tuple[int, int, int, int]] | None:
+    """Camera-frame vertices (z > 0) → their pixel coordinates and :func:`_bbox` (None: off-image)."""
+    pts = np.array(poly)
+    uv = (pts @ k.T)[:, :2] / pts[:, 2:3]
+    box = _bbox(uv, width, height)
+    return None if box is None else (uv, box)
+
+
 def _mask(uv: np.ndarray, u0: int, v0: int, shape: tuple[int, int]) -> np.ndarray:
     """Boolean (bh, bw) coverage of a convex polygon with vertices ``uv`` in box coordinates."""
     mask = np.zeros(shape, np.uint8)
@@ -286,12 +294,10 @@ def _draw_sky(world: World, r_wc: np.ndarray, k: np.ndarray, image: np.ndarray, 
         poly = _clip(list(dirs_cam), 1.0, SKY_EPS)
         if len(poly) < 3:
             continue
-        pts = np.array(poly)
-        uv = (pts @ k.T)[:, :2] / pts[:, 2:3]
-        box = _bbox(uv, width, height)
-        if box is None:
+        projected = _project_box(poly, k, width, height)
+        if projected is None:
             continue
-        u0, u1, v0, v1 = box
+        uv, (u0, u1, v0, v1) = projected
         v0, v1 = max(v0, v_lo), min(v1, v_hi)
         if v1 <= v0:
             continue
@@ -421,12 +427,10 @@ def _draw_polygons(
         unit = mat.texel * f_mean * cos_view[i] ** MIP_ANISOTROPY * 2.0**-MIP_BIAS
         cu, cv, cw = (float(c) for c in coef[i])
         for piece, n in _depth_bands(poly, float(zs.min()), float(zs.max()), unit, len(mat.levels) - 1):
-            pts = np.array(piece)
-            uv = (pts @ k.T)[:, :2] / pts[:, 2:3]
-            box = _bbox(uv, width, height)
-            if box is None:
+            projected = _project_box(piece, k, width, height)
+            if projected is None:
                 continue
-            u0, u1, v0, v1 = box
+            uv, (u0, u1, v0, v1) = projected
             inv_z = (cu * us[u0:u1])[None, :] + (cv * vs[v0:v1] + cw)[:, None]
             zbuf = inv_depth[v0:v1, u0:u1]
             test = _mask(uv, u0, v0, inv_z.shape) & (inv_z > zbuf)
