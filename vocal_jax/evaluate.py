@@ -2,11 +2,13 @@
 
 Two modes:
 
-- ``evaluate_run(RUN_DIR)``: load a checkpoint (best by validation loss, or a given step),
-  predict every pair of the test sequences on all devices, map the predictions back to metres
-  and radians with the training split's label statistics, chain them from the identity and
-  write ``OUT/poses/NN.txt`` (KITTI format, one line per frame, the first the identity); then
-  score them, the two baselines, and the features' rankings (paper Table 1).
+- ``evaluate_run(RUN_DIR)``: predict → score → report. The flows of the test sequences come
+  from the flow cache (the run's own, or for a foreign ``--data`` root, ``OUT/flow_cache`` or
+  ``--cache``: never inside the data root); the prediction is :mod:`vocal_jax.predict`'s
+  (``OUT/poses/NN.txt``, ``.tum``, ``_motion.csv``); then the trajectories are scored with the
+  devkit's drift, ATE and RPE, beside two baselines, and the features are ranked against the
+  ground truth (paper Table 1) along the principal directions the checkpoint stores (fitted on
+  training pairs; older runs: fitted again from the run's own cache).
 - ``score_results(RESULTS, GT)``: score any KITTI-format results folder against ground truth.
 
 Both write ``OUT/metrics.json``, ``OUT/report.md`` and ``OUT/figures/*.png``
@@ -15,64 +17,47 @@ Both write ``OUT/metrics.json``, ``OUT/report.md`` and ``OUT/figures/*.png``
 
 from __future__ import annotations
 
-import dataclasses
-import json
 from pathlib import Path
 from typing import Any
 
-import ml_collections
 import numpy as np
 
-from vocal_jax import DOF_NAMES, baselines, geometry, lowering, metrics, plots, report
+from vocal_jax import DOF_NAMES, baselines, metrics, plots, report
 from vocal_jax.data import cache, kitti, pipeline
-from vocal_jax.flow import FlowWindow
-from vocal_jax.inference import make_predict, predict_rows, to_metric
-from vocal_jax.parallel import make_mesh
+from vocal_jax.inference import predict_rows
+from vocal_jax.predict import LoadedRun, Trajectory, load_run, predict_trajectory, write_sequence
 from vocal_jax.progress import bar as progress_bar
-from vocal_jax.state import abstract_train_state, build_model
-from vocal_jax.workdir import choose_step, make_manager, restore
+
+Directions = list[tuple[np.ndarray, np.ndarray]]
 
 
-@dataclasses.dataclass
-class LoadedRun:
-    """A trained model ready to predict."""
+def ranking_directions(run: LoadedRun, *, fit_pairs: int | None = None, progress: bool = True) -> tuple[Directions | None, str]:
+    """Per head, the (mean, direction) of the features' first principal component (docs/conventions.md §7).
 
-    config: ml_collections.ConfigDict
-    step: int
-    variables: dict[str, Any]
-    label_mean: np.ndarray
-    label_std: np.ndarray
-    predict: Any
-    mesh: Any
+    Stored in the checkpoint at training time; for runs saved before that, fitted again on
+    ``fit_pairs`` (default ``train.pca_fit_pairs``) training pairs of the run's own data.
 
-
-def load_run(run_dir: str | Path, *, step: str | int = "best") -> LoadedRun:
-    """Rebuild the model of ``RUN_DIR/config.json`` and restore a checkpoint's variables."""
-    run_dir = Path(run_dir)
-    config_path = run_dir / "config.json"
-    if not config_path.is_file():
-        raise FileNotFoundError(f"{config_path}: not a vocal-jax run folder (no config.json)")
-    config = ml_collections.ConfigDict(json.loads(config_path.read_text()))
-    manager = make_manager(run_dir, keep=1, read_only=True)
-    chosen = choose_step(manager, step)
-    mesh = make_mesh()
-    kernels = lowering.for_backend()
-    model, _, tx = build_model(config, kernels)
-    abstract = abstract_train_state(model, tx, input_size=config.model.input_size, mesh=mesh)
-    state, _, meta = restore(manager, chosen, abstract)
-    return LoadedRun(
-        config=config,
-        step=chosen,
-        variables={"params": state.params, "batch_stats": state.batch_stats},
-        label_mean=np.asarray(meta["label_mean"]),
-        label_std=np.asarray(meta["label_std"]),
-        predict=make_predict(mesh, model, kernels=kernels),
-        mesh=mesh,
-    )
+    Returns:
+      ``(directions or None, a note for the report)``: None when neither is available.
+    """
+    if run.ranking is not None:
+        mean, direction = run.ranking
+        return [(mean[h], direction[h]) for h in range(len(DOF_NAMES))], "fitted on training pairs when the checkpoint was saved (stored in it)"
+    c = run.config
+    root, cache_path, names = Path(c.data.root).expanduser(), Path(c.data.cache).expanduser(), list(c.data.train_sequences)
+    try:
+        cache.prepare(root, cache_path, names, spec=run.window, workers=c.data.prepare_workers, progress=progress)
+    except (kitti.KittiFormatError, cache.CacheError) as e:
+        return None, f"not computed: the checkpoint stores no principal directions and the training data cannot be read ({e})"
+    fit_idx = pipeline.spread_indices(pipeline.sequence_length(cache_path, names), fit_pairs or c.train.pca_fit_pairs)
+    fitted = predict_rows(run.predict, run.variables, run.mesh, pipeline.fixed_batches(cache_path, names, fit_idx, batch_size=run.batch_size))
+    directions = [metrics.fit_principal_direction(fitted["features"][h], fitted["labels"][:, h]) for h in range(len(DOF_NAMES))]
+    return directions, f"fitted now on {len(fit_idx)} training pairs of {cache_path} (the checkpoint stores none)"
 
 
-def _batch_size(requested: int, devices: int) -> int:
-    return max(devices, (requested // devices) * devices)
+def _score(gt: np.ndarray, est: np.ndarray) -> tuple[metrics.SegmentErrors, dict[str, Any]]:
+    seg = metrics.segment_errors(gt, est)
+    return seg, {"kitti": metrics.drift_summary(seg), "ate": _safe_ate(gt, est)}
 
 
 def evaluate_run(
@@ -89,69 +74,85 @@ def evaluate_run(
 ) -> dict[str, Any]:
     """Evaluate a trained run on its test sequences (or ``sequences``); see the module docstring.
 
-    ``fit_pairs``: training pairs whose features fit the ranking's principal directions
-    (default: the run's ``train.pca_fit_pairs``, as its validation used).
+    Args:
+      run_dir: a run folder of ``vocal-jax train``.
+      data_root: a KITTI-layout root holding the sequences (default: the run's ``data.root``);
+        it needs only the evaluated sequences.
+      cache_dir: their flow cache (default: the run's ``data.cache``; ``OUT/flow_cache`` for a
+        foreign root).
+      sequences: default: the run's test sequences.
+      out: output folder (default ``RUN_DIR/eval``).
+      step: ``"best"``, ``"latest"`` or a step number.
+      fit_pairs: for runs that store no principal directions (see :func:`ranking_directions`).
+      classical: also run the classical VO baseline.
+      progress: progress bars.
 
     Returns:
-      The metrics written to ``OUT/metrics.json`` (default OUT: ``RUN_DIR/eval``).
+      The metrics written to ``OUT/metrics.json``.
     """
     run = load_run(run_dir, step=step)
     c = run.config
-    root = Path(data_root or c.data.root).expanduser()
-    cache_path = Path(cache_dir or (c.data.cache if data_root is None else root / "flow_cache")).expanduser()
-    names = list(sequences or c.data.test_sequences)
-    train_names = list(c.data.train_sequences)
     out = Path(out or Path(run_dir) / "eval")
-    spec = FlowWindow(c.data.flow_mode, c.data.crop, c.model.input_size)
-    cache.prepare(root, cache_path, list(dict.fromkeys(train_names + names)), spec=spec, workers=c.data.prepare_workers, progress=progress)
-    batch = _batch_size(c.eval.batch_size, run.mesh.size)
+    own_root = Path(c.data.root).expanduser()
+    root = Path(data_root).expanduser() if data_root else own_root
+    foreign = root.resolve() != own_root.resolve()
+    cache_path = Path(cache_dir or (out / "flow_cache" if foreign else c.data.cache)).expanduser()
+    names = list(sequences or c.data.test_sequences)
+    opened = {name: kitti.open_sequence(root, name) for name in names}  # checked before any work
+    cache.prepare(root, cache_path, names, spec=run.window, workers=c.data.prepare_workers, progress=progress)
+    directions, ranking_note = ranking_directions(run, fit_pairs=fit_pairs, progress=progress)
 
-    fit_idx = pipeline.spread_indices(pipeline.sequence_length(cache_path, train_names), fit_pairs or c.train.pca_fit_pairs)
-    fitted = predict_rows(run.predict, run.variables, run.mesh, pipeline.fixed_batches(cache_path, train_names, fit_idx, batch_size=batch))
-    directions = [metrics.fit_principal_direction(fitted["features"][h], fitted["labels"][:, h]) for h in range(len(DOF_NAMES))]
-
-    results: dict[str, Any] = {"checkpoint": {"run": str(run_dir), "step": run.step}, "kitti": {}, "ate": {}, "rpe": {}, "ranking": {}}
-    methods = {"classical": {}, "constant_mean": {}} if classical else {"constant_mean": {}}
+    results: dict[str, Any] = {"checkpoint": {"run": str(run_dir), "step": run.step}, "kitti": {}, "ate": {}, "rpe": {}}
+    if directions is not None:
+        results["ranking"] = {}
+    methods: dict[str, dict[str, Any]] = {m: {"kitti": {}, "ate": {}} for m in (("classical", "constant_mean") if classical else ("constant_mean",))}
     segments: dict[str, list] = {"vocal": [], **{m: [] for m in methods}}
     for name in progress_bar(names, desc="eval", unit="seq", enabled=progress):
-        seq = kitti.open_sequence(root, name)
-        rows = predict_rows(run.predict, run.variables, run.mesh, pipeline.eval_batches(cache_path, name, batch_size=batch))
-        motion = to_metric(rows["predictions"], run.label_mean, run.label_std)
-        poses = geometry.chain(geometry.se3_from_6dof(motion))
-        kitti.write_poses(out / "poses" / f"{name}.txt", poses)
-        estimates = {"vocal": poses, "constant_mean": baselines.constant_motion(run.label_mean, len(poses) - 1)}
-        if classical:
-            frames = (kitti.read_image(p) for p in seq.images)
-            estimates["classical"], info = baselines.classical_vo(frames, seq.intrinsics, seq.poses)
-            methods["classical"].setdefault("info", {})[name] = info
+        seq = opened[name]
+        trajectory = predict_trajectory(run, pipeline.eval_batches(cache_path, name, batch_size=run.batch_size))
+        times = seq.times if seq.times is not None else np.arange(len(seq)) / 10.0
+        write_sequence(out / "poses", name, trajectory, times)
+        estimates = _baselines(run, seq, trajectory, methods, classical=classical)
         for method, est in estimates.items():
-            seg = metrics.segment_errors(seq.poses, est)
+            seg, scores = _score(seq.poses, est)
             segments[method].append(seg)
-            figures = metrics.drift_summary(seg)
-            if method == "vocal":
-                results["kitti"][name] = figures
-                results["ate"][name] = _safe_ate(seq.poses, est)
-                results["rpe"][name] = metrics.relative_pose_error(seq.poses, est)
-            else:
-                methods[method].setdefault("kitti", {})[name] = figures
-                methods[method].setdefault("ate", {})[name] = _safe_ate(seq.poses, est)
-        results["ranking"][name] = {
-            dof: metrics.rank_correlations(rows["features"][h], rows["labels"][:, h], *directions[h]) for h, dof in enumerate(DOF_NAMES)
-        }
-        figs = out / "figures"
-        plots.trajectory(seq.poses, estimates, figs / f"trajectory_{name}.png", title=f"sequence {name}")
-        plots.latent_space(rows["features"], rows["labels"], figs / f"latent_{name}.png", title=f"sequence {name}")
-        plots.predictions(motion, rows["labels"], figs / f"predictions_{name}.png", title=f"sequence {name}")
+            target = results if method == "vocal" else methods[method]
+            target["kitti"][name], target["ate"][name] = scores["kitti"], scores["ate"]
+        results["rpe"][name] = metrics.relative_pose_error(seq.poses, trajectory.poses)
+        rows = trajectory.rows
+        if directions is not None:
+            results["ranking"][name] = {
+                dof: metrics.rank_correlations(rows["features"][h], rows["labels"][:, h], *directions[h]) for h, dof in enumerate(DOF_NAMES)
+            }
+        _figures(out / "figures", name, seq.poses, estimates, trajectory)
     results["kitti"]["all"] = metrics.drift_summary(segments["vocal"])
     for method in methods:
-        methods[method].setdefault("kitti", {})["all"] = metrics.drift_summary(segments[method])
+        methods[method]["kitti"]["all"] = metrics.drift_summary(segments[method])
     results["baselines"] = methods
     plots.drift_vs_length({"VOCAL": results["kitti"]["all"], **{report.METHOD_NAMES[m]: methods[m]["kitti"]["all"] for m in methods}}, out / "figures" / "drift_vs_length.png")
-    notes = [f"Checkpoint: step {run.step} of {run_dir} ({'lowest validation loss' if step == 'best' else step})."]
+    notes = [f"Checkpoint: step {run.step} of {run_dir} ({'lowest validation loss' if step == 'best' else step}).", f"Sequences from {root}."]
     if set(c.data.val_sequences) & set(names):
         notes.append(f"The checkpoint was selected on validation sequences {', '.join(c.data.val_sequences)}, which are also test sequences here.")
+    notes.append(f"Feature-ranking principal directions: {ranking_note}.")
     report.write(out, results, notes=notes)
     return results
+
+
+def _baselines(run: LoadedRun, seq: kitti.KittiSequence, trajectory: Trajectory, methods: dict, *, classical: bool) -> dict[str, np.ndarray]:
+    """VOCAL's poses beside the constant-mean-motion and (optionally) classical-VO baselines."""
+    estimates = {"vocal": trajectory.poses, "constant_mean": baselines.constant_motion(run.label_mean, len(seq) - 1)}
+    if classical:
+        frames = (kitti.read_image(p) for p in seq.images)
+        estimates["classical"], info = baselines.classical_vo(frames, seq.intrinsics, seq.poses)
+        methods["classical"].setdefault("info", {})[seq.name] = info
+    return estimates
+
+
+def _figures(figs: Path, name: str, gt: np.ndarray, estimates: dict[str, np.ndarray], trajectory: Trajectory) -> None:
+    rows, title = trajectory.rows, f"sequence {name}"
+    plots.trajectory(gt, estimates, figs / f"trajectory_{name}.png", title=title)
+    plots.latent_space(rows["features"], rows["labels"], figs / f"latent_{name}.png", title=title)
+    plots.predictions(trajectory.motion, rows["labels"], figs / f"predictions_{name}.png", title=title)
 
 
 def _safe_ate(gt: np.ndarray, est: np.ndarray) -> dict[str, float]:

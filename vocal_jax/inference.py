@@ -39,7 +39,13 @@ def make_predict(mesh: Mesh, model: VocalHead, *, kernels: Kernels) -> Predict:
 
 
 def predict_rows(
-    predict: Predict, variables: Any, mesh: Mesh, batches: Iterable[tuple[Batch, int]], *, noise: tuple[int, float] | None = None
+    predict: Predict,
+    variables: Any,
+    mesh: Mesh,
+    batches: Iterable[tuple[Batch, int]],
+    *,
+    noise: tuple[int, float] | None = None,
+    keep_features: bool = True,
 ) -> dict[str, np.ndarray]:
     """Run ``predict`` over padded global batches and keep the valid rows.
 
@@ -50,10 +56,12 @@ def predict_rows(
       batches: ``(batch, valid)`` pairs as :func:`vocal_jax.data.pipeline.fixed_batches` yields.
       noise: ``(seed, sigma)``: also predict on a noisy view of each flow (host-drawn, seeded),
         for a validation loss with the training loss's two-view structure.
+      keep_features: False drops the features (footage of any length: memory stays small).
 
     Returns:
       ``{"features": (6, n, D), "predictions": (6, n), "labels": (n, 6)}`` (+ ``"view_features"``,
-      ``"view_predictions"`` with ``noise``); predictions standardised.
+      ``"view_predictions"`` with ``noise``); predictions standardised. Without labels in the
+      batches (footage), no ``"labels"``; without batches, an empty dict.
     """
     count, index = jax.process_count(), jax.process_index()
     rng = np.random.default_rng(noise[0]) if noise else None
@@ -68,9 +76,11 @@ def predict_rows(
             (x,) = global_batch(mesh, flow[rows])
             f, p = predict(variables, x)
             prefix = "" if k == 0 else "view_"
-            out[prefix + "features"].append(to_host(f)[:, :valid])
+            if keep_features:
+                out[prefix + "features"].append(to_host(f)[:, :valid])
             out[prefix + "predictions"].append(to_host(p)[:, :valid])
-        out["labels"].append(batch["label"][:valid])
+        if "label" in batch:
+            out["labels"].append(batch["label"][:valid])
     result = {k: np.concatenate(v, axis=0 if k == "labels" else 1) for k, v in out.items() if v}
     return result
 

@@ -1,0 +1,231 @@
+"""Footage: the frames of a KITTI sequence, an image folder or a video, and their streamed flow.
+
+A source is opened and checked before any work (it exists, holds at least two frames, all of
+one size) and then read lazily, one frame at a time; :func:`stream_flows` computes the flow of
+consecutive frames on worker processes with a bounded number of pairs in flight. So memory
+does not grow with the length of the footage, and nothing is cached on disk.
+
+Frames are grey uint8 (colour is converted). Timestamps, in seconds: ``times.txt`` (KITTI),
+the video's own (``CAP_PROP_POS_MSEC``), or frame index ÷ ``fps``.
+"""
+
+from __future__ import annotations
+
+import collections
+import concurrent.futures as cf
+import dataclasses
+import multiprocessing
+import os
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from vocal_jax.data import kitti
+from vocal_jax.flow import FarnebackParams, FlowWindow, pair_flow
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
+DEFAULT_FPS = 10.0
+"""Frame rate assumed where the footage has no timestamps (KITTI's)."""
+# Pairs in flight per worker: enough to keep every worker busy while the main process decodes.
+PAIRS_PER_WORKER = 2
+
+Frame = np.ndarray
+
+
+class FootageError(ValueError):
+    """Footage that cannot be used: missing, unreadable, too short, or of mixed frame sizes."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Footage:
+    """An opened, checked source of frames.
+
+    Attributes:
+      name: the output name (``NN`` for a KITTI sequence; the folder's or video's stem).
+      source: the path it reads, for messages.
+      size: (width, height) of every frame, in pixels.
+      count: the number of frames it yields (a video's container count, which may be off by
+        a frame or two; the stream's own count is what the outputs use).
+      fps: frames per second for timestamps when ``times`` is None.
+      times: (count,) timestamps in seconds, or None (then the stream's or index ÷ fps).
+      frames: a fresh iterator of ``(grey frame (H, W) uint8, timestamp or None)``.
+    """
+
+    name: str
+    source: Path
+    size: tuple[int, int]
+    count: int
+    fps: float
+    times: np.ndarray | None
+    frames: Callable[[], Iterator[tuple[Frame, float | None]]]
+
+
+def _grey(image: np.ndarray) -> Frame:
+    return image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+
+
+def image_size(path: Path) -> tuple[int, int]:
+    """(width, height) from the file header only (no decode)."""
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        with Image.open(path) as im:
+            return im.size
+    except (OSError, UnidentifiedImageError) as e:
+        raise FootageError(f"{path}: not a readable image ({e})") from None
+
+
+def _check_sizes(paths: tuple[Path, ...], where: Path) -> tuple[int, int]:
+    if len(paths) < 2:
+        raise FootageError(f"{where}: {len(paths)} frame(s); the flow needs at least two")
+    size = image_size(paths[0])
+    for p in paths[1:]:
+        other = image_size(p)
+        if other != size:
+            raise FootageError(f"{p}: frame size {other[0]}×{other[1]} differs from the first frame's {size[0]}×{size[1]} ({paths[0].name})")
+    return size
+
+
+def _read_images(paths: tuple[Path, ...], times: np.ndarray | None) -> Iterator[tuple[Frame, float | None]]:
+    for k, p in enumerate(paths):
+        if p.suffix.lower() == ".png":
+            frame = kitti.read_image(p)  # names a truncated or corrupt PNG
+        else:
+            frame = cv2.imread(str(p), cv2.IMREAD_GRAYSCALE)
+            if frame is None:
+                raise FootageError(f"{p}: corrupt image (the decoder rejected it)")
+        yield frame, None if times is None else float(times[k])
+
+
+def kitti_footage(root: str | os.PathLike, name: str, *, fps: float = DEFAULT_FPS) -> Footage:
+    """``ROOT/sequences/NAME/image_0`` (poses not needed), timed by its ``times.txt`` if present."""
+    seq = kitti.open_sequence(root, name, require_poses=False)
+    size = _check_sizes(seq.images, seq.root / "sequences" / name)
+    return Footage(name, seq.root / "sequences" / name, size, len(seq), fps, seq.times, lambda: _read_images(seq.images, seq.times))
+
+
+def image_footage(folder: str | os.PathLike, *, fps: float = DEFAULT_FPS, name: str | None = None) -> Footage:
+    """Every png/jpg of ``folder``, sorted by name, grey or colour (→ grey), timed by ``fps``."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise FootageError(f"{folder}: image folder not found")
+    paths = tuple(sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES and p.is_file()))
+    if not paths:
+        raise FootageError(f"{folder}: no images ({', '.join(IMAGE_SUFFIXES)}) in this folder")
+    size = _check_sizes(paths, folder)
+    return Footage(name or folder.name, folder, size, len(paths), fps, None, lambda: _read_images(paths, None))
+
+
+def video_footage(path: str | os.PathLike, *, every: int = 1, fps: float | None = None, name: str | None = None) -> Footage:
+    """Anything OpenCV's ``VideoCapture`` reads, keeping every ``every``-th frame.
+
+    Timestamps are the video's own (``CAP_PROP_POS_MSEC``), or index ÷ ``fps`` when given.
+    """
+    path = Path(path)
+    if every < 1:
+        raise FootageError(f"--every must be at least 1; got {every}")
+    if not path.is_file():
+        raise FootageError(f"{path}: video file not found")
+    cap = cv2.VideoCapture(str(path))
+    ok, first = cap.read() if cap.isOpened() else (False, None)
+    if not ok:
+        cap.release()
+        raise FootageError(f"{path}: OpenCV cannot read a frame of this video (not a video, or a codec it lacks)")
+    count = int(cap.get(cv2.CAP_PROP_FRAME_COUNT) or 0)
+    native = float(cap.get(cv2.CAP_PROP_FPS) or 0.0)
+    cap.release()
+    kept = -(-count // every) if count > 0 else 0
+    if 0 < kept < 2:
+        raise FootageError(f"{path}: {kept} frame(s) after --every {every}; the flow needs at least two")
+    rate = fps or (native / every if native > 0 else DEFAULT_FPS)
+    height, width = first.shape[:2]
+
+    def frames() -> Iterator[tuple[Frame, float | None]]:
+        cap = cv2.VideoCapture(str(path))
+        try:
+            index = 0
+            while True:
+                ok, frame = cap.read()
+                if not ok:
+                    return
+                if index % every == 0:
+                    stamp = None if fps else cap.get(cv2.CAP_PROP_POS_MSEC) / 1000.0
+                    if frame.shape[:2] != (height, width):
+                        raise FootageError(f"{path}: frame {index} is {frame.shape[1]}×{frame.shape[0]}, the first {width}×{height}")
+                    yield _grey(frame), stamp
+                index += 1
+        finally:
+            cap.release()
+
+    return Footage(name or path.stem, path, (width, height), kept, rate, None, frames)
+
+
+def _init_worker() -> None:
+    # One process per core: OpenCV's own thread pool would oversubscribe them.
+    cv2.setNumThreads(1)
+
+
+def _resize(frame: Frame, size: tuple[int, int] | None) -> Frame:
+    return frame if size is None or (frame.shape[1], frame.shape[0]) == size else cv2.resize(frame, size, interpolation=cv2.INTER_AREA)
+
+
+def stream_flows(
+    footage: Footage,
+    *,
+    spec: FlowWindow,
+    params: FarnebackParams = FarnebackParams(),
+    workers: int = 1,
+    resize: tuple[int, int] | None = None,
+    times: list[float] | None = None,
+) -> Iterator[np.ndarray]:
+    """The network window of the flow of every consecutive pair, in order, computed as it is read.
+
+    Args:
+      footage: an opened source.
+      spec: the window the model was trained on.
+      params: the Farneback settings.
+      workers: flow processes (≤ 1: in this process). At most ``PAIRS_PER_WORKER · workers``
+        pairs are in flight, so memory is bounded whatever the length.
+      resize: (width, height) to resize every frame to before the flow, or None.
+      times: if given, each frame's timestamp (or None) is appended to it as it is read.
+
+    Yields:
+      (S, S, 2) float32 flow windows, one per pair.
+    """
+    frames = footage.frames()
+
+    def pairs() -> Iterator[tuple[Frame, Frame]]:
+        prev = None
+        for frame, stamp in frames:
+            frame = _resize(frame, resize)
+            if times is not None:
+                times.append(stamp)
+            if prev is not None:
+                yield prev, frame
+            prev = frame
+
+    if workers <= 1:
+        threads = cv2.getNumThreads()
+        _init_worker()
+        try:
+            for prev, nxt in pairs():
+                yield pair_flow(prev, nxt, spec, params)
+        finally:
+            cv2.setNumThreads(threads)
+        return
+    # spawn, not fork: the parent holds JAX's threads, which fork would corrupt.
+    with cf.ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"), initializer=_init_worker) as pool:
+        pending: collections.deque[cf.Future] = collections.deque()
+        try:
+            for prev, nxt in pairs():
+                pending.append(pool.submit(pair_flow, prev, nxt, spec, params))
+                if len(pending) >= PAIRS_PER_WORKER * workers:
+                    yield pending.popleft().result()
+            while pending:
+                yield pending.popleft().result()
+        except BaseException:
+            for fut in pending:
+                fut.cancel()
+            raise

@@ -1,0 +1,278 @@
+"""``vocal-jax predict``: a trained run on any footage, written in the formats other tools read.
+
+The one prediction path of the project: flow windows → fixed-size batches on all devices →
+the six heads → metres and radians (the training split's label statistics) → relative poses
+chained from the identity. ``vocal-jax eval`` takes its flows from the cache and scores the
+result (:mod:`vocal_jax.evaluate`); ``vocal-jax predict`` streams them from a KITTI sequence
+(no poses needed), an image folder or a video (:mod:`vocal_jax.data.frames`) and writes, per
+sequence, into ``OUT``:
+
+- ``NN.txt``: KITTI poses, 12 numbers a line (row-major top 3×4 of T_w←c), the first the
+  identity; what the devkit, kitti-odom-eval and evo's ``kitti`` reader take;
+- ``NN.tum``: TUM, ``t tx ty tz qx qy qz qw`` a line (evo's ``tum`` reader);
+- ``NN_motion.csv``: one row per pair, ``pair,x,y,z,roll,pitch,yaw`` (metres, radians;
+  docs/conventions.md §2);
+- ``NN_trajectory.png``: the path seen from above.
+
+``--submission`` also writes ``OUT/submission.zip``: ``11.txt`` … ``21.txt`` at its root, the
+layout the KITTI odometry server asks for. Every file is written to a temporary name and
+renamed, so an interrupted run leaves no half file.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+import json
+import os
+import sys
+import zipfile
+from collections.abc import Iterable, Iterator
+from pathlib import Path
+from typing import Any
+
+import ml_collections
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from vocal_jax import DOF_NAMES, geometry, lowering, plots
+from vocal_jax.data import frames as footage_lib
+from vocal_jax.data import kitti
+from vocal_jax.data.pipeline import Batch
+from vocal_jax.flow import FlowWindow
+from vocal_jax.inference import Predict, make_predict, predict_rows, to_metric
+from vocal_jax.parallel import make_mesh
+from vocal_jax.progress import bar as progress_bar
+from vocal_jax.state import abstract_train_state, build_model
+from vocal_jax.workdir import choose_step, make_manager, restore
+
+KITTI_TEST_SEQUENCES = tuple(f"{i:02d}" for i in range(11, 22))
+"""The sequences the KITTI odometry server scores (no public ground truth)."""
+
+
+@dataclasses.dataclass
+class LoadedRun:
+    """A trained model ready to predict.
+
+    Attributes:
+      config: the run's resolved config (``RUN/config.json``).
+      step: the restored checkpoint's step.
+      variables: stacked ``{"params", "batch_stats"}``.
+      label_mean: (6,) the training split's label mean (docs/conventions.md §5).
+      label_std: (6,) its standard deviation.
+      ranking: ``(mean (6, D), direction (6, D))`` of the features' first principal
+        components, fitted on training pairs when the checkpoint was saved, or None (runs
+        saved before they were stored).
+      predict: the jitted prediction program.
+      mesh: the device mesh it runs on.
+    """
+
+    config: ml_collections.ConfigDict
+    step: int
+    variables: dict[str, Any]
+    label_mean: np.ndarray
+    label_std: np.ndarray
+    ranking: tuple[np.ndarray, np.ndarray] | None
+    predict: Predict
+    mesh: Any
+
+    @property
+    def window(self) -> FlowWindow:
+        """The flow window the model was trained on."""
+        c = self.config
+        return FlowWindow(c.data.flow_mode, c.data.crop, c.model.input_size)
+
+    @property
+    def batch_size(self) -> int:
+        """The evaluation batch, rounded to a multiple of the devices."""
+        devices = self.mesh.size
+        return max(devices, (int(self.config.eval.batch_size) // devices) * devices)
+
+
+def load_run(run_dir: str | Path, *, step: str | int = "best") -> LoadedRun:
+    """Rebuild the model of ``RUN_DIR/config.json`` and restore a checkpoint's variables.
+
+    Reads the run's config here, once. Nothing is written: a run being trained can be loaded.
+    """
+    run_dir = Path(run_dir)
+    config_path = run_dir / "config.json"
+    if not config_path.is_file():
+        raise FileNotFoundError(f"{config_path}: not a vocal-jax run folder (no config.json)")
+    config = ml_collections.ConfigDict(json.loads(config_path.read_text()))
+    manager = make_manager(run_dir, keep=1, read_only=True)
+    chosen = choose_step(manager, step)
+    mesh = make_mesh()
+    kernels = lowering.for_backend()
+    model, _, tx = build_model(config, kernels)
+    abstract = abstract_train_state(model, tx, input_size=config.model.input_size, mesh=mesh)
+    state, _, meta = restore(manager, chosen, abstract)
+    ranking = meta.get("ranking")
+    return LoadedRun(
+        config=config,
+        step=chosen,
+        variables={"params": state.params, "batch_stats": state.batch_stats},
+        label_mean=np.asarray(meta["label_mean"]),
+        label_std=np.asarray(meta["label_std"]),
+        ranking=(np.asarray(ranking["mean"]), np.asarray(ranking["direction"])) if ranking else None,
+        predict=make_predict(mesh, model, kernels=kernels),
+        mesh=mesh,
+    )
+
+
+def flow_batches(flows: Iterable[np.ndarray], batch_size: int) -> Iterator[tuple[Batch, int]]:
+    """Flow windows in fixed-size batches ``({"flow": (B, S, S, 2)}, valid)``, the last padded."""
+    chunk: list[np.ndarray] = []
+    for flow in flows:
+        chunk.append(flow)
+        if len(chunk) == batch_size:
+            yield {"flow": np.stack(chunk)}, batch_size
+            chunk = []
+    if chunk:
+        valid = len(chunk)
+        yield {"flow": np.stack(chunk + [chunk[-1]] * (batch_size - valid))}, valid
+
+
+@dataclasses.dataclass
+class Trajectory:
+    """What the model says of one sequence.
+
+    Attributes:
+      motion: (n − 1, 6) relative motion per pair, metres and radians (docs/conventions.md §2).
+      poses: (n, 4, 4) world-from-camera poses chained from the identity.
+      rows: :func:`vocal_jax.inference.predict_rows`'s output (features kept only if asked).
+    """
+
+    motion: np.ndarray
+    poses: np.ndarray
+    rows: dict[str, np.ndarray]
+
+
+def predict_trajectory(run: LoadedRun, batches: Iterable[tuple[Batch, int]], *, keep_features: bool = True) -> Trajectory:
+    """Run the model over batches of flow windows and chain the motions into poses.
+
+    Args:
+      run: a loaded run.
+      batches: ``(batch, valid)`` pairs: from the cache (:func:`vocal_jax.data.pipeline.eval_batches`)
+        or streamed (:func:`flow_batches`).
+      keep_features: keep the (6, n, D) features (the ranking needs them; streaming does not).
+    """
+    rows = predict_rows(run.predict, run.variables, run.mesh, batches, keep_features=keep_features)
+    if "predictions" not in rows:
+        raise footage_lib.FootageError("no frame pairs to predict")
+    motion = to_metric(rows["predictions"], run.label_mean, run.label_std)
+    return Trajectory(motion=motion, poses=geometry.chain(geometry.se3_from_6dof(motion)), rows=rows)
+
+
+# ---------------------------------------------------------------------------------------------
+# Writers. Text is built in memory and written atomically (temporary name, then rename).
+
+
+def _atomic_write(path: Path, data: bytes) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    tmp.write_bytes(data)
+    os.replace(tmp, path)
+    return path
+
+
+def tum_text(poses: np.ndarray, times: np.ndarray) -> str:
+    """TUM lines ``t tx ty tz qx qy qz qw`` of (n, 4, 4) poses at (n,) times (s)."""
+    quat = Rotation.from_matrix(poses[:, :3, :3]).as_quat()  # x, y, z, w: TUM's order
+    rows = np.concatenate([np.asarray(times, np.float64)[:, None], poses[:, :3, 3], quat], axis=1)
+    return "".join(" ".join(f"{v:.9e}" for v in row) + "\n" for row in rows)
+
+
+def motion_csv_text(motion: np.ndarray) -> str:
+    """``pair,x,y,z,roll,pitch,yaw`` and one row per pair (pair k: frames k → k + 1)."""
+    lines = ["pair," + ",".join(DOF_NAMES)]
+    lines += [f"{k}," + ",".join(f"{v:.9e}" for v in row) for k, row in enumerate(motion)]
+    return "\n".join(lines) + "\n"
+
+
+def write_sequence(out: Path, name: str, trajectory: Trajectory, times: np.ndarray) -> list[Path]:
+    """``OUT/NN.txt``, ``NN.tum``, ``NN_motion.csv`` and ``NN_trajectory.png`` of one sequence."""
+    poses = trajectory.poses
+    kitti.write_poses(out / f"{name}.txt", poses)
+    written = [
+        out / f"{name}.txt",
+        _atomic_write(out / f"{name}.tum", tum_text(poses, times).encode()),
+        _atomic_write(out / f"{name}_motion.csv", motion_csv_text(trajectory.motion).encode()),
+    ]
+    written.append(plots.trajectory(None, {"VOCAL": poses}, out / f"{name}_trajectory.png", title=name))
+    return written
+
+
+def write_submission(out: Path, names: list[str]) -> Path:
+    """``OUT/submission.zip`` with ``NN.txt`` of the KITTI test sequences at its root."""
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as z:
+        for name in names:
+            z.write(out / f"{name}.txt", arcname=f"{name}.txt")
+    return _atomic_write(out / "submission.zip", buf.getvalue())
+
+
+# ---------------------------------------------------------------------------------------------
+# The command.
+
+
+def training_frame_size(config: ml_collections.ConfigDict) -> tuple[int, int] | None:
+    """(width, height) of the frames the run was trained on, where it can be known."""
+    if config.data.synthetic.enabled:
+        w, h = (int(v) for v in str(config.data.synthetic.size).lower().split("x"))
+        return w, h
+    for name in config.data.train_sequences:
+        try:
+            images = kitti.list_images(Path(config.data.root).expanduser() / "sequences" / name / "image_0")
+            return footage_lib.image_size(images[0])
+        except (kitti.KittiFormatError, footage_lib.FootageError):
+            continue
+    return None
+
+
+def check_frames(run: LoadedRun, footage: footage_lib.Footage, resize: tuple[int, int] | None) -> str | None:
+    """Refuse frames the window cannot be cut from; a one-line note when their size is not the training size."""
+    width, height = resize or footage.size
+    window = run.window
+    if window.mode != "resize" and (width < window.crop or height < window.crop):
+        raise footage_lib.FootageError(
+            f"{footage.source}: frames of {width}×{height} are smaller than the model's {window.crop}×{window.crop} flow window"
+            " (use --resize WxH to bring them to the training size)"
+        )
+    trained = training_frame_size(run.config)
+    if trained and trained != (width, height) and resize is None:
+        return (
+            f"{footage.source}: frames are {width}×{height}, the model was trained on {trained[0]}×{trained[1]} "
+            f"(flow is in source pixels; --resize {trained[0]}x{trained[1]} brings them to the training size)"
+        )
+    return None
+
+
+def predict_footage(
+    run: LoadedRun,
+    footage: footage_lib.Footage,
+    out: str | os.PathLike,
+    *,
+    workers: int = 1,
+    resize: tuple[int, int] | None = None,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Stream ``footage`` through the model and write its four outputs into ``out``.
+
+    Returns:
+      ``{"name", "frames", "pairs", "length_m", "files"}``.
+    """
+    out = Path(out)
+    note = check_frames(run, footage, resize)
+    if note:
+        print(f"vocal-jax: note: {note}", file=sys.stderr)
+    stamps: list[float | None] = []
+    flows = footage_lib.stream_flows(footage, spec=run.window, workers=workers, resize=resize, times=stamps)
+    flows = progress_bar(flows, total=max(footage.count - 1, 0) or None, desc=f"predict {footage.name}", unit="pair", enabled=progress)
+    trajectory = predict_trajectory(run, flow_batches(flows, run.batch_size), keep_features=False)
+    if any(s is None for s in stamps):
+        times = np.arange(len(stamps)) / footage.fps
+    else:
+        times = np.asarray(stamps, np.float64)
+    files = write_sequence(out, footage.name, trajectory, times)
+    steps = np.linalg.norm(np.diff(trajectory.poses[:, :3, 3], axis=0), axis=1)
+    return {"name": footage.name, "frames": len(trajectory.poses), "pairs": len(trajectory.motion), "length_m": float(steps.sum()), "files": files}
