@@ -9,13 +9,16 @@ says how they were obtained, built and run. This script does the two reproducibl
              translation noise. Output: ``OUT/data/NN.txt``, the devkit's result layout.
 ``synth``    writes a long, car-like ground-truth path (to reach the 400–800 m segments).
 ``compare``  reads what the devkit wrote into a result folder (``errors/NN.txt`` per segment,
-             ``plot_error/NN_tl.txt``/``NN_rl.txt`` per length, ``stats.txt`` over all the
-             sequences of the run) and prints it beside our figures with relative differences.
+             ``plot_error/NN_tl.txt``/``NN_rl.txt`` per length and ``NN_ts.txt``/``NN_rs.txt``
+             per speed bin, the same four ``avg_*.txt`` and ``stats.txt`` over all the sequences
+             of the run) and prints it beside our figures with relative differences.
 
 The devkit saves fractions and rad/m; ours are % and deg/100 m, so its figures are scaled by 100
 and 100·180/π before comparing. Ours are computed twice: in float64 (the default of
-``kitti_drift``) and with ``devkit_float32=True`` (the devkit's float32 arithmetic). Exit status 1
-when a ``devkit_float32`` figure differs by more than ``--rtol``.
+``kitti_drift``) and with ``devkit_float32=True`` (the devkit's float32 arithmetic). The devkit
+writes a length or speed bin only with at least 3 segments; the bins it wrote must be exactly
+ours with at least 3 (a difference counts as relative difference 1). Exit status 1 when a
+``devkit_float32`` figure differs by more than ``--rtol``.
 
 Example::
 
@@ -84,10 +87,12 @@ def _read_segments(path: Path) -> np.ndarray:
     return rows.reshape(-1, 5)
 
 
-def _read_per_length(path: Path) -> dict[str, float]:
+def _read_per_bin(path: Path) -> dict[str, float] | None:
+    """A devkit ``plot_error`` file (``bin value`` per line) keyed like ``per_length``/``per_speed``; None if absent."""
     if not path.is_file():
-        return {}
-    return {f"{row[0]:g}": float(row[1]) for row in np.loadtxt(path, ndmin=2)}
+        return None
+    rows = np.loadtxt(path, ndmin=2)
+    return {f"{row[0]:g}": float(row[1]) for row in rows.reshape(-1, 2)}
 
 
 def _rel(ours: float, theirs: float) -> float:
@@ -103,18 +108,37 @@ def _same4(a: float, b: float) -> bool:
 def compare(gt_dir: Path, results: Path, seqs: list[str], *, rtol: float) -> dict:
     """Our figures (float64, and with ``devkit_float32``) beside the devkit's, per sequence and overall.
 
-    A row is ``{"seq", "figure", "devkit", "f64", "f32", "rel64", "rel32"}``; for the "max segment"
-    rows the f64/f32 entries are already the largest relative difference over the segments.
+    A row is ``{"seq", "kind", "figure", "devkit", "f64", "f32", "rel64", "rel32"}``; ``kind`` is
+    "sequence", "segment", "length", "speed", "overall", "length (avg)" or "speed (avg)". For the "max segment" rows the f64/f32
+    entries are already the largest relative difference over the segments; for the "bins" rows
+    the counts of bins with ≥ 3 segments, and the relative difference is 1 where the sets differ.
     """
     rows: list[dict] = []
     parts: dict[bool, list] = {False: [], True: []}
 
-    def add(label: str, what: str, theirs: float, ours: dict[bool, float], *, is_rel: bool = False) -> None:
-        rel = {k: (v if is_rel else _rel(v, theirs)) for k, v in ours.items()}
-        rows.append({"seq": label, "figure": what, "devkit": theirs, "f64": ours[False], "f32": ours[True],
+    def add(label: str, what: str, theirs: float, ours: dict[bool, float], *, kind: str,
+            is_rel: bool = False, rel: dict[bool, float] | None = None) -> None:
+        exact = is_rel or rel is not None
+        rel = rel or {k: (v if is_rel else _rel(v, theirs)) for k, v in ours.items()}
+        rows.append({"seq": label, "kind": kind, "figure": what, "devkit": theirs, "f64": ours[False], "f32": ours[True],
                      "rel64": rel[False], "rel32": rel[True],
-                     "same4_64": None if is_rel else _same4(ours[False], theirs),
-                     "same4_32": None if is_rel else _same4(ours[True], theirs)})
+                     "same4_64": None if exact else _same4(ours[False], theirs),
+                     "same4_32": None if exact else _same4(ours[True], theirs)})
+
+    def add_bins(label: str, prefix: str, summary: dict[bool, dict]) -> None:
+        """The devkit's per-length (``tl``/``rl``) and per-speed (``ts``/``rs``) files beside ours."""
+        for group, kind, unit, names in (("per_length", "length", "m", ("tl", "rl")), ("per_speed", "speed", "m/s", ("ts", "rs"))):
+            kind = kind + (" (avg)" if prefix == "avg" else "")
+            for name, key, factor in zip(names, ("t_rel", "r_rel"), (_FRACTION_TO_PERCENT, _RAD_PER_M_TO_DEG_PER_100M)):
+                theirs = _read_per_bin(results / "plot_error" / f"{prefix}_{name}.txt")
+                if theirs is None:
+                    continue
+                ours = {m: {k for k, v in summary[m][group].items() if v["segments"] >= metrics.DEVKIT_MIN_SEGMENTS} for m in summary}
+                add(label, f"{name} bins (>= 3 segments)", len(theirs), {m: len(ours[m]) for m in ours}, kind=kind,
+                    rel={m: 0.0 if ours[m] == set(theirs) else 1.0 for m in ours})
+                for b, value in theirs.items():
+                    add(label, f"{key} @{b} {unit}", factor * value,
+                        {m: summary[m][group].get(b, {key: math.nan})[key] for m in summary}, kind=kind)
 
     for seq in seqs:
         gt, est = metrics.read_pose_pair(gt_dir / f"{seq}.txt", results / "data" / f"{seq}.txt")
@@ -128,22 +152,28 @@ def compare(gt_dir: Path, results: Path, seqs: list[str], *, rtol: float) -> dic
             if len(s) != dev.shape[0] or not (np.array_equal(dev[:, 0].astype(int), s.first_frame) and np.allclose(dev[:, 3], s.length)):
                 raise SystemExit(f"sequence {seq}: the devkit has {dev.shape[0]} segments, we have {len(s)} "
                                  f"(devkit_float32={mode}), or their (start, length) differ")
-        add(seq, "segments", dev.shape[0], {m: summary[m]["segments"] for m in seg})
+        add(seq, "segments", dev.shape[0], {m: summary[m]["segments"] for m in seg}, kind="sequence")
         # Devkit per-sequence mean: float64 mean of its per-segment errors (its stats.txt is per run).
-        add(seq, "t_rel %", _FRACTION_TO_PERCENT * dev[:, 2].mean(), {m: summary[m]["t_rel"] for m in seg})
-        add(seq, "r_rel deg/100m", _RAD_PER_M_TO_DEG_PER_100M * dev[:, 1].mean(), {m: summary[m]["r_rel"] for m in seg})
-        for col, name, key in ((2, "t_err", "t_err"), (1, "r_err", "r_err")):
-            worst = {m: float(np.max(np.abs(getattr(seg[m], key) - dev[:, col]) / np.maximum(dev[:, col], 1e-300))) for m in seg}
-            add(seq, f"max segment {name} rel", 0.0, worst, is_rel=True)
-        for name, key, factor in (("tl", "t_rel", _FRACTION_TO_PERCENT), ("rl", "r_rel", _RAD_PER_M_TO_DEG_PER_100M)):
-            for length, value in _read_per_length(results / "plot_error" / f"{seq}_{name}.txt").items():
-                add(seq, f"{key} @{length} m", factor * value, {m: summary[m]["per_length"][length][key] for m in seg})
+        add(seq, "t_rel %", _FRACTION_TO_PERCENT * dev[:, 2].mean(), {m: summary[m]["t_rel"] for m in seg}, kind="sequence")
+        add(seq, "r_rel deg/100m", _RAD_PER_M_TO_DEG_PER_100M * dev[:, 1].mean(), {m: summary[m]["r_rel"] for m in seg}, kind="sequence")
+        for col, name, key in ((2, "t_err", "t_err"), (1, "r_err", "r_err"), (4, "speed", "speed")):
+            worst = {m: float(np.max(np.abs(getattr(seg[m], key) - dev[:, col]) / np.maximum(dev[:, col], 1e-300), initial=0.0)) for m in seg}
+            add(seq, f"max segment {name} rel", 0.0, worst, is_rel=True, kind="segment")
+        add_bins(seq, seq, summary)
     total = {m: metrics.drift_summary(parts[m]) for m in parts}
     t_err, r_err = np.loadtxt(results / "stats.txt")
     label = "+".join(seqs)
-    add(label, "t_rel % (stats.txt)", _FRACTION_TO_PERCENT * t_err, {m: total[m]["t_rel"] for m in total})
-    add(label, "r_rel deg/100m (stats.txt)", _RAD_PER_M_TO_DEG_PER_100M * r_err, {m: total[m]["r_rel"] for m in total})
-    return {"rows": rows, "rtol": rtol, "ok": all(r["rel32"] <= rtol for r in rows),
+    add(label, "t_rel % (stats.txt)", _FRACTION_TO_PERCENT * t_err, {m: total[m]["t_rel"] for m in total}, kind="overall")
+    add(label, "r_rel deg/100m (stats.txt)", _RAD_PER_M_TO_DEG_PER_100M * r_err, {m: total[m]["r_rel"] for m in total}, kind="overall")
+    add_bins(label, "avg", total)
+    by_kind = {}
+    for r in rows:
+        if r["figure"].endswith("(>= 3 segments)") or r["figure"].startswith("max segment"):
+            continue  # bin sets and segment maxima are reported apart from the figures
+        k = by_kind.setdefault(r["kind"], {"figures": 0, "max_rel64": 0.0, "max_rel32": 0.0})
+        k["figures"] += 1
+        k["max_rel64"], k["max_rel32"] = max(k["max_rel64"], r["rel64"]), max(k["max_rel32"], r["rel32"])
+    return {"rows": rows, "rtol": rtol, "ok": all(r["rel32"] <= rtol for r in rows), "by_kind": by_kind,
             "max_rel64": max(r["rel64"] for r in rows), "max_rel32": max(r["rel32"] for r in rows),
             "all_same4_64": all(r["same4_64"] is not False for r in rows),
             "all_same4_32": all(r["same4_32"] is not False for r in rows)}
@@ -161,6 +191,8 @@ def _print_table(report: dict) -> None:
     print(f"largest relative difference: float64 {report['max_rel64']:.1e}, devkit_float32 {report['max_rel32']:.1e}; "
           f"all to 4 digits: float64 {report['all_same4_64']}, devkit_float32 {report['all_same4_32']}; "
           f"devkit_float32 within rtol {report['rtol']:g}: {report['ok']}")
+    for kind, k in report["by_kind"].items():
+        print(f"  {kind:<14} {k['figures']:>4} figures: largest relative difference float64 {k['max_rel64']:.1e}, devkit_float32 {k['max_rel32']:.1e}")
 
 
 def main(argv: list[str] | None = None) -> int:

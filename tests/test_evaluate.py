@@ -65,7 +65,7 @@ def test_evaluate_run_writes_everything(trained):
     text = (out / "report.md").read_text()
     for needle in ("| VOCAL (this run) |", "| Classical VO (essential matrix, GT scale) |", "| Constant mean motion |", "x r_s", "pitch r_k", "Sim(3)", "ground truth"):
         assert needle in text
-    for name in ("trajectory_02", "latent_02", "predictions_02", "drift_vs_length"):
+    for name in ("trajectory_02", "latent_02", "predictions_02", "drift_vs_length", "drift_vs_speed"):
         assert _png_ok(out / "figures" / f"{name}.png"), name
     assert res["kitti"]["all"]["segments"] == saved["kitti"]["all"]["segments"]
 

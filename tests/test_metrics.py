@@ -134,7 +134,7 @@ def test_overall_figure_is_a_flat_mean_over_all_segments() -> None:
 def test_result_is_plain_json() -> None:
     gt = straight(1001)
     d = metrics.kitti_drift(gt, gt)
-    assert json.loads(json.dumps(d)) == d
+    assert json.dumps(json.loads(json.dumps(d))) == json.dumps(d)  # text, as empty speed bins hold NaN (≠ NaN)
     assert sorted(d["per_length"]) == sorted(f"{length:g}" for length in LENGTHS)
     assert all(type(v) in (int, float) for per in d["per_length"].values() for v in per.values())
 
@@ -252,3 +252,128 @@ def test_rank_correlations_undefined_cases_are_nan() -> None:
     assert np.linalg.norm(direction) == pytest.approx(1.0) and direction[np.argmax(np.abs(direction))] > 0
     with pytest.raises(ValueError, match=r"features must be \(n, d\) and values \(n,\)"):
         metrics.rank_correlations(f, np.zeros(29), mean, direction)
+
+
+# --- Speed (the devkit's saveErrorPlots speed bins) ---------------------------------------------
+
+
+def devkit_scan(dist: list[float], lengths=LENGTHS, step: int = 10) -> list[tuple[int, int, float]]:
+    """(first, last, length) of every segment, by the devkit's linear scan, in its order."""
+    out = []
+    for first in range(0, len(dist), step):
+        for length in lengths:
+            last = next((i for i in range(first, len(dist)) if dist[i] > dist[first] + length), -1)
+            if last != -1:
+                out.append((first, last, length))
+    return out
+
+
+def path_from_steps(steps: list[float]) -> np.ndarray:
+    poses = np.tile(np.eye(4), (len(steps) + 1, 1, 1))
+    poses[1:, 2, 3] = np.cumsum(steps)
+    return poses
+
+
+def test_speed_of_a_constant_speed_path_by_hand() -> None:
+    # 12.5 m/s at 10 frames/s: 1.25 m a frame (exact in float32). A segment of L metres ends
+    # L / 1.25 + 1 frames on (the first frame strictly past L), so it counts L / 1.25 + 2 frames
+    # and the devkit's speed is L / (0.1 · (L / 1.25 + 2)): 12.195 m/s at 100 m … 12.461 at 800 m.
+    n = 1001
+    gt = straight(n, spacing=1.25)
+    est = gt.copy()
+    est[:, :3, 3] *= 1.05
+    for devkit_float32 in (True, False):
+        seg = metrics.segment_errors(gt, est, devkit_float32=devkit_float32)
+        expected = [length / (0.1 * (length / 1.25 + 2)) for first in range(0, n, 10) for length in LENGTHS
+                    if first + int(length / 1.25) + 1 <= n - 1]
+        assert len(seg) == len(expected)
+        assert np.all(seg.last_frame - seg.first_frame == seg.length / 1.25 + 1)
+        if devkit_float32:
+            assert seg.speed.tolist() == [float(np.float32(v)) for v in expected]
+        else:
+            np.testing.assert_allclose(seg.speed, expected, rtol=1e-15)
+    d = metrics.drift_summary(seg)
+    # 12.195 … 12.461 m/s: inside |s − 12| < 2 and |s − 14| < 2, outside |s − 10| < 2 (2.195).
+    assert [k for k, v in d["per_speed"].items() if v["segments"]] == ["12", "14"]
+    for key in ("12", "14"):
+        assert d["per_speed"][key] == {"t_rel": d["t_rel"], "r_rel": d["r_rel"], "segments": d["segments"]}
+    assert list(d["per_speed"]) == [f"{v}" for v in range(2, 25, 2)]
+    assert all(math.isnan(v["t_rel"]) and math.isnan(v["r_rel"]) for k, v in d["per_speed"].items() if k not in ("12", "14"))
+
+
+def test_speed_bins_are_open_overlapping_intervals() -> None:
+    # 1.02 m a frame: a 100 m segment ends 99 frames on (98 · 1.02 = 99.96 ≤ 100 < 100.98), so it
+    # counts 100 frames and its speed is 100 / (0.1 · 100) = 10 m/s exactly, also in float32:
+    # |10 − 8| = |10 − 12| = 2 is not < 2, so it is in bin 10 only. 200 m: 197 frames on, 198
+    # frames, 10.10 m/s (bins 10 and 12); 300 m: 10.14 m/s, …
+    gt = straight(1001, spacing=1.02)
+    seg = metrics.segment_errors(gt, gt)
+    by_length = {length: set(seg.speed[seg.length == length].tolist()) for length in LENGTHS}
+    assert by_length[100.0] == {10.0}
+    assert by_length[200.0] == {float(np.float32(200 / (0.1 * 198)))}
+    per = metrics.drift_summary(seg)["per_speed"]
+    assert per["8"]["segments"] == 0
+    assert per["10"]["segments"] == len(seg)
+    assert per["12"]["segments"] == len(seg) - int(np.sum(seg.length == 100.0)) > 0
+    assert all(per[k]["segments"] == 0 for k in per if k not in ("10", "12"))
+
+
+def test_two_speed_path_splits_into_bins_as_the_devkit() -> None:
+    # 500 frames at 0.5 m a frame (5 m/s), then 700 at 2 m a frame (20 m/s), with an estimate
+    # that is 3 % long on the slow half and 8 % long on the fast one. Segments inside one half
+    # sit at ~5 or ~20 m/s, those across the change in between; each is checked by hand here.
+    steps = [0.5] * 500 + [2.0] * 700
+    gt = path_from_steps(steps)
+    est = path_from_steps([s * (1.03 if s < 1 else 1.08) for s in steps])
+    dist = [0.0]
+    for s in steps:
+        dist.append(dist[-1] + s)  # exact: 0.5 and 2 sum exactly in float32 and float64
+    scan = devkit_scan(dist)
+    hand_speed = [length / (0.1 * (last - first + 1)) for first, last, length in scan]
+    hand_terr = [abs((est[last, 2, 3] - est[first, 2, 3]) - (dist[last] - dist[first])) / length for first, last, length in scan]
+    for devkit_float32 in (True, False):
+        seg = metrics.segment_errors(gt, est, devkit_float32=devkit_float32)
+        assert list(zip(seg.first_frame.tolist(), seg.last_frame.tolist(), seg.length.tolist())) == scan
+        np.testing.assert_allclose(seg.speed, hand_speed, rtol=1e-7 if devkit_float32 else 1e-15)
+        per = metrics.drift_summary(seg)["per_speed"]
+        for centre in range(2, 25, 2):
+            members = [i for i, v in enumerate(hand_speed) if abs(v - centre) < 2.0]
+            assert per[f"{centre}"]["segments"] == len(members), centre
+            if members:
+                assert per[f"{centre}"]["t_rel"] == pytest.approx(100.0 * np.mean([hand_terr[i] for i in members]), rel=1e-5)
+            else:
+                assert math.isnan(per[f"{centre}"]["t_rel"])
+    speeds = np.array(hand_speed)
+    assert speeds.min() < 5.0 and speeds.max() > 19.0 and np.any((speeds > 8) & (speeds < 16))  # both halves and the change
+    # A segment counts in one or two bins; none beyond 26 m/s, so per-bin counts add up to at most 2×.
+    total = sum(v["segments"] for v in per.values())
+    assert len(seg) < total <= 2 * len(seg)
+
+
+def test_speed_bin_with_fewer_than_three_segments_is_kept() -> None:
+    # 105 frames at 1.02 m a frame: only start frame 0 reaches 100 m (start 10 would need frame 109).
+    seg = metrics.segment_errors(straight(105, spacing=1.02), straight(105, spacing=1.02 * 1.1))
+    d = metrics.drift_summary(seg)
+    assert len(seg) == 1 and seg.speed.tolist() == [10.0]
+    assert d["per_speed"]["10"] == {"t_rel": d["t_rel"], "r_rel": 0.0, "segments": 1}  # the devkit would not write it
+    assert metrics.DEVKIT_MIN_SEGMENTS == 3
+    assert metrics.drift_summary([])["per_speed"]["10"]["segments"] == 0
+
+
+def test_per_length_unchanged_by_per_speed() -> None:
+    rng = np.random.default_rng(5)
+    gt = curved(1200)
+    est = geometry.chain(geometry.relative_motions(gt) @ geometry.se3_from_6dof(rng.normal(scale=[0.02, 0.01, 0.03, 1e-3, 2e-3, 1e-3], size=(1199, 6))))
+    seg = metrics.segment_errors(gt, est)
+    d = metrics.drift_summary(seg)
+    assert list(d) == ["t_rel", "r_rel", "segments", "per_length", "per_speed"]
+    assert list(d["per_length"]) == [f"{length:g}" for length in LENGTHS]
+    for length in LENGTHS:
+        mask = seg.length == length
+        assert d["per_length"][f"{length:g}"] == {
+            "t_rel": float(100.0 * seg.t_err[mask].mean()),
+            "r_rel": float(100.0 * np.degrees(seg.r_err[mask].mean())),
+            "segments": int(mask.sum()),
+        }
+    without = metrics.drift_summary(seg, speeds=())
+    assert without.pop("per_speed") == {} and without == {k: v for k, v in d.items() if k != "per_speed"}

@@ -129,7 +129,9 @@ def evaluate_run(
     for method in methods:
         methods[method]["kitti"]["all"] = metrics.drift_summary(segments[method])
     results["baselines"] = methods
-    plots.drift_vs_length({"VOCAL": results["kitti"]["all"], **{report.METHOD_NAMES[m]: methods[m]["kitti"]["all"] for m in methods}}, out / "figures" / "drift_vs_length.png")
+    summaries = {"VOCAL": results["kitti"]["all"], **{report.METHOD_NAMES[m]: methods[m]["kitti"]["all"] for m in methods}}
+    plots.drift_vs_length(summaries, out / "figures" / "drift_vs_length.png")
+    plots.drift_vs_speed(summaries, out / "figures" / "drift_vs_speed.png")
     notes = [f"Checkpoint: step {run.step} of {run_dir} ({'lowest validation loss' if step == 'best' else step}).", f"Sequences from {root}."]
     if set(c.data.val_sequences) & set(names):
         notes.append(f"The checkpoint was selected on validation sequences {', '.join(c.data.val_sequences)}, which are also test sequences here.")
@@ -182,5 +184,6 @@ def score_results(results_dir: str | Path, gt_dir: str | Path, *, sequences: lis
         plots.trajectory(gt, {"estimate": est}, out / "figures" / f"trajectory_{name}.png", title=f"sequence {name}")
     results["kitti"]["all"] = metrics.drift_summary(segments)
     plots.drift_vs_length({"estimate": results["kitti"]["all"]}, out / "figures" / "drift_vs_length.png")
+    plots.drift_vs_speed({"estimate": results["kitti"]["all"]}, out / "figures" / "drift_vs_speed.png")
     report.write(out, results, notes=[f"Results: {results_dir}; ground truth: {gt_dir}."], method="estimate")
     return results

@@ -11,17 +11,23 @@ KITTI drift (docs/conventions.md §6; the devkit's ``evaluate_odometry.cpp``, re
 5. ``t_rel = 100 · mean(t_err)`` in %, ``r_rel = 100 · mean(r_err)`` in **degrees per 100 m**,
    the mean flat over every segment (of a sequence, or of all sequences for the overall figure).
    The devkit's own ``stats.txt`` holds the same means unscaled: a fraction and radians per metre.
+6. Per segment also ``speed = len / (0.1 · (last − first + 1))`` in m/s: the nominal length over
+   the segment's frame *count* at KITTI's 10 Hz (so one frame longer than its span). The devkit's
+   ``saveErrorPlots`` bins segments by speed with centres 2, 4, …, 24 m/s; a segment belongs to
+   every centre with ``|speed − centre| < 2`` (bins overlap: one segment counts in one or two of
+   them; none for ≥ 26 m/s); it writes a bin's mean t_err and r_err only with ≥ 3 segments.
 
 No scale, pose or origin alignment is applied: the estimate is compared as it is.
 
-Precision: the devkit keeps distances and per-segment errors in float32 (poses and their
-products in float64). By default (``devkit_float32=True``) this module repeats that arithmetic,
-so its figures agree with the devkit's to ~1e-7 relative (``benchmarks/devkit_check.py``;
-benchmarks/RESULTS.md). ``devkit_float32=False`` computes the same definition in float64; it
+Precision: the devkit keeps distances, per-segment errors and speeds in float32 (poses and
+their products in float64). By default (``devkit_float32=True``) this module repeats that
+arithmetic, so its figures agree with the devkit's to ~1e-7 relative, its speed bins to ≤ 1.4e-6
+(``benchmarks/devkit_check.py``; benchmarks/RESULTS.md). ``devkit_float32=False`` computes the same definition in float64; it
 differs from the devkit where rotation errors are small, because the devkit's float32
 ``acos(cos θ)`` resolves θ ≈ 0.006 rad only to ~0.4 % (r_rel ≈ 0.3 deg/100 m: 4th digit), and
 rarely where float32 distance sums over kilometres move a segment's end by one frame.
-Means over segments are taken in float64 either way.
+Means over segments are taken in float64 either way; the devkit sums them in float32, which is
+what is left of the difference for bins of 1000s of segments.
 
 ATE and RPE come from evo; the feature ranking of paper Table 1 uses scipy.stats.
 """
@@ -42,6 +48,14 @@ DEVKIT_STEP = 10
 """Start-frame step of the devkit (frames; "every second" at KITTI's 10 Hz)."""
 DEVKIT_LENGTHS: tuple[float, ...] = (100.0, 200.0, 300.0, 400.0, 500.0, 600.0, 700.0, 800.0)
 """Segment lengths of the devkit, metres."""
+DEVKIT_SPEEDS: tuple[float, ...] = tuple(float(v) for v in range(2, 25, 2))
+"""Speed-bin centres of the devkit's ``saveErrorPlots`` (``for (float speed=2; speed<25; speed+=2)``), m/s."""
+DEVKIT_SPEED_HALF_WIDTH = 2.0
+"""A segment is in a speed bin when ``|speed − centre| <`` this (m/s); neighbouring bins overlap."""
+DEVKIT_MIN_SEGMENTS = 3
+"""The devkit writes a per-length or per-speed mean only for a bin of at least this many segments."""
+DEVKIT_FRAME_S = 0.1
+"""Seconds per frame the devkit assumes for a segment's speed (KITTI's 10 Hz)."""
 _PERCENT = 100.0
 _PER_100_M = 100.0
 # Segment lengths pass through float32 in devkit mode; this matches them back to the nominal ones.
@@ -58,6 +72,8 @@ class SegmentErrors:
       length: (m,) float segment length, metres.
       t_err: (m,) float translation error per metre (a fraction; ×100 gives %).
       r_err: (m,) float rotation error, radians per metre.
+      speed: (m,) float speed, m/s: ``length / (0.1 · (last_frame − first_frame + 1))``, the
+        devkit's (module docstring, step 6; float32-rounded in ``devkit_float32`` mode).
     """
 
     first_frame: np.ndarray
@@ -65,6 +81,7 @@ class SegmentErrors:
     length: np.ndarray
     t_err: np.ndarray
     r_err: np.ndarray
+    speed: np.ndarray
 
     def __len__(self) -> int:
         return int(self.t_err.shape[0])
@@ -119,6 +136,19 @@ def _devkit_float32_errors(err: np.ndarray, length: np.ndarray) -> tuple[np.ndar
     return t_err.astype(np.float64), r_err.astype(np.float64)
 
 
+def _segment_speed(first: np.ndarray, last: np.ndarray, length: np.ndarray, *, devkit_float32: bool) -> np.ndarray:
+    """Segment speeds, m/s: the devkit's ``len/(0.1*num_frames)`` with ``num_frames = last − first + 1``.
+
+    The devkit holds ``len``, ``num_frames`` and the result in float32; ``0.1`` is a double
+    literal, so the product and the quotient are double and only the result is rounded to float.
+    """
+    num_frames = (last - first + 1).astype(np.float64)
+    if devkit_float32:
+        num_frames = num_frames.astype(np.float32).astype(np.float64)  # exact below 2**24 frames
+        return (length.astype(np.float32).astype(np.float64) / (DEVKIT_FRAME_S * num_frames)).astype(np.float32).astype(np.float64)
+    return length.astype(np.float64) / (DEVKIT_FRAME_S * num_frames)
+
+
 def segment_errors(
     gt_poses: np.ndarray,
     est_poses: np.ndarray,
@@ -142,8 +172,11 @@ def segment_errors(
 
     >>> import numpy as np
     >>> gt = np.tile(np.eye(4), (201, 1, 1)); gt[:, 2, 3] = np.arange(201.0)
-    >>> len(segment_errors(gt, gt, lengths=(100.0,)))   # starts 0, 10, …, 90 reach 100 m
+    >>> seg = segment_errors(gt, gt, lengths=(100.0,))
+    >>> len(seg)   # starts 0, 10, …, 90 reach 100 m
     10
+    >>> int(seg.last_frame[0]), round(float(seg.speed[0]), 4)   # 100 m in frames 0…101: 102 frames
+    (101, 9.8039)
     """
     gt, est = _check_pair(gt_poses, est_poses)
     if int(step) != step or step < 1:
@@ -170,7 +203,9 @@ def segment_errors(
         t_err = np.linalg.norm(err[:, :3, 3], axis=1) / length
         cos = 0.5 * (np.trace(err[:, :3, :3], axis1=1, axis2=2) - 1.0)
         r_err = np.arccos(np.clip(cos, -1.0, 1.0)) / length
-    return SegmentErrors(first.astype(np.int64), last.astype(np.int64), length.astype(np.float64), t_err, r_err)
+    speed = _segment_speed(first, last, length, devkit_float32=devkit_float32)
+    return SegmentErrors(first_frame=first.astype(np.int64), last_frame=last.astype(np.int64), length=length.astype(np.float64),
+                         t_err=t_err, r_err=r_err, speed=speed)
 
 
 def _figures(seg: SegmentErrors, mask: np.ndarray) -> dict[str, float | int]:
@@ -184,31 +219,48 @@ def _figures(seg: SegmentErrors, mask: np.ndarray) -> dict[str, float | int]:
     }
 
 
-def drift_summary(segments: SegmentErrors | Iterable[SegmentErrors], *, lengths: Sequence[float] = DEVKIT_LENGTHS) -> dict:
+def drift_summary(
+    segments: SegmentErrors | Iterable[SegmentErrors],
+    *,
+    lengths: Sequence[float] = DEVKIT_LENGTHS,
+    speeds: Sequence[float] = DEVKIT_SPEEDS,
+) -> dict:
     """Drift figures of one sequence's segments, or of several sequences' pooled flat.
 
     Args:
       segments: one :class:`SegmentErrors` or several (e.g. every test sequence, for "all").
       lengths: the lengths to report per length.
+      speeds: the speed-bin centres (m/s) to report per speed; each bin holds the segments with
+        ``|speed − centre| < 2`` (module docstring, step 6).
 
     Returns:
-      ``{"t_rel": %, "r_rel": deg/100 m, "segments": m, "per_length": {"100": {...}, …}}``,
-      plain Python. With no segment the figures are NaN and ``segments`` is 0. ``per_length``
-      holds the same three keys for each length (the drift-vs-length plot; the devkit's own
-      plot drops lengths with fewer than 3 segments).
+      ``{"t_rel": %, "r_rel": deg/100 m, "segments": m, "per_length": {"100": {...}, …},
+      "per_speed": {"2": {...}, …, "24": {...}}}``, plain Python. With no segment the figures
+      are NaN and ``segments`` is 0. ``per_length`` holds the same three keys for each length
+      (the drift-vs-length plot) and ``per_speed`` for each speed bin, keyed by its centre in
+      m/s (the drift-vs-speed plot). Every bin is kept; the devkit's own files and plots drop a
+      bin with fewer than 3 segments (:data:`DEVKIT_MIN_SEGMENTS`).
 
     >>> import numpy as np
-    >>> gt = np.tile(np.eye(4), (301, 1, 1)); gt[:, 2, 3] = np.arange(301.0)
+    >>> gt = np.tile(np.eye(4), (301, 1, 1)); gt[:, 2, 3] = np.arange(301.0)   # 10 m/s
     >>> est = gt.copy(); est[:, 2, 3] *= 1.1
     >>> s = drift_summary([segment_errors(gt, est), segment_errors(gt, gt)])
     >>> s["segments"], s["per_length"]["200"]["segments"], s["per_length"]["300"]["segments"]
     (60, 20, 0)
+    >>> {k: v["segments"] for k, v in s["per_speed"].items() if v["segments"]}   # 9.80 and 9.90 m/s
+    {'8': 60, '10': 60}
     """
     seg = segments if isinstance(segments, SegmentErrors) else SegmentErrors.concatenate(segments)
     out: dict = _figures(seg, np.ones(len(seg), dtype=bool))
     out["per_length"] = {
         f"{float(length):g}": _figures(seg, np.isclose(seg.length, length, rtol=_LENGTH_MATCH_RTOL, atol=0.0))
         for length in lengths
+    }
+    # The devkit tests fabs(float speed − float centre) < 2.0. The float32 difference is exact
+    # wherever it is near 2 (for any speed above 1e-7 m/s), so the float64 test here agrees.
+    out["per_speed"] = {
+        f"{float(centre):g}": _figures(seg, np.abs(seg.speed - float(centre)) < DEVKIT_SPEED_HALF_WIDTH)
+        for centre in speeds
     }
     return out
 

@@ -16,6 +16,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from vocal_jax import DOF_NAMES  # noqa: E402
+from vocal_jax.metrics import DEVKIT_MIN_SEGMENTS  # noqa: E402
 
 DPI = 110
 
@@ -63,13 +64,15 @@ def training_curves(metrics_path: str | os.PathLike, out: str | os.PathLike) -> 
     return _save(fig, out)
 
 
-def trajectory(gt: np.ndarray, estimates: dict[str, np.ndarray], out: str | os.PathLike, *, title: str = "") -> Path:
-    """Top-down x–z view (camera-0 frame: x right, z forward) of the truth and the estimates."""
+def trajectory(gt: np.ndarray | None, estimates: dict[str, np.ndarray], out: str | os.PathLike, *, title: str = "") -> Path:
+    """Top-down x–z view (camera-0 frame: x right, z forward) of the truth (if any) and the estimates."""
     fig, ax = plt.subplots(figsize=(6, 6))
-    ax.plot(gt[:, 0, 3], gt[:, 2, 3], color="k", lw=2, label="ground truth")
+    if gt is not None:
+        ax.plot(gt[:, 0, 3], gt[:, 2, 3], color="k", lw=2, label="ground truth")
     for name, poses in estimates.items():
         ax.plot(poses[:, 0, 3], poses[:, 2, 3], lw=1.2, label=name)
-    ax.plot([gt[0, 0, 3]], [gt[0, 2, 3]], "ko", ms=5)
+    start = gt if gt is not None else next(iter(estimates.values()))
+    ax.plot([start[0, 0, 3]], [start[0, 2, 3]], "ko", ms=5)
     ax.set(xlabel="x (m)", ylabel="z (m)", title=f"trajectory {title}".strip(), aspect="equal")
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
@@ -124,6 +127,29 @@ def drift_vs_length(summaries: dict[str, dict], out: str | os.PathLike) -> Path:
     axes[0].set(xlabel="segment length (m)", ylabel="t_rel (%)", title="translation drift")
     axes[1].set(xlabel="segment length (m)", ylabel="r_rel (deg/100 m)", title="rotation drift")
     for ax in axes:
+        ax.legend(fontsize=8)
+        ax.grid(alpha=0.3)
+    return _save(fig, out)
+
+
+def drift_vs_speed(summaries: dict[str, dict], out: str | os.PathLike) -> Path:
+    """t_rel and r_rel against speed, one line per method (from ``per_speed``), as the devkit plots it.
+
+    x is the bin centre in km/h (m/s × 3.6, the devkit's gnuplot ``$1*3.6``); a bin with fewer
+    than 3 segments is left out, as the devkit writes none. y is t_rel in % and r_rel in
+    deg/100 m, the units of every other figure here (the devkit's own plot shows deg/m).
+    """
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4))
+    for name, summary in summaries.items():
+        per = summary.get("per_speed", {})
+        centres = [k for k in sorted(per, key=float) if per[k]["segments"] >= DEVKIT_MIN_SEGMENTS]
+        xs = [3.6 * float(k) for k in centres]
+        axes[0].plot(xs, [per[k]["t_rel"] for k in centres], "o-", label=name)
+        axes[1].plot(xs, [per[k]["r_rel"] for k in centres], "o-", label=name)
+    axes[0].set(xlabel="speed (km/h)", ylabel="t_rel (%)", title="translation drift")
+    axes[1].set(xlabel="speed (km/h)", ylabel="r_rel (deg/100 m)", title="rotation drift")
+    for ax in axes:
+        ax.set_ylim(bottom=0)  # the devkit's plots start at 0
         ax.legend(fontsize=8)
         ax.grid(alpha=0.3)
     return _save(fig, out)

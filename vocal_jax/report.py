@@ -1,8 +1,9 @@
 """``metrics.json`` and ``report.md``: the paper's tables from an evaluation's figures.
 
-Table 2 layout (t_rel / r_rel per sequence, one row per method) and Table 1 layout (Spearman
-r_s and Kendall r_k per DoF per sequence), followed by ATE and notes saying exactly what was
-computed. Non-finite figures are written as ``null`` in JSON and ``–`` in the tables.
+Table 2 layout (t_rel / r_rel per sequence, one row per method), drift against speed (the
+devkit's speed bins, over all sequences) and Table 1 layout (Spearman r_s and Kendall r_k per DoF
+per sequence), followed by ATE and notes saying exactly what was computed. Non-finite figures are
+written as ``null`` in JSON and ``–`` in the tables.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from vocal_jax import DOF_NAMES
+from vocal_jax.metrics import DEVKIT_MIN_SEGMENTS, DEVKIT_SPEED_HALF_WIDTH
 
 METHOD_NAMES = {
     "vocal": "VOCAL (this run)",
@@ -29,6 +31,12 @@ DRIFT_NOTE = (
     "distance exceeds start + length; t_rel = mean ‖t(E)‖ / length in %, r_rel = mean rotation "
     "angle of E / length in deg/100 m, E = inv(ΔT_est)·ΔT_gt, the mean flat over all segments; "
     "no scale or pose alignment."
+)
+SPEED_NOTE = (
+    "Drift against speed as the devkit's saveErrorPlots bins it: a segment's speed is its nominal "
+    "length over last − first + 1 frames of 0.1 s; bin c (2, 4, …, 24 m/s) averages the "
+    f"segments with |speed − c| < {DEVKIT_SPEED_HALF_WIDTH:g} m/s, so neighbouring bins overlap; "
+    "km/h = m/s × 3.6, as the devkit's plots."
 )
 ATE_NOTE = "ATE: RMSE of positions after the best rigid SE(3) alignment (Umeyama, evo); the Sim(3) line also fits a scale."
 CLASSICAL_NOTE = (
@@ -73,6 +81,31 @@ def drift_table(rows: dict[str, dict[str, dict]], sequences: list[str]) -> str:
     return head + body
 
 
+def speed_table(rows: dict[str, dict[str, dict]]) -> str:
+    """Markdown: one row per speed bin, ``t_rel``, ``r_rel`` and segments per method.
+
+    Args:
+      rows: method → its ``per_speed`` figures (:func:`vocal_jax.metrics.drift_summary`).
+
+    Bins without a segment in any method are left out; a segment count below the devkit's
+    minimum of 3 is marked †, as the devkit writes no figure for such a bin.
+    """
+    centres = sorted({c for per in rows.values() for c in per}, key=float)
+    centres = [c for c in centres if any(per.get(c, {}).get("segments", 0) for per in rows.values())]
+    names = [METHOD_NAMES.get(m, m) for m in rows]
+    head = "| speed (km/h) | (m/s) | " + " | ".join(f"{n} t_rel % | {n} r_rel deg/100 m | {n} segments" for n in names) + " |\n"
+    head += "|---|---|" + "---|---|---|" * len(rows) + "\n"
+    body = ""
+    for c in centres:
+        cells = []
+        for per in rows.values():
+            fig = per.get(c, {"t_rel": None, "r_rel": None, "segments": 0})
+            n = fig["segments"]
+            cells += [_fmt(fig["t_rel"]), _fmt(fig["r_rel"]), f"{n}{' †' if 0 < n < DEVKIT_MIN_SEGMENTS else ''}"]
+        body += f"| {3.6 * float(c):.1f} | {float(c):g} | " + " | ".join(cells) + " |\n"
+    return head + body
+
+
 def ranking_tables(ranking: dict[str, dict[str, dict]]) -> str:
     """Markdown: paper Table 1, two halves (x, y, z; roll, pitch, yaw), r_s and r_k per DoF."""
     out = ""
@@ -95,6 +128,12 @@ def write(out: str | Path, results: dict[str, Any], *, notes: list[str], method:
     text = "# Evaluation\n\n" + "".join(f"- {n}\n" for n in notes) + "\n"
     text += "## Visual odometry (t_rel % / r_rel deg/100 m), paper Table 2 layout\n\n" + drift_table(rows, sequences)
     text += "\nSegments per sequence: " + ", ".join(f"{s}: {results['kitti'][s]['segments']}" for s in sequences) + "\n\n"
+    per_speed = {m: k["all"]["per_speed"] for m, k in rows.items() if "per_speed" in k.get("all", {})}
+    if method in per_speed:  # metrics written before per_speed existed: no table
+        text += "## Drift against speed (all sequences)\n\n"
+        text += (f"Bins of ±{DEVKIT_SPEED_HALF_WIDTH:g} m/s around each centre (they overlap: a segment counts in one or two); "
+                 f"† fewer than {DEVKIT_MIN_SEGMENTS} segments, a bin the devkit does not write; bins without segments are left out.\n\n")
+        text += speed_table(per_speed) + "\n"
     text += "## Absolute trajectory error (m)\n\n| Sequence | ATE after SE(3) alignment |\n|---|---|\n"
     for s in sequences:
         text += f"| {s} | {_fmt(results['ate'][s]['se3'], 3)} |\n"
@@ -103,10 +142,11 @@ def write(out: str | Path, results: dict[str, Any], *, notes: list[str], method:
         text += "## Feature ranking (Spearman r_s, Kendall r_k), paper Table 1 layout\n\n"
         text += "Between each DoF and the first principal component of its head's features, fitted on training pairs (sign: positive training correlation).\n\n"
         text += ranking_tables(results["ranking"])
-    text += "## What was computed\n\n" + f"- {DRIFT_NOTE}\n- {ATE_NOTE}\n"
+    text += "## What was computed\n\n" + f"- {DRIFT_NOTE}\n" + (f"- {SPEED_NOTE}\n" if method in per_speed else "") + f"- {ATE_NOTE}\n"
     if "classical" in results.get("baselines", {}):
         text += f"- {CLASSICAL_NOTE}\n"
-    text += "\nFigures: `figures/` (trajectory_NN.png, latent_NN.png, predictions_NN.png, drift_vs_length.png).\n"
+    speed_png = ", drift_vs_speed.png" if (out / "figures" / "drift_vs_speed.png").is_file() else ""
+    text += f"\nFigures: `figures/` (trajectory_NN.png, latent_NN.png, predictions_NN.png, drift_vs_length.png{speed_png}).\n"
     _write(out / "report.md", text)
     return out / "report.md"
 
