@@ -121,3 +121,14 @@ def test_validation_happens_before_work(toy_root, tmp_path):
     with pytest.raises(kitti.KittiFormatError, match=r"01\.txt:1: expected 12 numbers"):
         cache.prepare(toy_root, tmp_path / "c", ["00", "01"], spec=SMALL, progress=False)
     assert not (tmp_path / "c").exists()
+
+
+def test_a_cache_of_another_window_is_named_before_it_is_recomputed(toy_root, tmp_path, capsys):
+    out = tmp_path / "cache"
+    cache.prepare(toy_root, out, ["00"], spec=FlowWindow("crop", crop=96, size=96), progress=False)
+    assert "note" not in capsys.readouterr().err
+    status = cache.prepare(toy_root, out, ["00"], spec=FlowWindow("crop_resize", crop=96, size=32), progress=False)
+    err = capsys.readouterr().err
+    assert status == {"00": "computed"}
+    assert "holds the flow of another window (centre 96×96 crop); computing the centre 96×96 crop resized to 32×32" in err
+    assert cache.load_sequence(out, "00")[0].shape[1:] == (32, 32, 2)

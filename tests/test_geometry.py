@@ -93,3 +93,14 @@ def test_bad_shapes_raise():
         geometry.se3_from_6dof(np.zeros(5))
     with pytest.raises(ValueError, match=r"\(n, 4, 4\)"):
         geometry.relative_6dof(np.zeros((3, 3, 3)))
+
+
+def test_mirror_changes_the_labels_as_the_matrices_say():
+    """mirror_6dof(v) is the six numbers of M·T(v)·M, M = diag(−1, 1, 1, 1), for any motion."""
+    rng = np.random.default_rng(7)
+    v = np.concatenate([rng.normal(size=(200, 3)), rng.uniform(-1.2, 1.2, size=(200, 3))], axis=1)
+    mirrored = geometry.sixdof_from_se3(geometry.MIRROR @ geometry.se3_from_6dof(v) @ geometry.MIRROR)
+    np.testing.assert_allclose(mirrored, geometry.mirror_6dof(v), atol=1e-12)
+    # A whole trajectory: mirroring every pose mirrors every label, and chaining commutes with it.
+    poses = geometry.chain(geometry.se3_from_6dof(v[:20] * 0.1))
+    np.testing.assert_allclose(geometry.relative_6dof(geometry.MIRROR @ poses @ geometry.MIRROR), geometry.mirror_6dof(geometry.relative_6dof(poses)), atol=1e-12)

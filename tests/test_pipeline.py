@@ -98,3 +98,35 @@ def test_eval_batches_cover_the_sequence_in_order(cache_dir):
     order = np.concatenate([b["index"][:v] for b, v in batches])
     np.testing.assert_array_equal(order, np.arange(12))
     assert all(b["flow"].shape == (5, 16, 16, 2) for b, _ in batches)
+
+
+def test_mirrored_rows_carry_the_mirrored_flow_and_label(cache_dir):
+    """mirror=p: the same global batches, each row mirrored with probability p (flow by
+    flow.mirror_flow, label by geometry.mirror_6dof), drawn per global row: resumable and the
+    same on any number of processes."""
+    from vocal_jax.flow import mirror_flow
+    from vocal_jax.geometry import mirror_6dof
+
+    plain = pipeline.train_dataset(cache_dir, ["00", "01"], batch_size=4, seed=1)
+    mirrored = pipeline.train_dataset(cache_dir, ["00", "01"], batch_size=4, seed=1, mirror=0.5)
+    again = pipeline.train_dataset(cache_dir, ["00", "01"], batch_size=4, seed=1, mirror=0.5)
+    drawn = []
+    for k in range(20):
+        a, b = plain[k], mirrored[k]
+        np.testing.assert_array_equal(a["index"], b["index"])
+        m = b["mirrored"]
+        np.testing.assert_array_equal(m, again[k]["mirrored"])
+        np.testing.assert_array_equal(b["flow"][~m], a["flow"][~m])
+        np.testing.assert_array_equal(b["flow"][m], mirror_flow(a["flow"][m]))
+        np.testing.assert_allclose(b["label"][m], mirror_6dof(a["label"][m]), rtol=1e-6)
+        np.testing.assert_array_equal(b["label"][~m], a["label"][~m])
+        drawn.append(m)
+    share = np.concatenate(drawn).mean()
+    assert 0.3 < share < 0.7, share
+    halves = [pipeline.train_dataset(cache_dir, ["00", "01"], batch_size=4, seed=1, mirror=0.5, process_index=p, process_count=2) for p in (0, 1)]
+    for k in range(5):
+        np.testing.assert_array_equal(np.concatenate([h[k]["mirrored"] for h in halves]), mirrored[k]["mirrored"])
+        np.testing.assert_array_equal(np.concatenate([h[k]["flow"] for h in halves]), mirrored[k]["flow"])
+    assert "mirrored" not in plain[0]
+    with pytest.raises(ValueError, match="probability"):
+        pipeline.train_dataset(cache_dir, ["00", "01"], batch_size=4, seed=1, mirror=1.5)

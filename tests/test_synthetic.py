@@ -1,5 +1,6 @@
 """Tests of vocal_jax.data.synthetic: KITTI-layout output, determinism, and the physics of the
-rendered frames (dense flow against depth and pose, and a geometric pose method)."""
+rendered frames (dense flow against depth and pose). The geometric pose method on a rendered
+drive: tests/test_baselines.py."""
 
 from __future__ import annotations
 
@@ -9,7 +10,7 @@ import cv2
 import numpy as np
 import pytest
 
-from vocal_jax import baselines, geometry
+from vocal_jax import geometry
 from vocal_jax.data import kitti, scene, synthetic
 from vocal_jax.data.paths import car_path
 from vocal_jax.data.render import render
@@ -60,7 +61,7 @@ def test_replay_writes_one_sequence_with_the_input_poses(tmp_path: Path) -> None
     assert sorted(p.name for p in (tmp_path / "sequences").iterdir()) == ["07"]
     np.testing.assert_allclose(kitti.read_poses(tmp_path / "poses" / "07.txt"), poses, rtol=1e-8, atol=1e-9)
     # A shorter rerun keeps only the first frames and removes the stale ones.
-    synthetic.synthesize(tmp_path, ["07"], frames=3, seed=0, poses=poses, size=SMALL, progress=False)
+    synthetic.synthesize(tmp_path, ["07"], frames=3, seed=0, poses=poses, size=SMALL, progress=False, overwrite=True)
     assert len(kitti.open_sequence(tmp_path, "07").images) == 3
 
 
@@ -145,35 +146,3 @@ def test_farneback_flow_agrees_with_depth_and_pose(seed: int) -> None:
     assert np.median(epe) < 0.25
     assert np.median(epe[~sky]) < 0.4
     assert np.median(epe / np.maximum(magnitude, 0.1)) < 0.05
-
-
-def _rotation_errors(images: list[np.ndarray], poses: np.ndarray, k: np.ndarray) -> np.ndarray:
-    """Angle (deg) between the rotation of the classical baseline's essential-matrix step
-    (Shi–Tomasi corners, pyramidal Lucas–Kanade with a forward–backward check, USAC_MAGSAC,
-    recoverPose) and the true relative rotation, per consecutive pair."""
-    errors = []
-    for a, b, rel in zip(images[:-1], images[1:], geometry.relative_motions(poses)):
-        est = baselines.pair_motion(a, b, k)
-        assert est.ok
-        errors.append(np.degrees(geometry.rotation_angle(est.motion[:3, :3].T @ rel[:3, :3])))
-    return np.array(errors)
-
-
-def test_replayed_trajectory_gives_back_its_rotations(tmp_path: Path) -> None:
-    """A replayed car-like drive, written by synthesize and read back as KITTI: OpenCV's
-    essential matrix (USAC_MAGSAC, 0.5 px) on tracked corners recovers each frame's rotation.
-    The 25 pairs are the drive's sharpest turn (up to 0.065 rad/frame). Reached: median error
-    0.010° (largest 0.15°), against a required well-under-0.1°. Plain RANSAC, which does not
-    refine its minimal-sample model, gives 0.040° on the same frames."""
-    drive = car_path(400, seed=3)
-    heading = geometry.relative_6dof(drive)[:, 4]
-    moving = geometry.relative_6dof(drive)[:, 2] > 0.3
-    window = 25
-    score = [np.abs(heading[i : i + window]).sum() if moving[i : i + window].all() else -1 for i in range(len(heading) - window)]
-    start = int(np.argmax(score))
-    poses = geometry.invert_se3(drive[start]) @ drive[start : start + window + 1]
-    assert np.abs(geometry.relative_6dof(poses)[:, 4]).max() > 0.02  # it turns
-    synthetic.synthesize(tmp_path, ["00"], frames=None, seed=3, poses=poses, progress=False)
-    seq = kitti.open_sequence(tmp_path, "00")
-    errors = _rotation_errors([kitti.read_image(p) for p in seq.images], seq.poses, seq.intrinsics)
-    assert np.median(errors) < 0.03

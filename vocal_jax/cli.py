@@ -7,6 +7,7 @@
     vocal-jax train   [--config FILE|NAME[:ARG]] [--set KEY=VALUE …] [--out RUN_DIR] [--restart]
     vocal-jax eval    RUN_DIR [--data ROOT] [--sequences …] [--out DIR] [--step best|latest|N]
     vocal-jax eval    --results DIR --gt-poses DIR [--sequences …] [--out DIR]
+    vocal-jax predict RUN_DIR --out DIR (--data ROOT [--sequences 11 …] | --images DIR | --video FILE) [--step …]
     vocal-jax sweep   [--config …] [--set …] --fractions 0.2 0.4 0.6 0.8 1.0 [--out DIR]
 
 Every subcommand has one handler (``set_defaults(handler=…)``); the config options and the
@@ -22,7 +23,9 @@ from __future__ import annotations
 import argparse
 import logging
 import os
+import signal
 import sys
+import threading
 import warnings
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -31,6 +34,7 @@ from vocal_jax.config import DEFAULT_CONFIG, ConfigError, apply_overrides, load_
 from vocal_jax.flow import CROP_SIZE, FLOW_MODES
 
 EXIT_USAGE = 2
+EXIT_INTERRUPTED = 130  # the shell's 128 + SIGINT
 Handler = Callable[[argparse.Namespace], None]
 
 
@@ -92,7 +96,8 @@ def _synth(args: argparse.Namespace) -> None:
 
     poses = kitti.read_poses(args.poses) if args.poses else None
     frames = args.frames if args.frames is not None or poses is not None else 200
-    synthesize(args.out, args.sequences, frames=frames, seed=args.seed, poses=poses, size=args.size, depth=args.depth, progress=not args.no_progress)
+    synthesize(args.out, args.sequences, frames=frames, seed=args.seed, poses=poses, size=args.size, depth=args.depth,
+               progress=not args.no_progress, overwrite=args.overwrite)
     print(f"wrote {', '.join(args.sequences if poses is None else args.sequences[:1])} to {args.out}")
 
 
@@ -100,13 +105,30 @@ def _prepare(args: argparse.Namespace) -> None:
     from vocal_jax.data import cache, kitti
     from vocal_jax.flow import FlowWindow
 
-    names = args.sequences or [n for n in kitti.list_sequences(args.data) if (args.data / "poses" / f"{n}.txt").is_file()]
+    configured = args.config is not None or bool(args.overrides)
+    if configured:
+        # The window, root, cache and sequences that config trains on: `train` then finds them cached.
+        if any(v is not None for v in (args.mode, args.crop, args.size)):
+            args.parser.error("--mode/--crop/--size come from the config; change them with --set data.flow_mode=… data.crop=… model.input_size=…")
+        cfg = load_experiment(args.config, args.overrides)
+        if cfg.data.synthetic.enabled and args.data is None:
+            args.parser.error("a synthetic config renders its data in `vocal-jax train`; give --data ROOT to prepare rendered sequences")
+        spec = FlowWindow(cfg.data.flow_mode, cfg.data.crop, cfg.model.input_size)
+        data, cache_dir = args.data or Path(cfg.data.root).expanduser(), args.cache or Path(cfg.data.cache).expanduser()
+        default_names = list(dict.fromkeys([*cfg.data.train_sequences, *cfg.data.val_sequences, *cfg.data.test_sequences]))
+        workers = args.workers or cfg.data.prepare_workers
+    else:
+        if args.data is None or args.cache is None:
+            args.parser.error("give --data ROOT --cache DIR (and --mode/--crop/--size), or --config/--set to prepare what that config trains on")
+        mode, crop = args.mode or "crop", args.crop or CROP_SIZE
+        spec = FlowWindow(mode, crop, (args.size or CROP_SIZE) if mode != "crop" else crop)
+        data, cache_dir, default_names, workers = args.data, args.cache, None, args.workers or os.cpu_count() or 1
+    names = args.sequences or default_names or [n for n in kitti.list_sequences(data) if (data / "poses" / f"{n}.txt").is_file()]
     if not names:
-        raise kitti.KittiFormatError(f"{args.data}: no sequence with a pose file under poses/")
-    spec = FlowWindow(args.mode, args.crop, args.size if args.mode != "crop" else args.crop)
-    status = cache.prepare(args.data, args.cache, names, spec=spec, workers=args.workers, progress=not args.no_progress)
+        raise kitti.KittiFormatError(f"{data}: no sequence with a pose file under poses/")
+    status = cache.prepare(data, cache_dir, names, spec=spec, workers=workers, progress=not args.no_progress)
     for name, what in status.items():
-        print(f"{name}: {what} → {args.cache / name}")
+        print(f"{name}: {what} → {cache_dir / name}")
 
 
 def _train(args: argparse.Namespace) -> None:
@@ -131,16 +153,22 @@ def _train(args: argparse.Namespace) -> None:
 
 def _eval(args: argparse.Namespace) -> None:
     from vocal_jax.evaluate import evaluate_run, score_results
+    from vocal_jax.workdir import check_output_dir
 
     if args.results:
         if not args.gt_poses or args.run_dir:
             args.parser.error("--results needs --gt-poses, and no RUN_DIR")
+        for flag, folder in (("--results", args.results), ("--gt-poses", args.gt_poses)):
+            if not folder.is_dir():
+                raise FileNotFoundError(f"{folder}: {flag} folder not found" + (" (it is a file)" if folder.exists() else ""))
         out = args.out or args.results / "eval"
+        check_output_dir(out, protected=[args.gt_poses])  # before any scoring: never over the ground truth
         res = score_results(args.results, args.gt_poses, sequences=args.sequences, out=out)
     else:
         if not args.run_dir:
             args.parser.error("give a RUN_DIR, or --results DIR --gt-poses DIR")
         out = args.out or args.run_dir / "eval"
+        check_output_dir(out, inputs=[args.data] if args.data else [])  # never over the data it reads
         res = evaluate_run(args.run_dir, data_root=args.data, cache_dir=args.cache, sequences=args.sequences, out=out, step=args.step,
                            classical=not args.no_classical, progress=not args.no_progress)
     overall = res["kitti"]["all"]
@@ -161,6 +189,38 @@ def _sweep(args: argparse.Namespace) -> None:
         rows.append((fraction, evaluate_run(run_dir, classical=False, progress=not args.no_progress)))
     report.write_sweep(args.out, rows)
     print(f"sweep: {args.out / 'sweep.md'}  figure: {args.out / 'sweep.png'}")
+
+
+def _predict(args: argparse.Namespace) -> None:
+    from vocal_jax.data import frames, kitti
+    from vocal_jax.predict import KITTI_TEST_SEQUENCES, load_run, predict_footage, write_submission
+    from vocal_jax.workdir import check_output_dir
+
+    if args.sequences and not args.data:
+        args.parser.error("--sequences goes with --data")
+    if args.every != 1 and not args.video:
+        args.parser.error("--every goes with --video")
+    if args.submission and not args.data:
+        args.parser.error("--submission goes with --data (KITTI's sequences 11–21)")
+    # Every source is opened and checked before the model is loaded or any flow computed.
+    if args.data:
+        names = args.sequences or kitti.list_sequences(args.data)
+        footages = [frames.kitti_footage(args.data, n, fps=args.fps or frames.DEFAULT_FPS) for n in names]
+    elif args.images:
+        footages = [frames.image_footage(args.images, fps=args.fps or frames.DEFAULT_FPS)]
+    else:
+        footages = [frames.video_footage(args.video, every=args.every, fps=args.fps)]
+    check_output_dir(args.out, inputs=[args.data] if args.data else [])  # never over a data root's poses/ or sequences/
+    run = load_run(args.run_dir, step=args.step)
+    for footage in footages:
+        done = predict_footage(run, footage, args.out, workers=args.workers, resize=args.resize, progress=not args.no_progress)
+        print(f"{done['name']}: {done['frames']} poses, {done['length_m']:.1f} m → {args.out / (done['name'] + '.txt')} (.tum, _motion.csv, _trajectory.png)")
+    if args.submission:
+        names = [f.name for f in footages if f.name in KITTI_TEST_SEQUENCES]
+        missing = [n for n in KITTI_TEST_SEQUENCES if n not in names]
+        if missing:
+            print(f"vocal-jax: note: the KITTI server expects all of 11–21; missing here: {', '.join(missing)}", file=sys.stderr)
+        print(f"submission: {write_submission(args.out, names)} ({len(names)} sequences)")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -186,15 +246,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--poses", type=Path, help="replay this KITTI pose file as the first sequence")
     p.add_argument("--size", default=(1241, 376), type=_size, help="image size WIDTHxHEIGHT (default 1241x376; intrinsics scale with it)")
     p.add_argument("--depth", action="store_true", help="also write depth maps (sequences/NN/depth/*.npy)")
+    p.add_argument("--overwrite", action="store_true", help="replace sequences that exist already in --out (refused otherwise)")
 
-    p = command("prepare", _prepare, "compute the flow and labels of every consecutive pair into a cache")
-    p.add_argument("--data", required=True, type=Path, help="KITTI-layout root")
-    p.add_argument("--cache", required=True, type=Path, help="cache folder")
-    p.add_argument("--sequences", nargs="+", help="sequences (default: every sequence with a pose file)")
-    p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="worker processes (default: all cores)")
-    p.add_argument("--size", type=int, default=CROP_SIZE, help=f"network input side (default {CROP_SIZE})")
-    p.add_argument("--crop", type=int, default=CROP_SIZE, help=f"centre window side in source pixels (default {CROP_SIZE})")
-    p.add_argument("--mode", choices=FLOW_MODES, default="crop", help="crop (the default window), resize, or crop then resize")
+    p = command("prepare", _prepare, "compute the flow and labels of every consecutive pair into a cache", parents=[configured])
+    p.add_argument("--data", type=Path, help="KITTI-layout root (default with --config: its data.root)")
+    p.add_argument("--cache", type=Path, help="cache folder (default with --config: its data.cache)")
+    p.add_argument("--sequences", nargs="+", help="sequences (default: the config's train, val and test ones; else every sequence with a pose file)")
+    p.add_argument("--workers", type=int, default=None, help="worker processes (default: the config's data.prepare_workers, else all cores)")
+    p.add_argument("--size", type=int, default=None, help=f"network input side (default {CROP_SIZE}; not with --config)")
+    p.add_argument("--crop", type=int, default=None, help=f"centre window side in source pixels (default {CROP_SIZE}; not with --config)")
+    p.add_argument("--mode", choices=FLOW_MODES, default=None, help="crop (the default window), resize, or crop then resize (not with --config)")
 
     p = command("train", _train, "train the six-head VOCAL model (default: the built-in synthetic config)", parents=[configured])
     p.add_argument("--out", type=Path, default=None, help="run folder (default runs/<config name>); an existing run of the same config resumes")
@@ -211,6 +272,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-classical", action="store_true", help="skip the classical VO baseline")
     p.add_argument("--results", type=Path, help="score this folder of NN.txt pose files instead of a run")
     p.add_argument("--gt-poses", type=Path, help="ground-truth pose folder (with --results)")
+
+    p = command("predict", _predict, "run a trained model on footage: a KITTI root (no poses needed), an image folder or a video")
+    p.add_argument("run_dir", type=Path, help="a run folder written by `vocal-jax train`")
+    p.add_argument("--out", type=Path, required=True, help="output folder (NN.txt, NN.tum, NN_motion.csv, NN_trajectory.png)")
+    source = p.add_mutually_exclusive_group(required=True)
+    source.add_argument("--data", type=Path, help="KITTI-layout root (with --sequences; default: all its sequences)")
+    source.add_argument("--images", type=Path, help="a folder of frames (png/jpg, sorted by name)")
+    source.add_argument("--video", type=Path, help="a video file OpenCV reads")
+    p.add_argument("--sequences", nargs="+", help="sequences of --data (e.g. 11 12 …)")
+    p.add_argument("--step", default="best", type=_step, help="checkpoint: best (default), latest, or a step number")
+    p.add_argument("--every", type=int, default=1, help="with --video: keep every N-th frame (default 1)")
+    p.add_argument("--fps", type=float, default=None, help="frame rate for the TUM timestamps (default: times.txt, the video's own, else 10)")
+    p.add_argument("--resize", type=_size, default=None, metavar="WxH", help="resize frames to WxH before the flow (e.g. to the training size)")
+    p.add_argument("--submission", action="store_true", help="also write OUT/submission.zip for the KITTI odometry server (11.txt … 21.txt)")
+    p.add_argument("--workers", type=int, default=max(1, (os.cpu_count() or 2) - 1), help="flow worker processes (default: cores − 1)")
 
     p = command("sweep", _sweep, "the data-scale study: train on nested fractions of the training pairs and evaluate each", parents=[configured])
     p.add_argument("--fractions", nargs="+", type=float, required=True, help="e.g. 0.2 0.4 0.6 0.8 1.0")
@@ -238,25 +314,39 @@ def _quiet_libraries() -> None:
     """Hide the libraries' informational chatter (orbax's read-only notes, absl warnings)."""
     import absl.logging
 
-    absl.logging.set_verbosity(absl.logging.ERROR)
+    # Above ERROR: orbax logs a traceback per thread for a failed save, which the one-line
+    # error already reports (with --verbose they are shown).
+    absl.logging.set_verbosity(absl.logging.FATAL)
     for name in ("absl", "orbax", "jax", "grain"):
-        logging.getLogger(name).setLevel(logging.ERROR)
+        logging.getLogger(name).setLevel(logging.CRITICAL)
     warnings.filterwarnings("ignore", module=r"orbax\..*")
 
 
 def _expected_errors() -> tuple[type[BaseException], ...]:
     """Failures that are the user's input, not the program's bugs: reported in one line."""
     from vocal_jax.data.cache import CacheError
-    from vocal_jax.data.kitti import KittiFormatError
+    from vocal_jax.data.kitti import KittiFormatError, OverwriteError
     from vocal_jax.loop import NonFiniteError
     from vocal_jax.workdir import RunDirError
 
-    return (ConfigError, KittiFormatError, CacheError, RunDirError, NonFiniteError, FileNotFoundError)
+    from vocal_jax.data.frames import FootageError
+
+    return (ConfigError, KittiFormatError, CacheError, RunDirError, NonFiniteError, FileNotFoundError, FootageError, OverwriteError)
+
+
+def _raise_interrupt(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt(signal.Signals(signum).name)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of the ``vocal-jax`` console script; returns the exit status."""
+    """Entry point of the ``vocal-jax`` console script; returns the exit status.
+
+    SIGTERM (``kill PID``, a scheduler's stop) unwinds like Ctrl-C: the ``finally`` blocks run
+    (checkpoints finish, flow workers stop) and the exit status is 130.
+    """
     parser = build_parser()
+    main_thread = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _raise_interrupt) if main_thread else None
     try:
         args = parser.parse_args(argv)
         if args.command is None:
@@ -264,14 +354,20 @@ def main(argv: Sequence[str] | None = None) -> int:
             return EXIT_USAGE
         if not args.verbose:
             _quiet_libraries()
-        if args.command in ("train", "eval", "sweep"):
+        if args.command in ("train", "eval", "sweep", "predict"):
             _enable_compilation_cache()
         args.handler(args)
     except SystemExit as e:  # argparse's usage errors and --help
         return e.code if isinstance(e.code, int) else EXIT_USAGE
+    except KeyboardInterrupt as e:  # before the next clause, whose tuple imports JAX (seconds)
+        print(f"vocal-jax: interrupted ({e or 'SIGINT'}); stopped", file=sys.stderr)
+        return EXIT_INTERRUPTED
     except _expected_errors() as e:
         print(f"vocal-jax: error: {e}", file=sys.stderr)
         return EXIT_USAGE
+    finally:
+        if main_thread:
+            signal.signal(signal.SIGTERM, signal.SIG_DFL if previous is None else previous)
     return 0
 
 

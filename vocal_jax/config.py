@@ -9,16 +9,20 @@ everything below them receives plain values, never the config object.
 
 Overrides ``KEY=VALUE`` use dotted keys (``train.steps=500``). VALUE is a Python literal
 (``3``, ``1e-3``, ``'00'``, ``('00', '02')``); anything that is not a literal is a string, and a
-comma-separated string sets a sequence (``data.train_sequences=00,02``). Unknown keys and values
-of the wrong type are refused with a message naming the key and the expected type.
+comma-separated string sets a sequence (``data.train_sequences=00,02``; digits are names there,
+so ``data.val_sequences=10`` means ``("10",)``). Unknown keys, values of the wrong type (a bool
+for a number, too), non-finite numbers and out-of-range values are refused with a message
+naming the key and what to write.
 """
 
 from __future__ import annotations
 
 import ast
 import importlib
+import importlib.machinery
 import importlib.util
 import json
+import math
 import os
 from collections.abc import Sequence
 from pathlib import Path
@@ -57,6 +61,7 @@ def base_config() -> ml_collections.ConfigDict:
             crop=paper.CROP_SIZE,
             prepare_workers=max(1, min(8, os.cpu_count() or 1)),
             loader_workers=4,  # grain worker processes (0: in the training process)
+            mirror=0.0,  # probability of a left–right mirrored training pair (docs/conventions.md §9)
             synthetic=ml_collections.ConfigDict(dict(enabled=False, name="", frames=0, size="1241x376", seed=0)),
         )
     )
@@ -84,11 +89,22 @@ def base_config() -> ml_collections.ConfigDict:
     return c
 
 
+def _is_path(name: str) -> bool:
+    """A config argument names a file when it ends in ``.py`` or holds a path separator."""
+    return name.endswith(".py") or os.sep in name or bool(os.altsep and os.altsep in name)
+
+
+def _builtin(name: str) -> bool:
+    return name.isidentifier() and importlib.util.find_spec(f"vocal_jax.configs.{name}") is not None
+
+
 def load_config(spec: str | os.PathLike | None = None) -> ml_collections.ConfigDict:
-    """Load a config by file path or by built-in name (``"synthetic"``, ``"kitti"``).
+    """Load a config by built-in name (``"synthetic"``, ``"kitti"``) or by file path.
 
     ``NAME_OR_PATH:ARG`` passes ARG to ``get_config(ARG)`` (big_vision style), e.g.
-    ``kitti:runlocal`` for the small smoke-test variant.
+    ``kitti:runlocal`` for the small smoke-test variant. A built-in name wins over a file or
+    folder of the same name in the working directory (``vocal-jax synth --out synthetic``
+    makes one); ``./synthetic`` or ``synthetic.py`` names the file.
 
     Returns:
       The locked ConfigDict (unknown keys cannot be added).
@@ -96,26 +112,34 @@ def load_config(spec: str | os.PathLike | None = None) -> ml_collections.ConfigD
     spec = str(spec or DEFAULT_CONFIG)
     spec, _, arg = spec.partition(":")
     path = Path(spec)
-    if path.suffix == ".py" or path.exists():
+    builtin = not _is_path(spec) and _builtin(spec)
+    if builtin:
+        module = importlib.import_module(f"vocal_jax.configs.{spec}")
+    elif _is_path(spec) or path.is_file():
         if not path.is_file():
-            raise ConfigError(f"{path}: config file not found")
-        module_spec = importlib.util.spec_from_file_location(f"vocal_config_{path.stem}", path)
-        module = importlib.util.module_from_spec(module_spec)
+            raise ConfigError(f"{path}: config file not found" + (" (it is a folder)" if path.is_dir() else ""))
+        # An explicit source loader: spec_from_file_location() gives no loader for a file
+        # whose name does not end in .py.
+        loader = importlib.machinery.SourceFileLoader(f"vocal_config_{path.stem}", str(path))
+        module = importlib.util.module_from_spec(importlib.util.spec_from_loader(loader.name, loader))
         try:
-            module_spec.loader.exec_module(module)
+            loader.exec_module(module)
         except Exception as e:
             raise ConfigError(f"{path}: failed to load: {type(e).__name__}: {e}") from e
     else:
-        try:
-            module = importlib.import_module(f"vocal_jax.configs.{spec}")
-        except ModuleNotFoundError:
-            raise ConfigError(f"no built-in config named {spec!r} (built-in: synthetic, kitti; or give a path to a .py file)") from None
+        raise ConfigError(f"no built-in config named {spec!r} (built-in: synthetic, kitti; or give a path to a .py file)")
     if not hasattr(module, "get_config"):
         raise ConfigError(f"{spec}: a config file must define get_config()")
     try:
         config = module.get_config(arg) if arg else module.get_config()
     except (TypeError, ValueError) as e:
         raise ConfigError(f"{spec}: get_config({arg!r}) failed: {e}") from None
+    except Exception as e:
+        if builtin:
+            raise
+        raise ConfigError(f"{spec}: get_config({arg!r}) failed: {type(e).__name__}: {e}") from None
+    if not isinstance(config, ml_collections.ConfigDict):
+        raise ConfigError(f"{spec}: get_config() must return an ml_collections.ConfigDict; got {type(config).__name__}")
     config.lock()
     return config
 
@@ -125,6 +149,31 @@ def _parse_value(text: str) -> Any:
         return ast.literal_eval(text)
     except (ValueError, SyntaxError):
         return text
+
+
+def _sequence_value(item: str, key: str, current: tuple | list, text: str, value: Any) -> list:
+    """The list that ``--set KEY=TEXT`` means for a sequence-valued key (``value``: TEXT parsed)."""
+    if current and isinstance(current[0], str):
+        if isinstance(value, str):
+            return [v.strip() for v in value.split(",") if v.strip()]
+        if isinstance(value, (tuple, list)) and all(isinstance(v, str) for v in value):
+            return list(value)
+        numbers = value if isinstance(value, (tuple, list)) else [value]
+        if numbers and all(isinstance(v, int) and not isinstance(v, bool) for v in numbers):
+            # Sequence names are text: 10 or 10,11 parse as numbers, so take the words as written.
+            words = [v.strip() for v in text.strip().strip("()[]").split(",") if v.strip()]
+            if all(w.isdigit() for w in words):
+                return words
+        raise ConfigError(
+            f"--set {item!r}: {key} expects a sequence of names like 00,02; got {text!r} "
+            f"(write --set {key}=00,02 or --set '{key}=[\"00\", \"02\"]')"
+        )
+    value = list(value) if isinstance(value, (tuple, list)) else [value]
+    if current:
+        kind = type(current[0])
+        if not all(isinstance(v, kind) and not (isinstance(v, bool) and kind is not bool) for v in value):
+            raise ConfigError(f"--set {item!r}: {key} expects a sequence of {kind.__name__}, got {text!r}")
+    return value
 
 
 def apply_overrides(config: ml_collections.ConfigDict, overrides: Sequence[str]) -> ml_collections.ConfigDict:
@@ -145,17 +194,16 @@ def apply_overrides(config: ml_collections.ConfigDict, overrides: Sequence[str])
         current = node[leaf]
         value = _parse_value(text)
         if isinstance(current, (tuple, list)):
-            if isinstance(value, str):
-                value = [v.strip() for v in value.split(",") if v.strip()]
-            elif not isinstance(value, (tuple, list)):
-                value = [value]
-            value = type(current)(value)
-            if current and not all(isinstance(v, type(current[0])) for v in value):
-                raise ConfigError(f"--set {item!r}: {key} expects a sequence of {type(current[0]).__name__}, got {value!r}")
+            value = type(current)(_sequence_value(item, key, current, text, value))
         elif isinstance(current, str) and not isinstance(value, str):
             value = text  # '00' or '2' meant as text
         elif isinstance(current, bool) and not isinstance(value, bool):
             raise ConfigError(f"--set {item!r}: {key} expects True or False, got {text!r}")
+        elif isinstance(current, (int, float)) and not isinstance(current, bool) and isinstance(value, bool):
+            # bool is an int in Python: train.steps=True would otherwise pass as 1.
+            raise ConfigError(f"--set {item!r}: {key} expects {type(current).__name__}, got {text!r}")
+        elif isinstance(current, float) and isinstance(value, (int, float)) and not math.isfinite(value):
+            raise ConfigError(f"--set {item!r}: {key} expects a finite number, got {text!r} (= {value})")
         try:
             node[leaf] = value
         except TypeError:
@@ -163,9 +211,22 @@ def apply_overrides(config: ml_collections.ConfigDict, overrides: Sequence[str])
     return config
 
 
+def _check_types(config: ml_collections.ConfigDict, schema: ml_collections.ConfigDict, prefix: str = "") -> None:
+    """Refuse what the ConfigDict's own type check lets through: bools for ints, inf/nan floats."""
+    for key, value in config.items():
+        name, expected = f"{prefix}{key}", schema.get(key) if isinstance(schema, ml_collections.ConfigDict) else None
+        if isinstance(value, ml_collections.ConfigDict):
+            _check_types(value, expected, f"{name}.")
+        elif isinstance(value, bool) and isinstance(expected, (int, float)) and not isinstance(expected, bool):
+            raise ConfigError(f"{name} expects {type(expected).__name__}, got {value!r}")
+        elif isinstance(value, float) and not math.isfinite(value):
+            raise ConfigError(f"{name} must be a finite number; got {value}")
+
+
 def validate(config: ml_collections.ConfigDict, *, device_count: int) -> None:
     """Check values and their consistency; raise :class:`ConfigError` naming the key."""
     c = config
+    _check_types(c, base_config())
     names = list(c.data.train_sequences) + list(c.data.test_sequences) + list(c.data.val_sequences)
     for name in names:
         if not (isinstance(name, str) and name.isdigit()):
@@ -174,6 +235,8 @@ def validate(config: ml_collections.ConfigDict, *, device_count: int) -> None:
         raise ConfigError("data.train_sequences is empty")
     if not 0.0 < c.data.train_fraction <= 1.0:
         raise ConfigError(f"data.train_fraction must be in (0, 1]; got {c.data.train_fraction}")
+    if not 0.0 <= c.data.mirror <= 1.0:
+        raise ConfigError(f"data.mirror is a probability in [0, 1]; got {c.data.mirror}")
     if c.data.flow_mode not in FLOW_MODES:
         raise ConfigError(f"data.flow_mode must be one of {FLOW_MODES}; got {c.data.flow_mode!r}")
     if c.data.flow_mode == "crop" and c.model.input_size != c.data.crop:
@@ -194,6 +257,21 @@ def validate(config: ml_collections.ConfigDict, *, device_count: int) -> None:
         raise ConfigError("train.batch_size must be at least 2 (the ranking loss compares samples)")
     if c.train.learning_rate <= 0:
         raise ConfigError(f"train.learning_rate must be positive; got {c.train.learning_rate}")
+    # The ranking loss divides by the temperature; negative weights or noise make no sense.
+    for key, low, strict in (
+        ("loss.temperature", 0.0, True), ("loss.weight", 0.0, False), ("loss.augment_sigma", 0.0, False),
+        ("train.weight_decay", 0.0, False), ("train.grad_clip", 0.0, False), ("train.warmup_steps", 0, False),
+        ("train.keep_checkpoints", 1, False), ("train.val_pairs", 1, False), ("train.pca_fit_pairs", 2, False),
+        ("data.crop", 1, False), ("data.prepare_workers", 1, False), ("data.loader_workers", 0, False),
+    ):
+        section, leaf = key.split(".")
+        v = c[section][leaf]
+        if v < low or (strict and v == low):
+            raise ConfigError(f"{key} must be {'>' if strict else '≥'} {low}; got {v}")
+    if not 0.0 <= c.model.bn_momentum < 1.0:
+        raise ConfigError(f"model.bn_momentum must be in [0, 1); got {c.model.bn_momentum}")
+    if not c.model.decoder or any(isinstance(v, bool) or not isinstance(v, int) or v <= 0 for v in c.model.decoder):
+        raise ConfigError(f"model.decoder must be a sequence of positive layer widths like (64, 32); got {tuple(c.model.decoder)}")
     if c.data.synthetic.enabled:
         try:
             parse_size(c.data.synthetic.size)

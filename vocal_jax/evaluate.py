@@ -27,6 +27,7 @@ from vocal_jax.data import cache, kitti, pipeline
 from vocal_jax.inference import predict_rows
 from vocal_jax.predict import LoadedRun, Trajectory, load_run, predict_trajectory, write_sequence
 from vocal_jax.progress import bar as progress_bar
+from vocal_jax.workdir import check_output_dir
 
 Directions = list[tuple[np.ndarray, np.ndarray]]
 
@@ -95,6 +96,7 @@ def evaluate_run(
     out = Path(out or Path(run_dir) / "eval")
     own_root = Path(c.data.root).expanduser()
     root = Path(data_root).expanduser() if data_root else own_root
+    check_output_dir(out, inputs=[root])  # before any work: never over the data it reads
     foreign = root.resolve() != own_root.resolve()
     cache_path = Path(cache_dir or (out / "flow_cache" if foreign else c.data.cache)).expanduser()
     names = list(sequences or c.data.test_sequences)

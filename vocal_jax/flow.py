@@ -120,6 +120,22 @@ def window(flow: np.ndarray, spec: FlowWindow = FlowWindow()) -> np.ndarray:
     return np.ascontiguousarray(out, dtype=np.float32)
 
 
+def mirror_flow(flow: np.ndarray) -> np.ndarray:
+    """The flow of the left–right mirrored world: columns reversed, dx negated.
+
+    For (..., H, W, 2) windows; exactly the flow a camera whose principal point is mirrored
+    about the window's centre column sees of the mirrored scene, whose motion is
+    :func:`vocal_jax.geometry.mirror_6dof` of the original (docs/conventions.md §9).
+
+    >>> f = np.zeros((1, 3, 2)); f[0, 0] = (1.0, 2.0)
+    >>> mirror_flow(f)[0].tolist()
+    [[0.0, 0.0], [0.0, 0.0], [-1.0, 2.0]]
+    """
+    out = np.array(flow[..., ::-1, :], copy=True)
+    out[..., 0] = -out[..., 0]
+    return out
+
+
 def pair_flow(prev: np.ndarray, nxt: np.ndarray, spec: FlowWindow = FlowWindow(), params: FarnebackParams = FarnebackParams()) -> np.ndarray:
     """Farneback on the full frames, then the network window: (size, size, 2) float32."""
     return window(farneback(prev, nxt, params), spec)

@@ -168,6 +168,31 @@ def chain(relative: np.ndarray) -> np.ndarray:
     return poses
 
 
+MIRROR = np.diag([-1.0, 1.0, 1.0, 1.0])
+"""The left–right mirror x → −x of the camera frame, as a 4×4 matrix (its own inverse)."""
+MIRROR_SIGNS = np.array([-1.0, 1.0, 1.0, 1.0, -1.0, -1.0])
+"""What the mirror does to the six numbers (docs/conventions.md §9)."""
+
+
+def mirror_6dof(v: np.ndarray) -> np.ndarray:
+    """The motion of the left–right mirrored world: ``M · T · M`` with M = :data:`MIRROR`.
+
+    With R = Rz(yaw)·Ry(pitch)·Rx(roll), M·Rz(c)·M = Rz(−c), M·Ry(b)·M = Ry(−b) and
+    M·Rx(a)·M = Rx(a), and M·t = (−x, y, z): so x, pitch and yaw change sign, y, z and roll
+    do not (``tests/test_geometry.py`` checks it against the matrices).
+
+    Args:
+      v: (..., 6) rows ``x, y, z, roll, pitch, yaw``.
+
+    Returns:
+      (..., 6) the mirrored rows.
+
+    >>> mirror_6dof(np.array([0.1, 0.2, 1.0, 0.01, 0.02, 0.03])).tolist()
+    [-0.1, 0.2, 1.0, 0.01, -0.02, -0.03]
+    """
+    return np.asarray(v, dtype=np.float64) * MIRROR_SIGNS
+
+
 def wrap_angle(a: np.ndarray) -> np.ndarray:
     """Angles wrapped into (−π, π]."""
     a = np.asarray(a, dtype=np.float64)

@@ -8,6 +8,7 @@ function of :mod:`vocal_jax.train`; the run folder is :mod:`vocal_jax.workdir`.
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Callable
 from functools import partial
 from pathlib import Path
@@ -22,7 +23,7 @@ import orbax.checkpoint as ocp
 from jax.sharding import Mesh
 
 from vocal_jax import DOF_NAMES, lowering, metrics
-from vocal_jax.config import parse_size, to_json, validate
+from vocal_jax.config import ConfigError, parse_size, to_json, validate
 from vocal_jax.data import cache, pipeline
 from vocal_jax.flow import FlowWindow
 from vocal_jax.inference import Predict, make_predict, predict_rows, to_metric
@@ -30,11 +31,25 @@ from vocal_jax.parallel import global_batch, make_mesh, sync_processes
 from vocal_jax.progress import bar as progress_bar
 from vocal_jax.state import build_model, create_train_state
 from vocal_jax.train import head_losses, make_train_step
-from vocal_jax.workdir import BEST_METRIC, MetricsLog, abstract_like, make_manager, prepare_run_dir, restore, save
+from vocal_jax.workdir import (
+    BEST_METRIC, MetricsLog, RunLock, abstract_like, check_run_dir, finish, make_manager, prepare_run_dir, restore_latest_intact, save,
+)
 
 
 class NonFiniteError(FloatingPointError):
     """Training produced a non-finite loss or gradient; the last good checkpoint is kept."""
+
+
+def fit_ranking(predict: Predict, variables: Any, mesh: Mesh, fit: Callable[[], Any]) -> tuple[np.ndarray, np.ndarray]:
+    """Per head, the mean and first principal direction of training pairs' features (docs/conventions.md §7).
+
+    Returns:
+      ``(mean (6, D), direction (6, D))``; stored with each checkpoint, so that evaluation
+      never needs the training data again.
+    """
+    fitted = predict_rows(predict, variables, mesh, fit())
+    pairs = [metrics.fit_principal_direction(fitted["features"][h], fitted["labels"][:, h]) for h in range(len(DOF_NAMES))]
+    return np.stack([m for m, _ in pairs]), np.stack([d for _, d in pairs])
 
 
 def validate_model(
@@ -42,7 +57,7 @@ def validate_model(
     variables: Any,
     mesh: Mesh,
     *,
-    fit: Callable[[], Any],
+    ranking: tuple[np.ndarray, np.ndarray],
     val: Callable[[], Any],
     label_mean: np.ndarray,
     label_std: np.ndarray,
@@ -54,11 +69,10 @@ def validate_model(
     """Validation on held-out pairs: SupRNC, mean |error| per DoF, PC-1 Spearman per DoF.
 
     The loss uses the training loss's two views (noise seeded, so it is comparable across
-    steps) over all validation pairs at once. The first principal component is fitted on
-    training pairs' features (docs/conventions.md §7). ``mae_mean/…`` is the error of always
-    predicting the training mean, the bar a model must clear.
+    steps) over all validation pairs at once. ``ranking`` is :func:`fit_ranking`'s, fitted on
+    training pairs. ``mae_mean/…`` is the error of always predicting the training mean, the
+    bar a model must clear.
     """
-    fitted = predict_rows(predict, variables, mesh, fit())
     rows = predict_rows(predict, variables, mesh, val(), noise=(seed, sigma))
     labels = rows["labels"]
     std_labels = (labels - label_mean) / label_std
@@ -72,11 +86,10 @@ def validate_model(
     error = np.abs(to_metric(rows["predictions"], label_mean, label_std) - labels)
     out = {"val_loss": float(jnp.sum(losses["loss"]))}
     for h, name in enumerate(DOF_NAMES):
-        mean, direction = metrics.fit_principal_direction(fitted["features"][h], fitted["labels"][:, h])
         out[f"val/loss/{name}"] = float(losses["loss"][h])
         out[f"val/mae/{name}"] = float(error[:, h].mean())
         out[f"val/mae_mean/{name}"] = float(np.abs(labels[:, h] - label_mean[h]).mean())
-        out[f"val/spearman/{name}"] = metrics.rank_correlations(rows["features"][h], labels[:, h], mean, direction)["spearman"]
+        out[f"val/spearman/{name}"] = metrics.rank_correlations(rows["features"][h], labels[:, h], ranking[0][h], ranking[1][h])["spearman"]
     return out
 
 
@@ -132,13 +145,42 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | Path, *
       The last logged training metrics and the last validation metrics.
 
     Raises:
-      ConfigError: invalid config (before anything is computed or compiled).
-      RunDirError: ``workdir`` holds a run of another config.
+      ConfigError: invalid config, or a batch larger than the training pairs (before any
+        data is rendered, flow computed or program compiled; the batch once the flow is there).
+      RunDirError: ``workdir`` is a file, unwritable, input data, holds a run of another
+        config, or is being trained by another process (checked before any work); or a
+        checkpoint cannot be written (naming the last good one).
       NonFiniteError: a non-finite loss or gradient (naming the step and the head).
     """
     mesh = make_mesh()
     validate(config, device_count=mesh.size)
-    workdir, primary = Path(workdir), jax.process_index() == 0
+    workdir = Path(workdir)
+    if jax.process_index() != 0:
+        return _train(config, workdir, mesh, restart=restart, progress=progress)
+    # The run folder is checked before any work (rendering and flow can take an hour), and
+    # held by one writer: a second `train` on it would interleave checkpoints and log lines.
+    inputs = [Path(config.data.root).expanduser()] if config.data.root else []
+    check_run_dir(workdir, to_json(config), restart=restart, inputs=inputs)
+    for key, value in (("data.cache", config.data.cache), ("data.root", config.data.root)):
+        if value and Path(value).expanduser().is_file():
+            raise ConfigError(f"{key} {value!r}: is a file, not a folder")
+    with RunLock(workdir):
+        return _train(config, workdir, mesh, restart=restart, progress=progress)
+
+
+def _check_batch(cache_dir: Path, names: tuple[str, ...], fraction: float, batch_size: int) -> None:
+    """Refuse a global batch that the training pairs cannot fill (before the run folder is claimed)."""
+    pairs = math.ceil(fraction * pipeline.sequence_length(cache_dir, names))
+    if pairs < batch_size:
+        raise ConfigError(
+            f"train.batch_size = {batch_size} is larger than the {pairs} training pairs of sequences {', '.join(names)} "
+            f"(data.train_fraction {fraction:g}); lower train.batch_size or add training data"
+        )
+
+
+def _train(config: ml_collections.ConfigDict, workdir: Path, mesh: Mesh, *, restart: bool, progress: bool) -> dict[str, Any]:
+    """:func:`train_and_evaluate` once the config is valid and the run folder checked and locked."""
+    primary = jax.process_index() == 0
     seed = int(config.seed)
     root, cache_dir = Path(config.data.root).expanduser(), Path(config.data.cache).expanduser()
     train_names, val_names = tuple(config.data.train_sequences), tuple(config.data.val_sequences)
@@ -157,6 +199,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | Path, *
     all_names = tuple(dict.fromkeys(train_names + val_names + tuple(config.data.test_sequences)))
     if primary:
         cache.ensure_data(root, cache_dir, all_names, synthetic=synthetic, spec=spec, workers=config.data.prepare_workers, progress=progress)
+        _check_batch(cache_dir, train_names, fraction, batch_size)
         resume = prepare_run_dir(workdir, config_json, restart=restart)
     sync_processes("data")
     if not primary:
@@ -164,15 +207,16 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | Path, *
     label_mean, label_std = pipeline.label_statistics(cache_dir, train_names, fraction)
     dataset = pipeline.train_dataset(
         cache_dir, train_names, batch_size=batch_size, seed=seed, fraction=fraction,
-        process_index=jax.process_index(), process_count=jax.process_count(),
+        process_index=jax.process_index(), process_count=jax.process_count(), mirror=float(config.data.mirror),
     )
     state = create_train_state(jax.random.PRNGKey(seed), model, tx, input_size=spec.size, mesh=mesh)
     manager = make_manager(workdir, keep=config.train.keep_checkpoints)
     iterator = pipeline.train_iterator(dataset, workers=config.data.loader_workers)
     start = 0
-    if resume and manager.latest_step() is not None:
-        start = manager.latest_step()
-        state, loader_state, _ = restore(manager, start, abstract_like(state))
+    # A damaged latest checkpoint (deleted or truncated files) falls back to the newest intact one.
+    restored = restore_latest_intact(manager, abstract_like(state), set_aside=primary) if resume else None
+    if restored is not None:
+        start, state, loader_state, _ = restored
         iterator.set_state(loader_state)
     log = MetricsLog(workdir, enabled=primary, start=start)
     meta = {"label_mean": label_mean.tolist(), "label_std": label_std.tolist(), "config": json.loads(config_json), "dof": list(DOF_NAMES)}
@@ -187,6 +231,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | Path, *
 
     bar = progress_bar(total=steps, initial=start, unit="step", desc="train", enabled=progress and primary)
     pending = StepMetrics(log=log, bar=bar, manager=manager, workdir=workdir, steps=steps, log_every=log_every, batch_size=batch_size, schedule=schedule)
+    failed = True
     try:
         for step in range(start, steps):
             batch = next(iterator)
@@ -199,22 +244,26 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | Path, *
             if evaluate_now or done % checkpoint_every == 0 or done == steps:
                 pending.settle()
                 scores = None
+                variables = {"params": state.params, "batch_stats": state.batch_stats}
+                ranking = fit_ranking(predict, variables, mesh, fit)
                 if evaluate_now:
-                    variables = {"params": state.params, "batch_stats": state.batch_stats}
                     scores = validate_model(
-                        predict, variables, mesh, fit=fit, val=val, label_mean=label_mean, label_std=label_std,
+                        predict, variables, mesh, ranking=ranking, val=val, label_mean=label_mean, label_std=label_std,
                         temperature=temperature, weight=weight, sigma=sigma, seed=seed,
                     )
                     pending.last.update(log.validation(done, scores))
-                save(manager, done, state, loader=iterator.get_state(), meta={**meta, "step": done},
+                ranking_meta = {"mean": ranking[0].tolist(), "direction": ranking[1].tolist(), "pairs": int(len(fit_idx))}
+                save(manager, done, state, loader=iterator.get_state(), meta={**meta, "step": done, "ranking": ranking_meta},
                      metrics={BEST_METRIC: scores["val_loss"]} if scores else None)
                 log.plot()
         pending.settle()
+        failed = False
     finally:
         bar.close()
-        manager.wait_until_finished()
-        manager.close()
-        if hasattr(iterator, "close"):
-            iterator.close()
+        try:
+            finish(manager, quiet=failed)  # when failed, an error is on its way up: do not hide it
+        finally:
+            if hasattr(iterator, "close"):
+                iterator.close()
     sync_processes("done")  # leave together: a process that exits early fails the cluster's shutdown
     return pending.last

@@ -44,6 +44,9 @@ from typing import Any
 import numpy as np
 from scipy import stats
 
+# Poses beyond it overflow the alignment and drift arithmetic; read_poses refuses them too.
+from vocal_jax.data.kitti import MAX_POSE_VALUE
+
 DEVKIT_STEP = 10
 """Start-frame step of the devkit (frames; "every second" at KITTI's 10 Hz)."""
 DEVKIT_LENGTHS: tuple[float, ...] = (100.0, 200.0, 300.0, 400.0, 500.0, 600.0, 700.0, 800.0)
@@ -105,6 +108,8 @@ def _check_pair(gt_poses: np.ndarray, est_poses: np.ndarray) -> tuple[np.ndarray
             raise ValueError(f"{name} must have shape (n, 4, 4) with n ≥ 1; got {p.shape}")
         if not np.isfinite(p).all():
             raise ValueError(f"{name} holds non-finite numbers")
+        if np.abs(p).max() > MAX_POSE_VALUE:
+            raise ValueError(f"{name} holds numbers beyond ±{MAX_POSE_VALUE:g}, past what the arithmetic (and the devkit) can carry")
     if gt.shape[0] != est.shape[0]:
         raise ValueError(
             f"ground truth has {gt.shape[0]} poses but the estimate has {est.shape[0]}; they must match frame for frame"

@@ -267,7 +267,7 @@ def predict_footage(
         print(f"vocal-jax: note: {note}", file=sys.stderr)
     stamps: list[float | None] = []
     flows = footage_lib.stream_flows(footage, spec=run.window, workers=workers, resize=resize, times=stamps)
-    flows = progress_bar(flows, total=max(footage.count - 1, 0) or None, desc=f"predict {footage.name}", unit="pair", enabled=progress)
+    flows = progress_bar(flows, total=max(footage.count - 1, 0) or None, desc=f"predict {footage.name}", unit="frame", enabled=progress)
     trajectory = predict_trajectory(run, flow_batches(flows, run.batch_size), keep_features=False)
     if any(s is None for s in stamps):
         times = np.arange(len(stamps)) / footage.fps

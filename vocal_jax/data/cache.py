@@ -2,8 +2,9 @@
 
 Layout, one folder per sequence::
 
-    CACHE/NN/manifest.json   parameters + source fingerprints; written last, so its presence
-                             means the folder is complete
+    CACHE/NN/manifest.json   parameters + source fingerprints + the byte sizes of the two
+                             arrays; written last, so its presence means the folder was
+                             complete (the sizes catch a file truncated since)
     CACHE/NN/flows.npy       (n−1, S, S, 2) float16, memory-mapped on load
     CACHE/NN/labels.npy      (n−1, 6) float64, in the order of docs/conventions.md §2: x, y, z, roll, pitch, yaw
     CACHE/NN/.work-<key>/    chunk files while a preparation is running
@@ -12,6 +13,9 @@ Every file is written to a temporary name and renamed, so a run killed at any mo
 SIGKILL) leaves nothing that reads as valid; the next run keeps the finished chunks of the same
 key and computes the rest. A changed Farneback parameter, window, or source file (size or
 mtime of any image, the poses or the calibration) changes the key and forces a recompute.
+
+Flow workers are separate processes that exit when their parent dies (even by kill -9) and
+ignore Ctrl-C, which the parent turns into stopping them all (:func:`_run_jobs`).
 """
 
 from __future__ import annotations
@@ -23,6 +27,10 @@ import json
 import multiprocessing
 import os
 import shutil
+import sys
+import signal
+import threading
+import time
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 
@@ -34,11 +42,13 @@ from vocal_jax.data import kitti
 from vocal_jax.flow import FarnebackParams, FlowWindow, pair_flow
 from vocal_jax.progress import bar as progress_bar
 
-CACHE_VERSION = 1
+CACHE_VERSION = 2  # 2: the manifest records the arrays' byte sizes
 FLOW_DTYPE = np.float16
 # Pairs per work item: large enough to amortise process hand-off, small enough that an
 # interrupted run loses little and progress moves smoothly.
 CHUNK_PAIRS = 32
+# How often a flow worker checks that its parent is alive (seconds).
+PARENT_POLL_S = 0.5
 
 
 class CacheError(RuntimeError):
@@ -72,13 +82,46 @@ def _key(manifest: dict) -> str:
     return hashlib.sha256(json.dumps(manifest, sort_keys=True).encode()).hexdigest()[:16]
 
 
+ARRAYS = ("flows.npy", "labels.npy")
+
+
+def _damaged(folder: Path, stored: dict) -> str | None:
+    """Why the arrays in ``folder`` are not the ones the manifest recorded, or None."""
+    sizes = stored.get("files", {})
+    for name in ARRAYS:
+        try:
+            size = (folder / name).stat().st_size
+        except OSError:
+            return f"{folder / name} is missing"
+        if name not in sizes:
+            return f"{folder / 'manifest.json'} records no size for {name}"
+        if size != sizes[name]:
+            return f"{folder / name} has {size} bytes, the manifest records {sizes[name]} (truncated or replaced)"
+    return None
+
+
 def is_current(cache_dir: Path, manifest: dict) -> bool:
-    """True when ``cache_dir/NN`` holds a complete cache made from exactly this manifest."""
-    path = Path(cache_dir) / manifest["sequence"] / "manifest.json"
+    """True when ``cache_dir/NN`` holds a complete, undamaged cache made from exactly this manifest."""
+    folder = Path(cache_dir) / manifest["sequence"]
     try:
-        return json.loads(path.read_text()) == manifest
+        stored = json.loads((folder / "manifest.json").read_text())
     except (OSError, json.JSONDecodeError):
         return False
+    return {k: v for k, v in stored.items() if k != "files"} == manifest and _damaged(folder, stored) is None
+
+
+def check_window(spec: FlowWindow, size: tuple[int, int], where: str) -> None:
+    """Refuse a centre window larger than the frames (``size``: width, height) before any work.
+
+    Raises:
+      CacheError: naming ``where`` (a frame or a setting), the frame size and the window.
+    """
+    width, height = size
+    if spec.mode != "resize" and (spec.crop > width or spec.crop > height):
+        raise CacheError(
+            f"{where}: frames are {width}×{height}, smaller than the {spec.crop}×{spec.crop} flow window "
+            f"(data.crop / --crop); choose a crop of at most {min(width, height)}, or the resize mode"
+        )
 
 
 def _chunks(n_pairs: int, chunk: int) -> list[tuple[int, int]]:
@@ -101,9 +144,28 @@ def _compute_chunk(images: Sequence[str], spec: FlowWindow, params: FarnebackPar
     return len(flows)
 
 
-def _init_worker() -> None:
+def one_thread() -> None:
     # Each worker is one process on one core; OpenCV's own pool would oversubscribe them.
     cv2.setNumThreads(1)
+
+
+def init_flow_worker(parent: int) -> None:
+    """Pool worker set-up: one OpenCV thread, Ctrl-C left to the parent, exit with the parent.
+
+    A worker whose parent died (kill -9 leaves no one to stop it) would otherwise go on
+    computing as an orphan; a daemon thread polls the parent pid and ends the process.
+    """
+    one_thread()
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent stops the pool; no traceback per worker
+    if os.getppid() != parent:
+        os._exit(1)
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(PARENT_POLL_S)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
 
 
 def prepare(
@@ -119,8 +181,10 @@ def prepare(
 ) -> dict[str, str]:
     """Compute (or reuse) the flow cache of ``sequences``.
 
-    All sequences are validated (:func:`vocal_jax.data.kitti.open_sequence`) before any flow is
-    computed, so a bad file fails in seconds, not after an hour.
+    All sequences are validated (:func:`vocal_jax.data.kitti.open_sequence`, and the window
+    against the first frame's size) before any flow is computed, so a bad file or setting
+    fails in seconds, not after an hour. A cache whose arrays were truncated or replaced
+    since (their sizes disagree with the manifest) is computed again.
 
     Args:
       data_root: KITTI-layout root.
@@ -137,6 +201,8 @@ def prepare(
     """
     data_root, cache_dir = Path(data_root), Path(cache_dir)
     opened = [kitti.open_sequence(data_root, name) for name in sequences]
+    for seq in opened:
+        check_window(spec, kitti.read_image(seq.images[0]).shape[::-1], str(seq.images[0]))
     manifests = [build_manifest(seq, spec, params) for seq in opened]
     status = {seq.name: "cached" for seq, m in zip(opened, manifests) if is_current(cache_dir, m)}
     todo = [(seq, m) for seq, m in zip(opened, manifests) if seq.name not in status]
@@ -145,11 +211,15 @@ def prepare(
         seq_cache = cache_dir / seq.name
         work = seq_cache / f".work-{_key(manifest)}"
         if (seq_cache / "manifest.json").exists():
+            _say_why_stale(seq_cache, manifest)
             (seq_cache / "manifest.json").unlink()  # stale: it must not vouch for what follows
         for stale in seq_cache.glob(".work-*"):
             if stale != work:
                 shutil.rmtree(stale)
-        work.mkdir(parents=True, exist_ok=True)
+        try:
+            work.mkdir(parents=True, exist_ok=True)
+        except OSError as e:  # before any flow is computed
+            raise CacheError(f"{seq_cache}: cannot write the flow cache ({e.strerror or e})") from None
         for c, (start, stop) in enumerate(_chunks(len(seq) - 1, chunk)):
             out = work / f"chunk_{c:06d}.npy"
             if not out.exists():
@@ -165,12 +235,34 @@ def prepare(
     return {name: status[name] for name in sequences}
 
 
+def _window_text(window: dict) -> str:
+    if window["mode"] == "crop":
+        return f"centre {window['crop']}×{window['crop']} crop"
+    if window["mode"] == "resize":
+        return f"whole frame resized to {window['size']}×{window['size']}"
+    return f"centre {window['crop']}×{window['crop']} crop resized to {window['size']}×{window['size']}"
+
+
+def _say_why_stale(seq_cache: Path, manifest: dict) -> None:
+    """One line on stderr when a cache of another window is about to be recomputed (minutes)."""
+    try:
+        old = json.loads((seq_cache / "manifest.json").read_text()).get("window")
+    except (OSError, json.JSONDecodeError):
+        return
+    if old and old != manifest["window"]:
+        print(
+            f"vocal-jax: note: {seq_cache} holds the flow of another window ({_window_text(old)}); "
+            f"computing the {_window_text(manifest['window'])} this run needs",
+            file=sys.stderr,
+        )
+
+
 def _run_jobs(jobs: list, spec: FlowWindow, params: FarnebackParams, workers: int) -> Iterator[int]:
     if not jobs:
         return
     if workers <= 1:
         threads = cv2.getNumThreads()
-        _init_worker()
+        one_thread()
         try:
             for _, images, out in jobs:
                 yield _compute_chunk(images, spec, params, out)
@@ -179,15 +271,25 @@ def _run_jobs(jobs: list, spec: FlowWindow, params: FarnebackParams, workers: in
         return
     # spawn, not fork: the parent may already hold JAX's threads, which fork would corrupt.
     ctx = multiprocessing.get_context("spawn")
-    with cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker) as pool:
+    pool = cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=init_flow_worker, initargs=(os.getpid(),))
+    try:
         futures = [pool.submit(_compute_chunk, images, spec, params, out) for _, images, out in jobs]
-        try:
-            for fut in cf.as_completed(futures):
-                yield fut.result()
-        except BaseException:
-            for fut in futures:
-                fut.cancel()
-            raise
+        for fut in cf.as_completed(futures):
+            yield fut.result()
+    except BaseException:  # a failed chunk, Ctrl-C, SIGTERM, or the consumer stopping
+        _stop(pool)
+        raise
+    pool.shutdown()
+
+
+def _stop(pool: cf.ProcessPoolExecutor) -> None:
+    """Stop a pool now: drop queued chunks and end the running ones (their output is atomic)."""
+    processes = list((getattr(pool, "_processes", None) or {}).values())
+    pool.shutdown(wait=False, cancel_futures=True)
+    for proc in processes:
+        proc.terminate()
+    for proc in processes:
+        proc.join(timeout=5)
 
 
 def _assemble(seq: kitti.KittiSequence, manifest: dict, seq_cache: Path, chunk: int) -> None:
@@ -205,8 +307,9 @@ def _assemble(seq: kitti.KittiSequence, manifest: dict, seq_cache: Path, chunk: 
     tmp_labels = seq_cache / f".labels.tmp{os.getpid()}.npy"
     np.save(tmp_labels, labels)
     os.replace(tmp_labels, seq_cache / "labels.npy")
+    files = {name: (seq_cache / name).stat().st_size for name in ARRAYS}
     tmp_manifest = seq_cache / f".manifest.tmp{os.getpid()}"
-    tmp_manifest.write_text(json.dumps(manifest, sort_keys=True))
+    tmp_manifest.write_text(json.dumps({**manifest, "files": files}, sort_keys=True))
     os.replace(tmp_manifest, seq_cache / "manifest.json")
     shutil.rmtree(work)
 
@@ -230,12 +333,22 @@ def load_sequence(cache_dir: str | os.PathLike, name: str) -> tuple[np.ndarray, 
       (n−1, 6) float64 in the order of docs/conventions.md §2.
 
     Raises:
-      CacheError: when the sequence has no complete cache or its files disagree.
+      CacheError: when the sequence has no complete cache, was made by another version, or
+        its files are damaged (truncated, replaced) or disagree.
     """
     manifest = read_manifest(cache_dir, name)
     folder = Path(cache_dir) / name
-    flows = np.load(folder / "flows.npy", mmap_mode="r")
-    labels = np.load(folder / "labels.npy")
+    again = "run `vocal-jax prepare` (or train) again to recompute it"
+    if manifest.get("version") != CACHE_VERSION:
+        raise CacheError(f"{folder}: flow cache of format {manifest.get('version')}, this version reads {CACHE_VERSION}; {again}")
+    problem = _damaged(folder, manifest)
+    if problem:
+        raise CacheError(f"{problem}; {again}")
+    try:
+        flows = np.load(folder / "flows.npy", mmap_mode="r")
+        labels = np.load(folder / "labels.npy")
+    except (OSError, ValueError, EOFError) as e:
+        raise CacheError(f"{folder}: damaged flow cache ({type(e).__name__}: {e}); {again}") from None
     size = manifest["window"]["size"]
     if flows.shape != (manifest["pairs"], size, size, 2) or labels.shape != (manifest["pairs"], 6):
         raise CacheError(f"{folder}: flows {flows.shape} / labels {labels.shape} disagree with the manifest ({manifest['pairs']} pairs of {size}×{size})")
@@ -256,11 +369,14 @@ def ensure_data(
 ) -> None:
     """Render missing synthetic sequences (when asked), then bring the flow cache up to date."""
     if synthetic is not None:
+        check_window(spec, synthetic.size, "data.synthetic.size")  # before an hour of rendering
         missing = [n for n in sequences if not _complete_sequence(root, n, synthetic.frames)]
         if missing:
             from vocal_jax.data.synthetic import synthesize
 
-            synthesize(root, missing, frames=synthetic.frames, seed=synthetic.seed, size=synthetic.size, progress=progress)
+            # Missing or incomplete (a killed render, another frame count): the project's own
+            # synthetic data, so re-rendering it in place is intended.
+            synthesize(root, missing, frames=synthetic.frames, seed=synthetic.seed, size=synthetic.size, progress=progress, overwrite=True)
     prepare(root, cache_dir, sequences, spec=spec, workers=workers, progress=progress)
 
 

@@ -23,6 +23,7 @@ import cv2
 import numpy as np
 
 from vocal_jax.data import kitti
+from vocal_jax.data.cache import init_flow_worker, one_thread
 from vocal_jax.flow import FarnebackParams, FlowWindow, pair_flow
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
@@ -162,11 +163,6 @@ def video_footage(path: str | os.PathLike, *, every: int = 1, fps: float | None 
     return Footage(name or path.stem, path, (width, height), kept, rate, None, frames)
 
 
-def _init_worker() -> None:
-    # One process per core: OpenCV's own thread pool would oversubscribe them.
-    cv2.setNumThreads(1)
-
-
 def _resize(frame: Frame, size: tuple[int, int] | None) -> Frame:
     return frame if size is None or (frame.shape[1], frame.shape[0]) == size else cv2.resize(frame, size, interpolation=cv2.INTER_AREA)
 
@@ -208,15 +204,17 @@ def stream_flows(
 
     if workers <= 1:
         threads = cv2.getNumThreads()
-        _init_worker()
+        one_thread()
         try:
             for prev, nxt in pairs():
                 yield pair_flow(prev, nxt, spec, params)
         finally:
             cv2.setNumThreads(threads)
         return
-    # spawn, not fork: the parent holds JAX's threads, which fork would corrupt.
-    with cf.ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"), initializer=_init_worker) as pool:
+    # spawn, not fork: the parent holds JAX's threads, which fork would corrupt. The workers
+    # exit with this process, even when it is killed (init_flow_worker).
+    ctx = multiprocessing.get_context("spawn")
+    with cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=init_flow_worker, initargs=(os.getpid(),)) as pool:
         pending: collections.deque[cf.Future] = collections.deque()
         try:
             for prev, nxt in pairs():

@@ -25,6 +25,9 @@ import numpy as np
 # KITTI writes poses with 7 significant digits, so RᵀR deviates from I by up to ~1e-6;
 # 1e-4 accepts every real file while catching scrambled or hand-edited rotations.
 ORTHONORMAL_TOL = 1e-4
+# Larger translations (metres) are not a drive but a broken file; their squares would overflow
+# the float64 arithmetic of the drift and ATE alignment (1e308 made the alignment spin for minutes).
+MAX_POSE_VALUE = 1e12
 CALIB_KEYS = ("P0", "P1", "P2", "P3", "Tr")
 CAMERAS = ("image_0", "image_2")
 _IMAGE_NAME = re.compile(r"^(\d{6})\.png$")
@@ -34,6 +37,10 @@ _PNG_IEND = b"IEND\xaeB`\x82"
 
 class KittiFormatError(ValueError):
     """A KITTI-layout file or folder is missing or malformed; the message says where and why."""
+
+
+class OverwriteError(FileExistsError):
+    """Writing would replace existing data (a sequence, a ground-truth file); the message says how to proceed."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -73,7 +80,8 @@ def read_poses(path: str | os.PathLike) -> np.ndarray:
 
     Accepts 12 numbers a line (the row-major top 3×4 of ``T_w←c``) or 13, where the first is a
     frame index or timestamp (strictly increasing) and is dropped. Every line must hold finite
-    numbers and a rotation that is orthonormal with det +1 within :data:`ORTHONORMAL_TOL`.
+    numbers of magnitude at most :data:`MAX_POSE_VALUE` and a rotation that is orthonormal
+    with det +1 within :data:`ORTHONORMAL_TOL`.
 
     Args:
       path: the pose file.
@@ -106,6 +114,9 @@ def read_poses(path: str | os.PathLike) -> np.ndarray:
                     raise KittiFormatError(f"{path}:{lineno}: the leading index {values[0]:g} does not increase (previous {stamps[-1]:g})")
                 stamps.append(values[0])
                 values = values[1:]
+            big = next((v for v in values if abs(v) > MAX_POSE_VALUE), None)
+            if big is not None:
+                raise KittiFormatError(f"{path}:{lineno}: value {big:g} is out of range (|value| ≤ {MAX_POSE_VALUE:g} expected)")
             top = np.asarray(values, dtype=np.float64).reshape(3, 4)
             r = top[:, :3]
             err = np.abs(r.T @ r - np.eye(3)).max()

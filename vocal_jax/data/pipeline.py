@@ -26,6 +26,8 @@ import grain
 import numpy as np
 
 from vocal_jax.data.cache import load_sequence
+from vocal_jax.flow import mirror_flow
+from vocal_jax.geometry import mirror_6dof
 
 # The nested subsets of the data-scale study are drawn with this fixed seed, independent of
 # the training seed, so that fraction 0.4 contains fraction 0.2 in every experiment.
@@ -129,6 +131,7 @@ def train_dataset(
     num_epochs: int | None = None,
     process_index: int = 0,
     process_count: int = 1,
+    mirror: float = 0.0,
 ) -> grain.MapDataset:
     """Shuffled training batches as a random-access grain ``MapDataset``.
 
@@ -141,6 +144,10 @@ def train_dataset(
       num_epochs: None repeats forever; otherwise the final partial batch is dropped.
       process_index: this JAX process.
       process_count: the number of JAX processes.
+      mirror: the probability of showing a pair left–right mirrored (its flow by
+        :func:`vocal_jax.flow.mirror_flow`, its label by :func:`vocal_jax.geometry.mirror_6dof`;
+        docs/conventions.md §9). Drawn per row of the GLOBAL batch, seeded by the batch's
+        index, so resumed runs and any number of processes draw the same rows.
 
     Returns:
       A MapDataset whose item k is the process's share of global batch k.
@@ -151,14 +158,39 @@ def train_dataset(
     subset = nested_subset(len(reader), fraction)
     if len(subset) < batch_size:
         raise ValueError(f"{len(subset)} training pairs (fraction {fraction}) cannot fill one batch of {batch_size}")
+    if not 0.0 <= mirror <= 1.0:
+        raise ValueError(f"mirror must be a probability in [0, 1]; got {mirror}")
+    batches = grain.MapDataset.source(subset).shuffle(seed=seed).repeat(num_epochs).batch(batch_size, drop_remainder=True)
+    local = functools.partial(_local_rows, process_index=process_index, process_count=process_count)
+    if mirror == 0.0:
+        return batches.map(local).map(reader)
     return (
-        grain.MapDataset.source(subset)
-        .shuffle(seed=seed)
-        .repeat(num_epochs)
-        .batch(batch_size, drop_remainder=True)
-        .map(functools.partial(_local_rows, process_index=process_index, process_count=process_count))
-        .map(reader)
+        batches.random_map(functools.partial(_draw_mirror, probability=mirror), seed=seed + MIRROR_SEED_OFFSET)
+        .map(functools.partial(_local_pair, process_index=process_index, process_count=process_count))
+        .map(functools.partial(_read_mirrored, reader=reader))
     )
+
+
+# The mirror draws get their own stream, apart from the shuffle's (same training seed).
+MIRROR_SEED_OFFSET = 7919
+
+
+def _local_pair(item: tuple[np.ndarray, np.ndarray], *, process_index: int, process_count: int) -> tuple[np.ndarray, np.ndarray]:
+    return _local_rows(item[0], process_index, process_count), _local_rows(item[1], process_index, process_count)
+
+
+def _draw_mirror(indices: np.ndarray, rng: np.random.Generator, *, probability: float) -> tuple[np.ndarray, np.ndarray]:
+    return indices, rng.random(len(indices)) < probability
+
+
+def _read_mirrored(item: tuple[np.ndarray, np.ndarray], *, reader: PairReader) -> Batch:
+    indices, mirrored = item
+    batch = reader(indices)
+    if mirrored.any():
+        batch["flow"][mirrored] = mirror_flow(batch["flow"][mirrored])
+        batch["label"][mirrored] = mirror_6dof(batch["label"][mirrored]).astype(batch["label"].dtype)
+    batch["mirrored"] = mirrored
+    return batch
 
 
 def train_iterator(dataset: grain.MapDataset, *, workers: int = 0, buffer: int = 4) -> grain.DatasetIterator:

@@ -67,6 +67,7 @@ def synthesize(
     size: tuple[int, int] = KITTI_SIZE,
     depth: bool = False,
     progress: bool = True,
+    overwrite: bool = False,
 ) -> None:
     """Write synthetic sequences in the KITTI odometry layout.
 
@@ -86,6 +87,12 @@ def synthesize(
       size: (width, height); the intrinsics are KITTI's scaled to it (:func:`kitti_intrinsics`).
       depth: also write depth maps.
       progress: show a progress bar.
+      overwrite: replace sequences that exist already (otherwise they are refused, before
+        anything is written).
+
+    Raises:
+      OverwriteError: a sequence exists already and ``overwrite`` is False.
+      ValueError: bad names, frame counts or poses.
 
     >>> import tempfile
     >>> with tempfile.TemporaryDirectory() as d:
@@ -104,6 +111,12 @@ def synthesize(
         names = names[:1]
     k = kitti_intrinsics(size)
     root = Path(root)
+    existing = [name for name in names if _exists(root, name)]
+    if existing and not overwrite:
+        raise kitti.OverwriteError(
+            f"{root}: sequence {', '.join(existing)} exists already ({root / 'sequences' / existing[0]}); "
+            "pass --overwrite (overwrite=True) to replace it, or write to another --out"
+        )
     for name in names:
         seq_seed = sequence_seed(seed, name)
         path = poses if poses is not None else car_path(frames, seed=seq_seed)
@@ -118,6 +131,12 @@ def synthesize(
             kitti.write_image(seq / "image_0" / f"{i:06d}.png", image)
             if depth:
                 _save_npy(seq / "depth" / f"{i:06d}.npy", z)
+
+
+def _exists(root: Path, name: str) -> bool:
+    """Whether sequence ``name`` has anything under ``root`` (frames, calibration or poses)."""
+    seq = root / "sequences" / name
+    return (root / "poses" / f"{name}.txt").exists() or (seq.is_dir() and any(seq.iterdir())) or (seq.exists() and not seq.is_dir())
 
 
 def _remove_stale(seq: Path, n: int) -> None:

@@ -1,0 +1,225 @@
+"""`vocal-jax predict` on each source, every output read back with evo's own readers, eval on a
+foreign root holding one sequence, and each bad input as one line."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import zipfile
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from evo.tools import file_interface
+from scipy.spatial.transform import Rotation
+
+from tests.conftest import make_toy_sequence
+from vocal_jax import DOF_NAMES, cli, geometry
+from vocal_jax import config as config_lib
+from vocal_jax.data import kitti
+from vocal_jax.loop import train_and_evaluate
+
+# The loop tests' tiny model and schedule (width 4, 96 px crop → 32 px input, 12 steps): the
+# persistent compilation cache then serves the training step already compiled for them.
+SETS = [
+    "data.synthetic.enabled=False", "data.train_sequences=00,01", "data.val_sequences=02", "data.test_sequences=02",
+    "data.crop=96", "model.width=4", "model.decoder=(8, 4)", "train.log_every=1", "train.steps=12",
+    "train.checkpoint_every=4", "train.eval_every=100",
+]
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory) -> tuple[Path, Path]:
+    """A trained tiny run whose training data and cache are then deleted; and a copy of one sequence."""
+    base = tmp_path_factory.mktemp("predict")
+    root = base / "train_data"
+    for k, name in enumerate(("00", "01", "02")):
+        make_toy_sequence(root, name, frames=24, seed=k)
+    cfg = config_lib.load_config("synthetic:runlocal")
+    config_lib.apply_overrides(cfg, [f"data.root={root}", f"data.cache={base / 'cache'}", *SETS])
+    train_and_evaluate(cfg, base / "run", progress=False)
+    foreign = base / "foreign"
+    shutil.copytree(root / "sequences" / "02", foreign / "sequences" / "02")
+    (foreign / "poses").mkdir()
+    shutil.copy(root / "poses" / "02.txt", foreign / "poses" / "02.txt")
+    shutil.rmtree(root)
+    shutil.rmtree(base / "cache")
+    return base / "run", foreign
+
+
+def _predict(run_dir: Path, *args: str) -> int:
+    return cli.main(["predict", str(run_dir), "--no-progress", "--workers", "1", *args])
+
+
+def _check_outputs(out: Path, name: str, pairs: int, times: np.ndarray) -> np.ndarray:
+    """Every format read back (evo for KITTI and TUM) agrees with the motion CSV to 1e-9."""
+    motion = np.loadtxt(out / f"{name}_motion.csv", delimiter=",", skiprows=1)
+    assert (out / f"{name}_motion.csv").read_text().splitlines()[0] == "pair," + ",".join(DOF_NAMES)
+    assert motion.shape == (pairs, 7) and np.array_equal(motion[:, 0], np.arange(pairs))
+    expected = geometry.chain(geometry.se3_from_6dof(motion[:, 1:]))
+    np.testing.assert_allclose(expected[0], np.eye(4), atol=1e-12)
+    evo_kitti = file_interface.read_kitti_poses_file(out / f"{name}.txt")
+    np.testing.assert_allclose(np.stack(evo_kitti.poses_se3), expected, atol=1e-9)
+    tum = file_interface.read_tum_trajectory_file(out / f"{name}.tum")
+    np.testing.assert_allclose(tum.timestamps, times, atol=1e-9)
+    np.testing.assert_allclose(tum.positions_xyz, expected[:, :3, 3], atol=1e-9)
+    # evo keeps quaternions as w, x, y, z; rotations compared as matrices (q and −q are one).
+    rot = Rotation.from_quat(tum.orientations_quat_wxyz[:, [1, 2, 3, 0]]).as_matrix()
+    np.testing.assert_allclose(rot, expected[:, :3, :3], atol=1e-8)
+    assert (out / f"{name}_trajectory.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    return expected
+
+
+def test_predict_a_kitti_sequence_without_poses_and_a_submission(run, tmp_path, capsys):
+    run_dir, foreign = run
+    root = tmp_path / "test_root"
+    for name in ("11", "12"):
+        make_toy_sequence(root, name, frames=7 + int(name) - 11, seed=int(name))
+        (root / "poses" / f"{name}.txt").unlink()  # KITTI's test sequences have none
+    kitti.write_times(root / "sequences" / "12" / "times.txt", 8, hz=20.0)
+    out = tmp_path / "out"
+    assert _predict(run_dir, "--data", str(root), "--sequences", "11", "12", "--out", str(out), "--submission") == 0
+    _check_outputs(out, "11", 6, np.arange(7) / 10.0)
+    _check_outputs(out, "12", 7, np.arange(8) / 20.0)  # its own times.txt
+    with zipfile.ZipFile(out / "submission.zip") as z:
+        assert sorted(z.namelist()) == ["11.txt", "12.txt"]
+        assert z.read("11.txt") == (out / "11.txt").read_bytes()
+    captured = capsys.readouterr()
+    assert "missing here: 13, 14" in captured.err and "submission:" in captured.out
+    assert not any(p.name.startswith(".") for p in out.iterdir()), "no temporary file left behind"
+
+
+def test_predict_an_image_folder_and_a_video(run, tmp_path, capsys):
+    run_dir, foreign = run
+    frames = [kitti.read_image(p) for p in kitti.list_images(foreign / "sequences" / "02" / "image_0")]
+    images = tmp_path / "frames"
+    images.mkdir()
+    for k, f in enumerate(frames):  # colour JPEGs: converted to grey
+        cv2.imwrite(str(images / f"frame_{k:04d}.jpg"), cv2.cvtColor(f, cv2.COLOR_GRAY2BGR))
+    assert _predict(run_dir, "--images", str(images), "--out", str(tmp_path / "a"), "--fps", "5") == 0
+    _check_outputs(tmp_path / "a", "frames", len(frames) - 1, np.arange(len(frames)) / 5.0)
+    video = tmp_path / "drive.avi"
+    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, frames[0].shape[::-1], False)
+    for f in frames:
+        writer.write(f)
+    writer.release()
+    assert _predict(run_dir, "--video", str(video), "--every", "2", "--out", str(tmp_path / "v")) == 0
+    kept = len(frames[::2])
+    _check_outputs(tmp_path / "v", "drive", kept - 1, np.arange(kept) * 0.2)  # the video's own timestamps
+    assert "poses" in capsys.readouterr().out
+
+
+def test_eval_on_a_foreign_root_holding_one_sequence(run, tmp_path):
+    """The training data and cache are gone: eval reads the ranking's directions from the checkpoint."""
+    run_dir, foreign = run
+    out = tmp_path / "eval"
+    assert cli.main(["eval", str(run_dir), "--data", str(foreign), "--sequences", "02", "--out", str(out), "--no-progress", "--no-classical"]) == 0
+    saved = json.loads((out / "metrics.json").read_text())
+    assert set(saved["ranking"]["02"]) == set(DOF_NAMES)
+    assert "stored in it" in (out / "report.md").read_text()
+    assert (out / "flow_cache" / "02" / "manifest.json").is_file()
+    assert sorted(p.name for p in foreign.iterdir()) == ["poses", "sequences"], "nothing written into the data root"
+    gt = kitti.read_poses(foreign / "poses" / "02.txt")
+    assert kitti.read_poses(out / "poses" / "02.txt").shape == gt.shape
+
+
+def _bad_video(tmp_path: Path) -> list[str]:
+    (tmp_path / "notavideo.avi").write_text("hello")
+    return ["--video", str(tmp_path / "notavideo.avi")]
+
+
+def _one_frame(tmp_path: Path) -> list[str]:
+    (tmp_path / "one").mkdir()
+    cv2.imwrite(str(tmp_path / "one" / "a.png"), np.zeros((120, 240), np.uint8))
+    return ["--images", str(tmp_path / "one")]
+
+
+def _mixed_sizes(tmp_path: Path) -> list[str]:
+    (tmp_path / "mixed").mkdir()
+    cv2.imwrite(str(tmp_path / "mixed" / "a.png"), np.zeros((120, 240), np.uint8))
+    cv2.imwrite(str(tmp_path / "mixed" / "b.png"), np.zeros((120, 250), np.uint8))
+    return ["--images", str(tmp_path / "mixed")]
+
+
+def _empty(tmp_path: Path) -> list[str]:
+    (tmp_path / "empty").mkdir()
+    return ["--images", str(tmp_path / "empty")]
+
+
+def _small(tmp_path: Path) -> list[str]:
+    (tmp_path / "small").mkdir()
+    for k in range(3):
+        cv2.imwrite(str(tmp_path / "small" / f"{k}.png"), np.full((60, 80), 10 * k, np.uint8))
+    return ["--images", str(tmp_path / "small")]
+
+
+@pytest.mark.parametrize(
+    "make, message",
+    [
+        (_empty, "no images"),
+        (_bad_video, "OpenCV cannot read a frame"),
+        (_one_frame, "1 frame(s); the flow needs at least two"),
+        (_mixed_sizes, "frame size 250×120 differs from the first frame's 240×120"),
+        (_small, "smaller than the model's 96×96 flow window"),
+    ],
+)
+def test_bad_footage_is_one_line(run, tmp_path, capsys, make, message):
+    run_dir, _ = run
+    out = tmp_path / "out"
+    assert _predict(run_dir, *make(tmp_path), "--out", str(out)) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("vocal-jax: error: ") and message in err and "Traceback" not in err
+    assert not out.exists() or not any(out.iterdir()), "nothing partial in the output folder"
+
+
+def test_a_run_folder_without_checkpoints_is_one_line(run, tmp_path, capsys):
+    run_dir, foreign = run
+    empty_run = tmp_path / "run"
+    empty_run.mkdir()
+    shutil.copy(run_dir / "config.json", empty_run / "config.json")
+    assert _predict(empty_run, "--data", str(foreign), "--out", str(tmp_path / "out")) == 2
+    assert "no checkpoints" in capsys.readouterr().err
+    assert _predict(tmp_path / "nowhere", "--data", str(foreign), "--out", str(tmp_path / "out")) == 2
+    assert "not a vocal-jax run folder" in capsys.readouterr().err
+
+
+_PEAK_RSS = """
+import os, resource, sys
+from vocal_jax import cli
+code = cli.main(sys.argv[1:])
+print("PEAK_KB", resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
+sys.exit(code)
+"""
+
+
+def _peak_rss_kb(run_dir: Path, video: Path, out: Path) -> int:
+    import subprocess
+    import sys
+
+    argv = ["predict", str(run_dir), "--video", str(video), "--out", str(out), "--no-progress", "--workers", "1"]
+    done = subprocess.run([sys.executable, "-c", _PEAK_RSS, *argv], capture_output=True, text=True, timeout=600, env=dict(os.environ, JAX_PLATFORMS="cpu"))
+    assert done.returncode == 0, done.stderr[-2000:]
+    return int(done.stdout.split("PEAK_KB")[-1].split()[0])
+
+
+@pytest.mark.slow
+def test_memory_does_not_grow_with_the_length_of_the_footage(run, tmp_path):
+    """Peak RSS of predict on a 150- and a 1200-frame video: holding the frames would add ~90 MB."""
+    run_dir, _ = run
+    rng = np.random.default_rng(0)
+    texture = (rng.random((480, 1600)) * 255).astype(np.uint8)
+    lengths = (150, 1200)
+    peaks = []
+    for n in lengths:
+        video = tmp_path / f"long_{n}.avi"
+        writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, (320, 240), False)
+        for k in range(n):
+            writer.write(np.ascontiguousarray(texture[120:360, k % 1200 : k % 1200 + 320]))
+        writer.release()
+        peaks.append(_peak_rss_kb(run_dir, video, tmp_path / f"out_{n}"))
+        assert len((tmp_path / f"out_{n}" / f"long_{n}_motion.csv").read_text().splitlines()) == n  # header + n − 1 pairs
+    growth_mb = (peaks[1] - peaks[0]) / 1024
+    frames_mb = (lengths[1] - lengths[0]) * 320 * 240 / 2**20
+    assert growth_mb < 0.3 * frames_mb, f"peak RSS grew {growth_mb:.0f} MB from {lengths[0]} to {lengths[1]} frames ({peaks} kB)"
