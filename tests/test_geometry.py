@@ -1,4 +1,4 @@
-"""The SPEC §2 convention against scipy.spatial.transform, round trips, chaining."""
+"""The 6-DoF convention (docs/conventions.md §2) against scipy.spatial.transform, round trips, chaining."""
 
 import numpy as np
 import pytest

@@ -128,12 +128,12 @@ FLOW_MARGIN = 10
 """Pixels whose true flow ends within this many pixels of the border are not compared."""
 FLOW_RANGE = 25.0
 """Pixels whose true flow exceeds this (px) are not compared: beyond Farneback's reach with
-SPEC §3's 3 levels and 15 px windows, so they test the estimator, not the renderer."""
+the paper's 3 levels and 15 px windows (docs/conventions.md §3), so they test the estimator, not the renderer."""
 
 
 @pytest.mark.parametrize("seed", [13, 14])
 def test_farneback_flow_agrees_with_depth_and_pose(seed: int) -> None:
-    """The physics: Farneback flow (SPEC §3 settings) on two rendered 1241×376 frames against the
+    """The physics: Farneback flow (the settings of docs/conventions.md §3) on two rendered 1241×376 frames against the
     flow that the rendered depth and the true relative pose induce (0.6 m forward, 0.01 rad/frame
     turn). Compared: pixels whose true flow stays 10 px inside the image and under 25 px, whose
     depth is smooth over 7×7 and which are not occluded in the next frame (44 / 55 % of the

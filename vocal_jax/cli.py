@@ -92,12 +92,17 @@ def _step(text: str) -> str | int:
 
 def _synth(args: argparse.Namespace) -> None:
     from vocal_jax.data import kitti
+    from vocal_jax.data.camera import CameraEffects
     from vocal_jax.data.synthetic import synthesize
 
     poses = kitti.read_poses(args.poses) if args.poses else None
     frames = args.frames if args.frames is not None or poses is not None else 200
+    try:
+        effects = CameraEffects(exposure=args.exposure, vignette=args.vignette, noise=args.noise)
+    except ValueError as e:
+        args.parser.error(str(e))
     synthesize(args.out, args.sequences, frames=frames, seed=args.seed, poses=poses, size=args.size, depth=args.depth,
-               progress=not args.no_progress, overwrite=args.overwrite)
+               progress=not args.no_progress, overwrite=args.overwrite, effects=effects)
     print(f"wrote {', '.join(args.sequences if poses is None else args.sequences[:1])} to {args.out}")
 
 
@@ -246,6 +251,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--poses", type=Path, help="replay this KITTI pose file as the first sequence")
     p.add_argument("--size", default=(1241, 376), type=_size, help="image size WIDTHxHEIGHT (default 1241x376; intrinsics scale with it)")
     p.add_argument("--depth", action="store_true", help="also write depth maps (sequences/NN/depth/*.npy)")
+    p.add_argument("--exposure", type=float, default=0.0, help="camera: σ of the frame-to-frame log-gain change (e.g. 0.05; default 0)")
+    p.add_argument("--vignette", type=float, default=0.0, help="camera: brightness lost in the corners, 0 ≤ v < 1 (default 0)")
+    p.add_argument("--noise", type=float, default=0.0, help="camera: Gaussian sensor noise σ in grey levels (default 0)")
     p.add_argument("--overwrite", action="store_true", help="replace sequences that exist already in --out (refused otherwise)")
 
     p = command("prepare", _prepare, "compute the flow and labels of every consecutive pair into a cache", parents=[configured])

@@ -36,6 +36,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from vocal_jax import DOF_NAMES, geometry, lowering, plots
+from vocal_jax.config import parse_size
 from vocal_jax.data import frames as footage_lib
 from vocal_jax.data import kitti
 from vocal_jax.data.pipeline import Batch
@@ -218,8 +219,7 @@ def write_submission(out: Path, names: list[str]) -> Path:
 def training_frame_size(config: ml_collections.ConfigDict) -> tuple[int, int] | None:
     """(width, height) of the frames the run was trained on, where it can be known."""
     if config.data.synthetic.enabled:
-        w, h = (int(v) for v in str(config.data.synthetic.size).lower().split("x"))
-        return w, h
+        return parse_size(str(config.data.synthetic.size))
     for name in config.data.train_sequences:
         try:
             images = kitti.list_images(Path(config.data.root).expanduser() / "sequences" / name / "image_0")

@@ -17,12 +17,16 @@ from pathlib import Path
 
 import numpy as np
 
-from vocal_jax.data import kitti
+from vocal_jax.data import camera, kitti
+from vocal_jax.data.camera import CameraEffects
 from vocal_jax.data.paths import car_path
 from vocal_jax.data.render import render
 from vocal_jax.data.scene import build_world, check_poses
 from vocal_jax.progress import bar as progress_bar
 
+# The camera effects draw from their own stream of the sequence's seed: the world and the path
+# are the same with and without them.
+EFFECTS_STREAM = 0xCA3
 KITTI_SIZE = (1241, 376)
 """KITTI odometry's image size (width, height)."""
 KITTI_FOCAL, KITTI_CX, KITTI_CY = 718.856, 607.1928, 185.2157
@@ -68,6 +72,7 @@ def synthesize(
     depth: bool = False,
     progress: bool = True,
     overwrite: bool = False,
+    effects: CameraEffects = CameraEffects(),
 ) -> None:
     """Write synthetic sequences in the KITTI odometry layout.
 
@@ -89,6 +94,8 @@ def synthesize(
       progress: show a progress bar.
       overwrite: replace sequences that exist already (otherwise they are refused, before
         anything is written).
+      effects: the camera's exposure changes, vignetting and noise
+        (:class:`vocal_jax.data.camera.CameraEffects`; default: none), seeded per sequence.
 
     Raises:
       OverwriteError: a sequence exists already and ``overwrite`` is False.
@@ -126,8 +133,13 @@ def synthesize(
         kitti.write_times(seq / "times.txt", len(path))
         kitti.write_poses(root / "poses" / f"{name}.txt", path)
         _remove_stale(seq, len(path))
+        rng = np.random.default_rng([seq_seed, EFFECTS_STREAM])
+        gain = camera.gains(effects, len(path), rng)
+        falloff = camera.vignetting(effects, size) if effects.vignette else None
         for i in progress_bar(range(len(path)), desc=f"synth {name}", unit="frame", enabled=progress):
             image, z = render(world, path[i], k, size)
+            if effects.enabled:
+                image = camera.apply(image, gain=gain[i], falloff=falloff, noise=effects.noise, rng=rng)
             kitti.write_image(seq / "image_0" / f"{i:06d}.png", image)
             if depth:
                 _save_npy(seq / "depth" / f"{i:06d}.npy", z)

@@ -1,0 +1,91 @@
+"""The camera effects do what they claim, measured on rendered frames, and move Farneback's
+error as brightness constancy says they must."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from vocal_jax import geometry
+from vocal_jax.data import camera, kitti, scene, synthetic
+from vocal_jax.data.render import render
+from vocal_jax.flow import farneback
+
+SIZE = (320, 120)
+
+
+def _frames(root, **effects):
+    synthetic.synthesize(root, ["00"], frames=6, seed=3, size=SIZE, progress=False, effects=camera.CameraEffects(**effects))
+    seq = kitti.open_sequence(root, "00")
+    return np.stack([kitti.read_image(p) for p in seq.images]).astype(np.float64), seq.poses
+
+
+def test_effects_off_leave_the_render_and_effects_keep_the_world(tmp_path):
+    plain, poses = _frames(tmp_path / "a")
+    again, _ = _frames(tmp_path / "b", exposure=0.0, vignette=0.0, noise=0.0)
+    np.testing.assert_array_equal(again, plain)
+    noisy, noisy_poses = _frames(tmp_path / "c", exposure=0.1, vignette=0.2, noise=3.0)
+    np.testing.assert_array_equal(noisy_poses, poses)  # the same drive
+    assert np.corrcoef(noisy.ravel(), plain.ravel())[0, 1] > 0.9  # the same world
+    np.testing.assert_array_equal(_frames(tmp_path / "d", exposure=0.1, vignette=0.2, noise=3.0)[0], noisy)  # seeded
+
+
+def test_vignetting_darkens_the_corners_by_the_fraction_asked(tmp_path):
+    plain, _ = _frames(tmp_path / "a")
+    dim, _ = _frames(tmp_path / "b", vignette=0.4)
+    lit = plain > 40
+    ratio = np.where(lit, dim / np.maximum(plain, 1), np.nan)
+    corner = np.nanmedian(np.concatenate([ratio[:, :4, :4].ravel(), ratio[:, -4:, -4:].ravel()]))
+    centre = np.nanmedian(ratio[:, 58:62, 158:162])
+    assert centre == pytest.approx(1.0, abs=0.02) and corner == pytest.approx(0.6, abs=0.03)
+
+
+def test_exposure_is_a_random_walk_of_the_gain_and_noise_has_its_sigma(tmp_path):
+    effects = camera.CameraEffects(exposure=0.05)
+    g = camera.gains(effects, 4000, np.random.default_rng(0))
+    steps = np.diff(np.log(g))[(g[1:] > 0.5) & (g[1:] < 2.0) & (g[:-1] > 0.5) & (g[:-1] < 2.0)]
+    assert g[0] == 1.0 and steps.std() == pytest.approx(0.05, rel=0.1) and g.min() >= 0.5 and g.max() <= 2.0
+    plain, _ = _frames(tmp_path / "a")
+    bright, _ = _frames(tmp_path / "b", exposure=0.1)
+    expected = camera.gains(camera.CameraEffects(exposure=0.1), 6, np.random.default_rng([synthetic.sequence_seed(3, "00"), synthetic.EFFECTS_STREAM]))
+    unclipped = (plain > 10) & (plain < 100)
+    measured = [np.median((bright[k] / plain[k])[unclipped[k]]) for k in range(6)]
+    np.testing.assert_allclose(measured, expected, rtol=0.02)
+    noisy, _ = _frames(tmp_path / "c", noise=4.0)
+    inside = (plain > 20) & (plain < 235)
+    assert np.std((noisy - plain)[inside]) == pytest.approx(4.0, rel=0.1)
+
+
+def test_a_gain_change_between_frames_moves_farneback_error_as_brightness_constancy_says():
+    """Farneback assumes a point keeps its brightness: a gain step between the two frames of a
+    pair adds error, more for a larger step, while the same gain on both frames changes little.
+    Farneback's polynomial fits are fairly tolerant of gain: seen here, the median end-point
+    error is 0.190 px with equal gains, 0.185 / 0.192 / 0.262 / 0.736 px for steps of
+    5 / 15 / 40 / 100 %."""
+    rel = np.tile([0.0, 0.0, 0.6, 0.0, 0.01, 0.0], (30, 1))
+    poses = geometry.chain(geometry.se3_from_6dof(rel))
+    k = synthetic.kitti_intrinsics((620, 188))
+    world = scene.build_world(poses, seed=13)
+    (img0, d0), (img1, _) = render(world, poses[15], k, (620, 188)), render(world, poses[16], k, (620, 188))
+    h, w = d0.shape
+    u, v = np.meshgrid(np.arange(w), np.arange(h))
+    ray = np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(k).T
+    to_next = geometry.invert_se3(geometry.relative_motions(poses[15:17])[0])
+    finite = np.isfinite(d0)
+    x = np.where(finite[..., None], ray * np.where(finite, d0, 1.0)[..., None], ray) @ to_next[:3, :3].T
+    x = x + np.where(finite[..., None], to_next[:3, 3], 0.0)
+    p = x @ k.T
+    truth = p[..., :2] / p[..., 2:] - np.stack([u, v], -1)
+    inside = (np.linalg.norm(truth, axis=-1) < 15) & (u > 20) & (u < w - 20) & (v > 20) & (v < h - 20)
+
+    def median_error(gain0: float, gain1: float) -> float:
+        f = farneback(*(camera.apply(img, gain=g, falloff=None, noise=0.0, rng=np.random.default_rng(0)) for img, g in ((img0, gain0), (img1, gain1))))
+        return float(np.median(np.linalg.norm(f - truth, axis=-1)[inside]))
+
+    same = median_error(1.0, 1.0)
+    steps = [median_error(1.0, g) for g in (1.05, 1.15, 1.4, 2.0)]
+    common = median_error(1.3, 1.3)
+    assert same < 0.3
+    assert abs(steps[0] - same) < 0.1 * same, (same, steps)  # 5 %: within Farneback's own scatter
+    assert steps[1] < steps[2] < steps[3] and steps[3] > 3 * same, (same, steps)
+    assert abs(common - same) < 0.1 * same, (same, common)  # a common gain is not motion
