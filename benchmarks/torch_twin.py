@@ -32,12 +32,14 @@ from collections.abc import Callable, Sequence
 import torch
 from torch import nn
 
+from vocal_jax import paper
+
 IN_CHANNELS = 2  # (u, v) flow
 BN_MOMENTUM = 0.1  # PyTorch convention: Flax's momentum 0.9 keeps 0.9 of the running value
 BN_EPSILON = 1e-5
-DEFAULT_TEMPERATURE = 2.0
-DEFAULT_L1_WEIGHT = 2.0
-DEFAULT_SIGMA = 0.05
+DEFAULT_TEMPERATURE = paper.TEMPERATURE
+DEFAULT_L1_WEIGHT = paper.L1_WEIGHT
+DEFAULT_SIGMA = paper.AUGMENT_SIGMA
 DEFAULT_WEIGHT_DECAY = 1e-4
 DEFAULT_GRAD_CLIP = 1.0
 FINAL_LR_FRACTION = 0.01  # as vocal_jax.state.make_schedule

@@ -59,3 +59,44 @@ def toy_root(tmp_path: Path) -> Path:
     for k, name in enumerate(("00", "01")):
         make_toy_sequence(root, name, frames=9 + 4 * k, seed=k)
     return root
+
+
+@pytest.fixture(scope="module")
+def toy_data(tmp_path_factory) -> Path:
+    """Three toy sequences of 24 frames (00, 01 train; 02 validation and test), per test module."""
+    root = tmp_path_factory.mktemp("toy") / "data"
+    for k, name in enumerate(("00", "01", "02")):
+        make_toy_sequence(root, name, frames=24, seed=k)
+    return root
+
+
+def tiny_config(root: Path, cache: Path, *extra: str):
+    """The tiny training config of the loop tests: width 4, 96 px crop resized to 32, batch 8.
+
+    Tests that train with it and ``train.steps=12`` share one compiled step (and predict
+    program) through the persistent compilation cache set above.
+    """
+    from vocal_jax import config as config_lib
+
+    cfg = config_lib.load_config("synthetic:runlocal")
+    config_lib.apply_overrides(
+        cfg,
+        [
+            f"data.root={root}", f"data.cache={cache}", "data.synthetic.enabled=False",
+            "data.train_sequences=00,01", "data.val_sequences=02", "data.test_sequences=02", "data.crop=96",
+            "model.width=4", "model.decoder=(8, 4)", "train.log_every=1", *extra,
+        ],
+    )
+    return cfg
+
+
+def logged_losses(run: Path) -> dict[int, list]:
+    """Per logged training step of ``run/metrics.jsonl``: [loss, loss/x, …, loss/yaw]."""
+    import json
+
+    out = {}
+    for line in (run / "metrics.jsonl").read_text().splitlines():
+        r = json.loads(line)
+        if "loss/x" in r:
+            out[r["step"]] = [r["loss"]] + [r[f"loss/{n}"] for n in ("x", "y", "z", "roll", "pitch", "yaw")]
+    return out

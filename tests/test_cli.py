@@ -32,3 +32,34 @@ def test_errors_are_one_line(tmp_path, capsys):
     assert err.startswith("vocal-jax: error: ") and "bad.txt:1: expected 12 numbers" in err and "Traceback" not in err
     assert cli.main(["prepare", "--data", str(tmp_path / "nowhere"), "--cache", str(tmp_path / "c")]) == 2
     assert "not found" in capsys.readouterr().err
+
+
+def test_cli_reports_errors_in_one_line(capsys, tmp_path):
+    assert cli.main(["train", "--config", str(tmp_path / "missing.py")]) == 2
+    assert "vocal-jax: error:" in capsys.readouterr().err
+    assert cli.main(["train", "--set", "train.steps=x", "--out", str(tmp_path / "r")]) == 2
+    assert "train.steps expects int" in capsys.readouterr().err
+
+
+def test_prepare_with_a_config_writes_the_window_that_config_trains_on(tmp_path, capsys):
+    """`prepare --config` caches exactly what `train` of that config reads, so training finds it cached."""
+    import json
+
+    from vocal_jax import config as config_lib
+    from vocal_jax.flow import FlowWindow
+
+    root = tmp_path / "data"
+    assert cli.main(["synth", "--out", str(root), "--sequences", "00", "01", "--frames", "5", "--size", "320x120", "--no-progress"]) == 0
+    sets = [f"data.root={root}", f"data.cache={tmp_path / 'c'}", "data.synthetic.enabled=False", "data.train_sequences=00",
+            "data.val_sequences=01", "data.test_sequences=01", "data.crop=96"]
+    argv = ["prepare", "--config", "synthetic:runlocal", "--workers", "1", "--no-progress"] + [a for s in sets for a in ("--set", s)]
+    assert cli.main(argv) == 0
+    cfg = config_lib.load_config("synthetic:runlocal")
+    config_lib.apply_overrides(cfg, sets)
+    spec = FlowWindow(cfg.data.flow_mode, cfg.data.crop, cfg.model.input_size)
+    for name in ("00", "01"):
+        manifest = json.loads((tmp_path / "c" / name / "manifest.json").read_text())
+        assert manifest["window"] == {"mode": spec.mode, "crop": spec.crop, "size": spec.size} == {"mode": "crop_resize", "crop": 96, "size": 32}
+    assert cli.main(argv) == 0 and "00: cached" in capsys.readouterr().out
+    assert cli.main(["prepare", "--config", "synthetic:runlocal", "--mode", "crop"]) == 2
+    assert "come from the config" in capsys.readouterr().err

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from vocal_jax import DOF_NAMES, cli, geometry, metrics
+from vocal_jax import DOF_NAMES, baselines, cli, geometry, metrics
 from vocal_jax import config as config_lib
 from vocal_jax.data import kitti, synthetic
 from vocal_jax.evaluate import evaluate_run, score_results
@@ -126,3 +126,64 @@ def test_sweep_writes_table_and_figure(trained, tmp_path, capsys):
     assert set(rows[0]["spearman"]) == set(DOF_NAMES)
     assert "| 0.5 |" in (tmp_path / "sweep" / "sweep.md").read_text()
     assert _png_ok(tmp_path / "sweep" / "sweep.png")
+
+
+def _ate_by_kabsch(gt: np.ndarray, est: np.ndarray) -> float:
+    """ATE (SE(3)) by hand: the best rotation (scipy's Kabsch) of the centred positions."""
+    from scipy.spatial.transform import Rotation
+
+    y, x = gt[:, :3, 3], est[:, :3, 3]
+    a, b = y - y.mean(axis=0), x - x.mean(axis=0)
+    rot, _ = Rotation.align_vectors(a, b)
+    return float(np.sqrt(np.mean(np.sum((a - rot.apply(b)) ** 2, axis=1))))
+
+
+def test_a_model_that_predicts_the_labels_gives_back_the_ground_truth(trained, tmp_path, monkeypatch):
+    """A stand-in predict program answers every flow with its pair's true label, standardised
+    as the heads were trained ((label − mean) / std): evaluation must map it back to metres and
+    radians, chain it, and write the chained labels (1e-9), i.e. the ground truth, with zero drift and ATE."""
+    import dataclasses
+
+    from vocal_jax import evaluate
+    from vocal_jax.data import cache
+
+    root, run_dir = trained
+    config = json.loads((run_dir / "config.json").read_text())
+    names = list(dict.fromkeys(config["data"]["train_sequences"] + config["data"]["test_sequences"]))
+    real_load = evaluate.load_run
+
+    def load_perfect(*args, **kwargs):
+        run = real_load(*args, **kwargs)
+        # True labels from the ground-truth poses, looked up by the flow the batch carries.
+        truth = {}
+        for name in names:
+            flows, _ = cache.load_sequence(config["data"]["cache"], name)
+            labels = geometry.relative_6dof(kitti.open_sequence(root, name).poses)
+            for f, y in zip(flows, labels):
+                truth[np.asarray(f, np.float16).tobytes()] = (y - run.label_mean) / run.label_std
+        assert len(truth) == sum(len(cache.load_sequence(config["data"]["cache"], n)[1]) for n in names), "flows must be distinct"
+
+        def predict(variables, x):
+            features, _ = run.predict(variables, x)
+            rows = np.asarray(x).astype(np.float16)
+            return features, np.stack([truth[r.tobytes()] for r in rows], axis=1)  # (6, B) float64
+
+        return dataclasses.replace(run, predict=predict)
+
+    monkeypatch.setattr(evaluate, "load_run", load_perfect)
+    out = tmp_path / "perfect"
+    saved = evaluate.evaluate_run(run_dir, out=out, classical=False, progress=False)
+    gt = kitti.open_sequence(root, "02").poses
+    est = kitti.read_poses(out / "poses" / "02.txt")
+    np.testing.assert_allclose(est, geometry.chain(geometry.se3_from_6dof(geometry.relative_6dof(gt))), rtol=1e-9, atol=1e-9)
+    # The ground truth itself to 1e-7 m: its file keeps 10 digits, so its rotations are orthonormal
+    # to ~1e-10 only, and chaining its 149 relative motions drifts from it by up to 6e-8 m.
+    np.testing.assert_allclose(est, gt, rtol=0, atol=1e-7)
+    drift = saved["kitti"]["02"]
+    assert drift["segments"] > 0 and drift["t_rel"] < 1e-4 and drift["r_rel"] < 1e-4
+    assert saved["ate"]["02"]["se3"] < 1e-6 and saved["ate"]["02"]["sim3"] < 1e-6
+    # ATE against an independent alignment, where it is not zero: the constant-mean baseline.
+    const = saved["baselines"]["constant_mean"]["ate"]["02"]["se3"]
+    assert const > 0.1
+    assert const == pytest.approx(_ate_by_kabsch(gt, baselines.constant_motion(np.mean(
+        np.concatenate([geometry.relative_6dof(kitti.open_sequence(root, n).poses) for n in ("00", "01")]), axis=0), len(gt) - 1)), rel=1e-6)

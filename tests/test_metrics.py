@@ -14,7 +14,9 @@ from scipy.spatial.transform import Rotation
 from vocal_jax import geometry, metrics
 from vocal_jax.data import kitti
 
-LENGTHS = metrics.DEVKIT_LENGTHS
+# The devkit's segment lengths (evaluate_odometry.cpp: lengths[] = {100, …, 800}), written out
+# here rather than read from vocal_jax.metrics, so the expectations do not follow a change there.
+LENGTHS = (100.0, 200.0, 300.0, 400.0, 500.0, 600.0, 700.0, 800.0)
 
 
 def straight(n: int, spacing: float = 1.0) -> np.ndarray:
@@ -377,3 +379,19 @@ def test_per_length_unchanged_by_per_speed() -> None:
         }
     without = metrics.drift_summary(seg, speeds=())
     assert without.pop("per_speed") == {} and without == {k: v for k, v in d.items() if k != "per_speed"}
+
+
+def test_devkit_lengths_include_800_m_segments() -> None:
+    assert metrics.DEVKIT_LENGTHS == (100.0, 200.0, 300.0, 400.0, 500.0, 600.0, 700.0, 800.0)
+    # 1 m a frame over 1000 m: a segment of L from start f (every 10th frame) ends at frame
+    # f + L + 1, which exists for f ≤ 999 − L: ⌊(999 − L) / 10⌋ + 1 starts; 800 m: 20 of them.
+    n = 1001
+    gt = straight(n)
+    est = gt.copy()
+    est[:, :3, 3] *= 1.02
+    d = metrics.kitti_drift(gt, est)
+    expected = {100: 90, 200: 80, 300: 70, 400: 60, 500: 50, 600: 40, 700: 30, 800: 20}
+    assert {float(k): v["segments"] for k, v in d["per_length"].items()} == {float(k): v for k, v in expected.items()}
+    assert d["segments"] == sum(expected.values()) == 440
+    # Each segment spans L + 1 m, so its error is 0.02 (L + 1) m: the 800 m bin is 2.0025 %.
+    assert d["per_length"]["800"]["t_rel"] == pytest.approx(2.0 * 801 / 800, rel=1e-6)

@@ -72,3 +72,79 @@ def test_drift_vs_speed_leaves_out_bins_below_three_segments(tmp_path: Path, mon
     assert t_x == r_x == pytest.approx([43.2, 50.4])  # km/h; bin 10 (1 segment) left out
     assert t_y == [summary["per_speed"][k]["t_rel"] for k in ("12", "14")]
     assert r_y == [summary["per_speed"][k]["r_rel"] for k in ("12", "14")]
+
+
+# --- jsonable, the Table 1 / Table 2 layouts, metrics.json and report.md ------------------------
+
+
+def test_jsonable_plain_values_and_non_finite_as_null() -> None:
+    import json
+
+    x = {
+        1: np.float32(0.5), "i": np.int64(3), "a": np.array([[1.0, np.nan], [np.inf, -2.0]]),
+        "t": (np.float64(-np.inf), 2), "s": "text", "n": None, "b": True, "f": float("nan"),
+    }
+    out = report.jsonable(x)
+    assert out == {"1": 0.5, "i": 3, "a": [[1.0, None], [None, -2.0]], "t": [None, 2], "s": "text", "n": None, "b": True, "f": None}
+    assert type(out["i"]) is int and type(out["1"]) is float
+    assert json.loads(json.dumps(out, allow_nan=False)) == out
+
+
+def _figure(t: float, r: float, segments: int = 5) -> dict:
+    return {"t_rel": t, "r_rel": r, "segments": segments}
+
+
+def hand_results() -> dict:
+    """Two sequences, VOCAL and one baseline; a NaN Kendall and a NaN drift figure."""
+    ranking = {name: {d: {"spearman": 0.1 * (k + 1), "kendall": 0.05 * (k + 1)} for k, d in enumerate(("x", "y", "z", "roll", "pitch", "yaw"))} for name in ("03", "07")}
+    ranking["07"]["yaw"]["kendall"] = float("nan")
+    return {
+        "kitti": {"03": _figure(1.234, 0.5678, 12), "07": _figure(2.0, float("nan"), 3), "all": _figure(1.5, 0.6, 15)},
+        "ate": {"03": {"se3": 1.23456, "sim3": 0.5}, "07": {"se3": float("nan"), "sim3": float("nan")}},
+        "ranking": ranking,
+        "baselines": {"constant_mean": {"kitti": {"03": _figure(50.0, 40.0), "all": _figure(50.0, 40.0)}}},
+    }
+
+
+def test_drift_table_rows_and_cells() -> None:
+    rows = {"vocal": hand_results()["kitti"], "constant_mean": hand_results()["baselines"]["constant_mean"]["kitti"]}
+    lines = report.drift_table(rows, ["03", "07"]).splitlines()
+    assert lines[0] == "| Method | 03 | 07 | all |" and lines[1] == "|---|---|---|---|"
+    assert lines[2] == "| VOCAL (this run) | 1.23 / 0.57 | 2.00 / – | 1.50 / 0.60 |"
+    assert lines[3] == "| Constant mean motion | 50.00 / 40.00 | – | 50.00 / 40.00 |"  # no figure for 07: –
+    assert len(lines) == 4
+
+
+def test_ranking_tables_two_halves() -> None:
+    text = report.ranking_tables(hand_results()["ranking"])
+    lines = [line for line in text.splitlines() if line]
+    assert lines[0] == "| Sequence | x r_s | x r_k | y r_s | y r_k | z r_s | z r_k |"
+    assert lines[2] == "| 03 | 0.100 | 0.050 | 0.200 | 0.100 | 0.300 | 0.150 |"
+    assert lines[4] == "| Sequence | roll r_s | roll r_k | pitch r_s | pitch r_k | yaw r_s | yaw r_k |"
+    assert lines[7] == "| 07 | 0.400 | 0.200 | 0.500 | 0.250 | 0.600 | – |"
+    assert len(lines) == 8
+
+
+def test_write_metrics_json_and_report_md(tmp_path: Path) -> None:
+    import json
+
+    results = hand_results()
+    path = report.write(tmp_path / "eval", results, notes=["Checkpoint: step 6 of RUN."])
+    assert path == tmp_path / "eval" / "report.md"
+    saved = json.loads((tmp_path / "eval" / "metrics.json").read_text())  # strict JSON: NaN became null
+    assert saved["kitti"]["07"]["r_rel"] is None and saved["ate"]["07"]["se3"] is None
+    assert saved["kitti"]["03"] == {"t_rel": 1.234, "r_rel": 0.5678, "segments": 12}
+    assert saved["ranking"]["07"]["yaw"] == {"spearman": pytest.approx(0.6), "kendall": None}
+    text = path.read_text()
+    assert text.startswith("# Evaluation\n\n- Checkpoint: step 6 of RUN.\n")
+    for row in (
+        "| VOCAL (this run) | 1.23 / 0.57 | 2.00 / – | 1.50 / 0.60 |",
+        "| Constant mean motion | 50.00 / 40.00 | – | 50.00 / 40.00 |",
+        "| 03 | 1.235 |",  # ATE (SE(3)), 3 digits
+        "| 07 | – |",
+        "| 03 | 0.100 | 0.050 | 0.200 | 0.100 | 0.300 | 0.150 |",
+        "Segments per sequence: 03: 12, 07: 3",
+        "Sim(3) (scale also fitted), on its own line, not the default: 03: 0.500, 07: –",
+    ):
+        assert row in text, row
+    assert not any(p.name.startswith(".") for p in (tmp_path / "eval").iterdir()), "no temporary file left"

@@ -37,7 +37,7 @@ def oracle(
     feature_similarity: str = "l2",
     mask: np.ndarray | None = None,
 ) -> tuple[float, np.ndarray]:
-    """SPEC §5 written as plain loops over i, j, k in float64: the loss and d loss / d f.
+    """docs/conventions.md §5 written as plain loops over i, j, k in float64: the loss and d loss / d f.
 
     The gradient is the hand-derived chain rule: with G_ik = ∂l/∂s_ik,
     ∂l/∂f_i = Σ_k (G_ik + G_ki) ∂s_ik/∂f_i, and ∂‖a − b‖/∂a = 0 where a = b.
@@ -221,6 +221,28 @@ def test_gradients_finite(case: str, temperature: float) -> None:
     loss, grad = jax.value_and_grad(fn)(jnp.asarray(f, jnp.float32))
     assert bool(jnp.isfinite(loss))
     assert bool(jnp.all(jnp.isfinite(grad)))
+
+
+@pytest.mark.parametrize("similarity", ["l2", "cosine"])
+@pytest.mark.parametrize("scale", [1e-4, 1e4])
+def test_extreme_feature_scales_match_the_oracle(scale: float, similarity: str) -> None:
+    """Values, not only finiteness: at feature norms ~1e-4 (every s_ij ≈ 0, the loss ≈ log of the
+    denominator sizes) and ~1e4 (s_ij differences ~1e4, a one-hot softmax), the loss and its
+    gradient equal the float64 loop oracle's, in float64 and in float32."""
+    f, y = random_case(7, n=16, d=8)
+    f = f * scale
+    want, want_grad = oracle(f, y, feature_similarity=similarity)
+    fn = lambda a, labels: rnc_loss(a, labels, feature_similarity=similarity)
+    with jax.enable_x64(True):
+        loss, grad = jax.value_and_grad(fn)(jnp.asarray(f), jnp.asarray(y))
+        assert rel_err(loss, want) < 1e-10
+        assert rel_err(grad, want_grad) < 1e-8
+    loss, grad = jax.value_and_grad(fn)(jnp.asarray(f, jnp.float32), jnp.asarray(y, jnp.float32))
+    assert loss.dtype == jnp.float32
+    assert rel_err(loss, want) < 1e-5
+    # At 1e4, s_ij ≈ 5e3 carries float32's absolute error ≈ 3e-4, which the softmax weights of
+    # nearly tied pairs inherit (seen: 4.4e-4 relative; float64: 1e-12).
+    assert rel_err(grad, want_grad) < (1e-4 if scale < 1 else 2e-3)
 
 
 def test_identical_features_give_log_of_denominator_sizes() -> None:

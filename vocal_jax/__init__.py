@@ -7,8 +7,10 @@ the conventions they implement: docs/conventions.md):
 - ``vocal_jax.geometry``: the 6-DoF label convention, SE(3) helpers.
 - ``vocal_jax.flow``: Farneback flow, the crop/resize window, the on-device noise view.
 - ``vocal_jax.data``: ``kitti`` (KITTI-layout I/O and validation), ``paths``, ``scene`` and
-  ``render`` (the synthetic street world), ``synthetic`` (``vocal-jax synth``), ``cache``
-  (the flow cache), ``pipeline`` (the grain input pipeline, label statistics).
+  ``render`` (the synthetic street world), ``camera`` (exposure, vignetting, noise),
+  ``synthetic`` (``vocal-jax synth``), ``cache`` (the flow cache), ``pipeline`` (the grain
+  input pipeline, label statistics, the mirror augmentation), ``frames`` (footage: KITTI
+  sequences, image folders, videos, and their streamed flow).
 - ``vocal_jax.rnc_loss``: the Rank-N-Contrast and SupRNC losses.
 - ``vocal_jax.lowering``: backend kernels (the CPU lowering, head strategy, XLA options).
 - ``vocal_jax.models``: the stacked six-head ResNet-18 + MLP model.
@@ -20,7 +22,8 @@ the conventions they implement: docs/conventions.md):
 - ``vocal_jax.workdir``: the run folder: config, checkpoints, metric log.
 - ``vocal_jax.metrics``: KITTI drift, ATE/RPE, feature rankings.
 - ``vocal_jax.baselines``: classical VO and constant motion.
-- ``vocal_jax.evaluate``: ``vocal-jax eval``: predict, chain, score.
+- ``vocal_jax.predict``: the one prediction path and ``vocal-jax predict`` (KITTI/TUM/CSV).
+- ``vocal_jax.evaluate``: ``vocal-jax eval``: predict, score, report.
 - ``vocal_jax.report`` / ``vocal_jax.plots``: metrics.json and report.md; the figures.
 - ``vocal_jax.progress``: progress bars for terminals and logs.
 - ``vocal_jax.config``: configs as code, overrides, validation.

@@ -127,9 +127,9 @@ def mirror_flow(flow: np.ndarray) -> np.ndarray:
     about the window's centre column sees of the mirrored scene, whose motion is
     :func:`vocal_jax.geometry.mirror_6dof` of the original (docs/conventions.md §9).
 
-    >>> f = np.zeros((1, 3, 2)); f[0, 0] = (1.0, 2.0)
+    >>> f = np.arange(1.0, 7.0).reshape(1, 3, 2)  # one row of three (dx, dy) vectors
     >>> mirror_flow(f)[0].tolist()
-    [[0.0, 0.0], [0.0, 0.0], [-1.0, 2.0]]
+    [[-5.0, 6.0], [-3.0, 4.0], [-1.0, 2.0]]
     """
     out = np.array(flow[..., ::-1, :], copy=True)
     out[..., 0] = -out[..., 0]

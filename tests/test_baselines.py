@@ -1,0 +1,84 @@
+"""The baselines (vocal_jax.baselines): constant mean motion by hand, and classical monocular VO
+on a rendered drive (its rotations, and the ground truth's scale)."""
+
+from __future__ import annotations
+
+
+import numpy as np
+import pytest
+
+from vocal_jax import baselines, geometry
+from vocal_jax.data import kitti, synthetic
+from vocal_jax.data.paths import car_path
+
+
+def test_constant_motion_chains_the_mean_exactly():
+    mean = np.array([0.05, -0.01, 0.9, 0.002, 0.012, -0.004])
+    step = geometry.se3_from_6dof(mean)
+    poses = baselines.constant_motion(mean, 7)
+    assert poses.shape == (8, 4, 4)
+    manual = np.eye(4)
+    for k in range(8):
+        np.testing.assert_allclose(poses[k], manual, rtol=0, atol=1e-12)
+        manual = manual @ step
+    np.testing.assert_allclose(geometry.relative_6dof(poses), np.tile(mean, (7, 1)), atol=1e-12)
+
+
+@pytest.fixture(scope="module")
+def drive(tmp_path_factory) -> kitti.KittiSequence:
+    """The sharpest 25-pair turn of a car-like drive, rendered by synthesize, read back as KITTI."""
+    drive = car_path(400, seed=3)
+    heading = geometry.relative_6dof(drive)[:, 4]
+    moving = geometry.relative_6dof(drive)[:, 2] > 0.3
+    window = 25
+    score = [np.abs(heading[i : i + window]).sum() if moving[i : i + window].all() else -1 for i in range(len(heading) - window)]
+    start = int(np.argmax(score))
+    poses = geometry.invert_se3(drive[start]) @ drive[start : start + window + 1]
+    assert np.abs(geometry.relative_6dof(poses)[:, 4]).max() > 0.02  # it turns
+    root = tmp_path_factory.mktemp("drive")
+    synthetic.synthesize(root, ["00"], frames=None, seed=3, poses=poses, progress=False)
+    return kitti.open_sequence(root, "00")
+
+
+def _rotation_errors(images: list[np.ndarray], poses: np.ndarray, k: np.ndarray) -> np.ndarray:
+    """Angle (deg) between the rotation of the classical baseline's essential-matrix step
+    (Shi–Tomasi corners, pyramidal Lucas–Kanade with a forward–backward check, USAC_MAGSAC,
+    recoverPose) and the true relative rotation, per consecutive pair."""
+    errors = []
+    for a, b, rel in zip(images[:-1], images[1:], geometry.relative_motions(poses)):
+        est = baselines.pair_motion(a, b, k)
+        assert est.ok
+        errors.append(np.degrees(geometry.rotation_angle(est.motion[:3, :3].T @ rel[:3, :3])))
+    return np.array(errors)
+
+
+def test_replayed_trajectory_gives_back_its_rotations(drive: kitti.KittiSequence) -> None:
+    """A replayed car-like drive, written by synthesize and read back as KITTI: OpenCV's
+    essential matrix (USAC_MAGSAC, 0.5 px) on tracked corners recovers each frame's rotation.
+    The 25 pairs are the drive's sharpest turn (up to 0.065 rad/frame). Reached: median error
+    0.010° (largest 0.15°), against a required well-under-0.1°. Plain RANSAC, which does not
+    refine its minimal-sample model, gives 0.040° on the same frames."""
+    errors = _rotation_errors([kitti.read_image(p) for p in drive.images], drive.poses, drive.intrinsics)
+    assert np.median(errors) < 0.03
+
+
+def test_classical_vo_turns_the_right_way_at_the_ground_truth_scale(drive: kitti.KittiSequence) -> None:
+    frames = [kitti.read_image(p) for p in drive.images[:4]]
+    gt = drive.poses[:4]
+    poses, info = baselines.classical_vo(iter(frames), drive.intrinsics, gt)
+    assert poses.shape == (4, 4, 4) and info == {"pairs": 3, "failed_pairs": 0}
+    np.testing.assert_allclose(poses[0], np.eye(4), atol=1e-12)
+    est, true = geometry.relative_6dof(poses), geometry.relative_6dof(gt)
+    # Each pair's translation length is the ground truth's (monocular VO cannot see scale).
+    np.testing.assert_allclose(np.linalg.norm(est[:, :3], axis=1), np.linalg.norm(true[:, :3], axis=1), rtol=1e-9)
+    # The heading change (pitch: about camera y) has the true sign and size; the car goes forward.
+    assert np.all(np.abs(true[:, 4]) > 0.01) and np.all(np.sign(est[:, 4]) == np.sign(true[:, 4]))
+    np.testing.assert_allclose(est[:, 4], true[:, 4], atol=np.radians(0.15))
+    assert np.all(est[:, 2] > 0.9 * np.linalg.norm(est[:, :3], axis=1))
+
+
+def test_pair_motion_without_texture_fails_cleanly() -> None:
+    flat = np.full((120, 200), 128, np.uint8)
+    est = baselines.pair_motion(flat, flat, np.array([[100.0, 0, 100], [0, 100, 60], [0, 0, 1]]))
+    assert not est.ok and est.tracks == 0
+    np.testing.assert_array_equal(est.motion, np.eye(4))

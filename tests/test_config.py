@@ -1,0 +1,123 @@
+"""Configs as code (vocal_jax.config): built-in configs, ``--set`` overrides, validation messages, path resolution."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import ml_collections
+import pytest
+
+from vocal_jax import config as config_lib
+
+
+@pytest.mark.parametrize(
+    "overrides, message",
+    [
+        (["train.stepz=3"], r"unknown key 'train.stepz' \(known here: .*steps"),
+        (["nope.steps=3"], r"unknown key 'nope'"),
+        (["train.steps=many"], r"train.steps expects int, got 'many'"),
+        (["train.steps"], r"expected KEY=VALUE"),
+        (["data.synthetic.enabled=maybe"], r"expects True or False"),
+        (["data.train_sequences=00,x1"], r"digit strings like '00'; got 'x1'"),
+        (["train.batch_size=7"], r"train.batch_size = 7 is not divisible by the 2 devices"),
+        (["data.synthetic.enabled=False", "data.root=/no/such/folder"], r"data.root '/no/such/folder': folder not found"),
+        (["data.synthetic.enabled=False", "data.root="], r"data.root is empty"),
+        (["data.flow_mode=crop", "model.input_size=64"], r"model.input_size \(64\) must equal data.crop \(224\)"),
+        (["data.train_fraction=1.5"], r"train_fraction must be in \(0, 1\]"),
+        (["data.synthetic.size=big"], r"WIDTHxHEIGHT"),
+    ],
+)
+def test_bad_config_messages(overrides, message):
+    with pytest.raises(config_lib.ConfigError, match=message):
+        cfg = config_lib.load_config("synthetic")
+        config_lib.apply_overrides(cfg, overrides)
+        config_lib.validate(cfg, device_count=2)
+
+
+def test_overrides_parse_literals_sequences_and_text():
+    cfg = config_lib.load_config("synthetic")
+    config_lib.apply_overrides(
+        cfg,
+        [
+            "data.train_sequences=00,02",  # a comma string sets a sequence of text
+            "data.test_sequences=('03', '04')",  # a tuple literal
+            "data.val_sequences=07",  # one item
+            "data.synthetic.name=00",  # text stays text, not the int 0
+            "model.decoder=(8, 4)",
+            "train.learning_rate=1e-3",
+            "train.steps=500",
+            "data.synthetic.enabled=False",
+        ],
+    )
+    assert cfg.data.train_sequences == ("00", "02") and isinstance(cfg.data.train_sequences, tuple)
+    assert cfg.data.test_sequences == ("03", "04")
+    assert cfg.data.val_sequences == ("07",)
+    assert cfg.data.synthetic.name == "00" and isinstance(cfg.data.synthetic.name, str)
+    assert cfg.model.decoder == (8, 4)
+    assert cfg.train.learning_rate == 1e-3 and cfg.train.steps == 500
+    assert cfg.data.synthetic.enabled is False
+    with pytest.raises(config_lib.ConfigError, match=r"model.decoder expects a sequence of int"):
+        config_lib.apply_overrides(cfg, ["model.decoder=a,b"])
+
+
+def test_built_in_configs_and_their_runlocal_variants():
+    kitti = config_lib.load_config("kitti")
+    # The paper's setting (docs/conventions.md §1, §3, §5), written out here, not read from vocal_jax.paper.
+    assert kitti.data.train_sequences == ("00", "02", "08", "09")
+    assert kitti.data.test_sequences == ("03", "04", "05", "06", "07", "10")
+    assert (kitti.data.flow_mode, kitti.data.crop, kitti.model.input_size) == ("crop", 224, 224)
+    assert (kitti.loss.temperature, kitti.loss.weight, kitti.loss.augment_sigma) == (2.0, 2.0, 0.05)
+    assert (kitti.model.width, tuple(kitti.model.decoder), kitti.model.bn_momentum) == (64, (256, 128), 0.9)
+    synthetic = config_lib.load_config(None)  # the default
+    assert synthetic.data.synthetic.enabled and synthetic.data.synthetic.name == "synthetic-v1"
+    for name in ("synthetic", "kitti"):
+        full, small = config_lib.load_config(name), config_lib.load_config(f"{name}:runlocal")
+        assert small.train.steps < full.train.steps and small.model.input_size < full.model.input_size
+        with pytest.raises(AttributeError):
+            small.new_key = 1  # locked: a typo cannot add a key
+    with pytest.raises(config_lib.ConfigError, match=r"unknown variant 'fast' \(known: runlocal\)"):
+        config_lib.load_config("synthetic:fast")
+    with pytest.raises(config_lib.ConfigError, match="no built-in config named 'nope'"):
+        config_lib.load_config("nope")
+
+
+def test_load_config_from_a_file(tmp_path: Path):
+    path = tmp_path / "mine.py"
+    path.write_text(
+        "from vocal_jax.config import base_config\n"
+        "def get_config(arg=None):\n"
+        "    c = base_config()\n"
+        "    c.train.steps = 7 if arg == 'short' else 70\n"
+        "    return c\n"
+    )
+    assert config_lib.load_config(path).train.steps == 70
+    assert config_lib.load_config(f"{path}:short").train.steps == 7
+    (tmp_path / "bad.py").write_text("x = 1\n")
+    with pytest.raises(config_lib.ConfigError, match="must define get_config"):
+        config_lib.load_config(tmp_path / "bad.py")
+
+
+def test_resolve_paths_fills_synthetic_paths_under_xdg_cache_home(tmp_path: Path, monkeypatch: pytest.MonkeyPatch):
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    cfg = config_lib.resolve_paths(config_lib.load_config("synthetic"))
+    assert cfg.data.root == str(tmp_path / "xdg" / "vocal-jax" / "synthetic-v1" / "data")
+    assert cfg.data.cache == str(tmp_path / "xdg" / "vocal-jax" / "synthetic-v1" / "flow")
+    small = config_lib.resolve_paths(config_lib.load_config("synthetic:runlocal"))
+    assert small.data.root == str(tmp_path / "xdg" / "vocal-jax" / "synthetic-runlocal" / "data")
+    # Given paths are kept; real data gets its cache inside the root.
+    kitti = config_lib.load_config("kitti")
+    config_lib.apply_overrides(kitti, [f"data.root={tmp_path / 'kitti'}"])
+    assert config_lib.resolve_paths(kitti).data.cache == str(tmp_path / "kitti" / "flow_cache")
+    mine = config_lib.load_config("synthetic")
+    config_lib.apply_overrides(mine, [f"data.root={tmp_path / 'r'}", f"data.cache={tmp_path / 'c'}"])
+    config_lib.resolve_paths(mine)
+    assert (mine.data.root, mine.data.cache) == (str(tmp_path / "r"), str(tmp_path / "c"))
+
+
+def test_to_json_is_stable_and_round_trips():
+    cfg = config_lib.load_config("synthetic:runlocal")
+    text = config_lib.to_json(cfg)
+    assert text == config_lib.to_json(config_lib.load_config("synthetic:runlocal"))
+    back = ml_collections.ConfigDict(__import__("json").loads(text))
+    assert back.data.train_sequences == ["00", "01"] and back.train.steps == cfg.train.steps
+    assert config_lib.parse_size("1241x376") == (1241, 376)
