@@ -12,17 +12,6 @@ from vocal_jax.data.paths import car_path
 from vocal_jax.data.render import render
 
 
-def test_check_poses_messages() -> None:
-    with pytest.raises(ValueError, match=r"\(n, 4, 4\)"):
-        scene.check_poses(np.eye(4))
-    with pytest.raises(ValueError, match="pose 1 has no rotation"):
-        scene.check_poses(np.stack([np.eye(4), 2 * np.eye(4)]))
-    bad = np.stack([np.eye(4), np.eye(4)])
-    bad[1, 0, 3] = np.nan
-    with pytest.raises(ValueError, match="pose 1 has non-finite"):
-        scene.build_world(bad, seed=0)
-
-
 def test_same_seed_same_world() -> None:
     poses = car_path(30, seed=1)
     a, b, c = scene.build_world(poses, seed=4), scene.build_world(poses, seed=4), scene.build_world(poses, seed=5)

@@ -28,7 +28,7 @@ def test_same_seed_same_bytes_other_seed_other_frames(tmp_path: Path) -> None:
     synthetic.synthesize(tmp_path / "b", ["00", "01"], frames=3, seed=5, size=SMALL, depth=True, progress=False)
     synthetic.synthesize(tmp_path / "c", ["00"], frames=3, seed=6, size=SMALL, progress=False)
     a, b, c = (_files(tmp_path / x) for x in "abc")
-    assert len(a) == 2 * (3 + 3 + 2) + 2  # images, depth maps, calib and times per sequence; poses
+    assert len(a) == 2 * (3 + 3 + 3) + 2  # images, depth maps, calib, times and world.json per sequence; poses
     assert a == b
     png = "sequences/00/image_0/000001.png"
     assert c[png] != a[png] and c["poses/00.txt"] != a["poses/00.txt"]

@@ -1,21 +1,31 @@
-"""What a real camera adds to a rendered frame: exposure changes, vignetting, sensor noise.
+"""What a real camera adds to a rendered frame: exposure, vignetting, noise, motion blur, a lens.
 
-The renderer draws ideal frames: the same gain in every frame, no lens falloff, no noise. Real
-footage has all three, and each disturbs Farneback's brightness-constancy assumption in its
-own way: a gain change between two frames looks like motion everywhere, vignetting makes the
-brightness of a point depend on where it is in the image, noise blurs the fine texture. The
-effects are applied to the rendered 8-bit frame, seeded per sequence, so a dataset is
-reproducible; all of them off (the default) leaves the frames untouched.
+The renderer draws ideal frames: the same gain in every frame, no lens falloff, no noise, an
+instantaneous shutter and a pinhole. Real footage has all of these, and each disturbs
+Farneback's brightness-constancy assumption in its own way: a gain change between two frames
+looks like motion everywhere, vignetting makes the brightness of a point depend on where it is
+in the image, noise blurs the fine texture, a shutter open while the car moves smears near
+things along their flow, and a real lens bends straight lines (KITTI's frames are rectified,
+which undoes the bend but resamples the image twice). The effects are seeded per sequence, so
+a dataset is reproducible; all of them off (the default) leaves the frames untouched.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 
+import cv2
 import numpy as np
+
+from vocal_jax import geometry
 
 # The exposure random walk stays within these gains (a camera's auto-exposure range).
 GAIN_RANGE = (0.5, 2.0)
+MAX_SHUTTER = 0.05
+"""Longest exposure time (s): half the frame interval at 10 Hz."""
+SHUTTER_STEP = 0.0025
+"""One render per this much exposure time (s), so sub-frame steps stay small."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -28,19 +38,34 @@ class CameraEffects:
       vignette: fraction of brightness lost in the image corners: the frame is multiplied by
         1 − vignette · (r / r_corner)², r the distance from the image centre.
       noise: standard deviation of additive Gaussian sensor noise, in grey levels.
+      shutter: exposure time (s), centred on the frame's pose: the frame is the mean of
+        :func:`shutter_samples` renders along the motion (0: instantaneous).
+      distortion: radial lens coefficients (k1, k2) of OpenCV's model; the frame is distorted
+        by that lens, then rectified with the same K (as KITTI's frames are), so only the
+        resampling remains (0, 0: a pinhole).
     """
 
     exposure: float = 0.0
     vignette: float = 0.0
     noise: float = 0.0
+    shutter: float = 0.0
+    distortion: tuple[float, float] = (0.0, 0.0)
 
     def __post_init__(self) -> None:
-        if not (self.exposure >= 0 and 0 <= self.vignette < 1 and self.noise >= 0):
-            raise ValueError(f"camera effects need exposure ≥ 0, 0 ≤ vignette < 1 and noise ≥ 0; got {self}")
+        if not (self.exposure >= 0 and 0 <= self.vignette < 1 and self.noise >= 0 and 0 <= self.shutter <= MAX_SHUTTER):
+            raise ValueError(f"camera effects need exposure ≥ 0, 0 ≤ vignette < 1, noise ≥ 0 and 0 ≤ shutter ≤ {MAX_SHUTTER} s; got {self}")
+        if len(self.distortion) != 2 or not all(abs(c) <= 1.0 for c in self.distortion):
+            raise ValueError(f"lens distortion is (k1, k2), each within ±1; got {self.distortion}")
+        object.__setattr__(self, "distortion", tuple(float(c) for c in self.distortion))
+
+    @property
+    def photometric(self) -> bool:
+        """Whether :func:`apply` changes a frame."""
+        return bool(self.exposure or self.vignette or self.noise)
 
     @property
     def enabled(self) -> bool:
-        return bool(self.exposure or self.vignette or self.noise)
+        return self.photometric or bool(self.shutter) or any(self.distortion)
 
 
 def gains(effects: CameraEffects, frames: int, rng: np.random.Generator) -> np.ndarray:
@@ -81,3 +106,53 @@ def apply(image: np.ndarray, *, gain: float, falloff: np.ndarray | None, noise: 
     if noise:
         out += rng.normal(scale=noise, size=out.shape).astype(np.float32)
     return np.clip(np.rint(out), 0, 255).astype(np.uint8)
+
+
+def shutter_samples(shutter: float, frame_hz: float = 10.0) -> np.ndarray:
+    """Times (in frames, relative to the frame's own) at which a shutter of ``shutter`` s is sampled.
+
+    >>> shutter_samples(0.005).tolist()
+    [-0.025, 0.0, 0.025]
+    """
+    if not shutter:
+        return np.zeros(1)
+    n = 1 + 2 * math.ceil(shutter / (2 * SHUTTER_STEP))  # odd: the frame's own pose is a sample
+    return np.linspace(-0.5, 0.5, n) * shutter * frame_hz
+
+
+def pose_at(poses: np.ndarray, t: float) -> np.ndarray:
+    """(4, 4) pose at fractional frame ``t``: the relative motion of the frame interval
+    around ``t`` (the first or last beyond the ends), scaled in its 6-DoF parameters.
+
+    >>> p = geometry.chain(np.tile([0.0, 0.0, 1.0, 0.0, 0.0, 0.0], (2, 1)))
+    >>> pose_at(p, 1.5)[:3, 3].round(6).tolist()
+    [0.0, 0.0, 1.5]
+    """
+    poses = np.asarray(poses, dtype=np.float64)
+    if len(poses) == 1:
+        return poses[0]
+    j = min(max(int(math.floor(t)), 0), len(poses) - 2)
+    rel = geometry.relative_6dof(poses[j : j + 2])[0]
+    return poses[j] @ geometry.se3_from_6dof((t - j) * rel)
+
+
+def lens_maps(k: np.ndarray, distortion: tuple[float, float], size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """Remap tables for a lens: (raw_from_ideal, rectified_from_raw), each (H, W, 2) float32.
+
+    ``raw_from_ideal`` gives, for each pixel of the distorted (raw) image, where it lies in the
+    ideal pinhole image; ``rectified_from_raw`` is OpenCV's rectification map of the same lens
+    back to the same K (``cv2.initUndistortRectifyMap``).
+    """
+    width, height = size
+    coeffs = np.array([distortion[0], distortion[1], 0.0, 0.0], np.float64)
+    v, u = np.mgrid[0:height, 0:width].astype(np.float64)
+    pts = np.stack([u.ravel(), v.ravel()], axis=1)[:, None, :]
+    ideal = cv2.undistortPoints(pts, k, coeffs, P=k).reshape(height, width, 2)
+    mx, my = cv2.initUndistortRectifyMap(k, coeffs, None, k, (width, height), cv2.CV_32FC1)
+    return ideal.astype(np.float32), np.stack([mx, my], axis=-1)
+
+
+def through_lens(image: np.ndarray, maps: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+    """An ideal frame seen through a lens, then rectified (:func:`lens_maps`): (H, W) uint8."""
+    raw = cv2.remap(image, maps[0][..., 0], maps[0][..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return cv2.remap(raw, maps[1][..., 0], maps[1][..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)

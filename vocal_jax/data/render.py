@@ -318,6 +318,7 @@ def render(
     size: tuple[int, int],
     *,
     view_range: float = VIEW_RANGE,
+    sky: bool = True,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Render one frame of a world.
 
@@ -327,6 +328,8 @@ def render(
       k: (3, 3) camera intrinsics.
       size: (width, height) in pixels.
       view_range: polygons farther than this (m) are skipped.
+      sky: draw the sky box where no polygon is (False: leave those pixels 0, for a layer of
+        moving objects laid over another render by depth).
 
     Returns:
       image (H, W) uint8 and depth (H, W) float32: camera-frame z in metres, inf on the sky.
@@ -358,7 +361,8 @@ def render(
         cand = cand[np.linalg.norm(world.centroid[cand] - centre, axis=1) - world.radius[cand] < view_range]
     if cand.size:
         _draw_polygons(world, cand, r_wc, centre, k, image, inv_depth)
-    _draw_sky(world, r_wc, k, image, inv_depth)
+    if sky:
+        _draw_sky(world, r_wc, k, image, inv_depth)
     with np.errstate(divide="ignore"):
         depth = np.where(inv_depth > 0.0, 1.0 / inv_depth, np.inf).astype(np.float32)
     return image, depth

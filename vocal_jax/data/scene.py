@@ -1,18 +1,20 @@
-"""The street scene around a camera path: layout, textures and the clearance guarantee.
+"""The scene around a camera path: layout, textures, light and the clearance guarantee.
 
-:func:`build_world` lays a world out around a *whole* path, so that no path, however long or
-looped, runs through geometry: a ground height field ``CAMERA_HEIGHT`` below the camera,
-blocks of buildings, fences and openings beside the path, parked cars, poles and kiosks, and a
-textured sky box at infinity. A polygon within ``CLEARANCE`` of any point of the path (the
-ground: within ``GROUND_CLEARANCE``) is dropped, and facades are cut where the inner side of a
-tight turn folds over. The layout runs on ``PATH_EXTENSION`` m beyond both ends of the path, so
-the first and last frames look down a street.
+:func:`build_world` lays a world of one family (:mod:`vocal_jax.data.worlds`) out around a
+*whole* path (:mod:`vocal_jax.data.road`), so that no path, however long or looped, runs
+through geometry: a ground height field ``CAMERA_HEIGHT`` below the camera, blocks beside the
+path (buildings, fences, hedges, openings), objects along it (parked cars, poles, kiosks,
+trees), and a textured sky box at infinity. A polygon within ``CLEARANCE`` of any point of the
+path (the ground: within ``GROUND_CLEARANCE``) is dropped, and facades are cut where the inner
+side of a tight turn folds over.
 
 Surfaces are textured by world coordinates (the two levelled axes across a polygon's dominant
 normal axis) with tileable 1/f noise, so flow is well posed at every scale and coplanar pieces
-look alike where they meet. Geometry is built in a *levelled* frame (world rotated so that the
-cameras' mean "down" is +y) and rotated back, so replayed trajectories whose first camera is
-tilted still get level ground. Everything is a function of the seed.
+look alike where they meet. A family with a sun shades each polygon by Lambert's law (its
+brightness is fixed in the world, so shading moves with the scene as texture does; cast
+shadows are not drawn). Everything is a function of the family and the seed; what a family
+adds beyond the original street world draws from its own random streams, so ``street``
+worlds are the same as before families existed.
 """
 
 from __future__ import annotations
@@ -22,56 +24,36 @@ import scipy.fft
 from scipy.spatial import cKDTree
 
 from vocal_jax.data.render import SKY_FACES, Material, World, make_world, mip_pyramid
+from vocal_jax.data.road import CAMERA_HEIGHT, STATION_STEP, road
+from vocal_jax.data.worlds import FAMILIES, Family
 
-CAMERA_HEIGHT = 1.65
-"""Height (m) of the camera above the ground, as on KITTI's car."""
 CLEARANCE = 3.0
 """No facade or object comes closer than this (m) to any point of the path."""
 GROUND_CLEARANCE = 1.0
 """No ground polygon comes closer than this (m) to any point of the path."""
-PATH_STEP = 0.25
-"""Spacing (m) of the densified path used for the clearance checks."""
-STATION_STEP = 1.0
-"""Arc-length spacing (m) of the path stations that facades and objects are placed from."""
-PATH_EXTENSION = 120.0
-"""The stations run on this far (m) straight beyond both ends of the path."""
 GROUND_CELL, GROUND_RADIUS, GROUND_SMOOTH = 12.0, 45.0, 8.0
 """Ground grid cell (m); the grid covers cells within GROUND_RADIUS of the path; heights are a
 Gaussian (σ = GROUND_SMOOTH m) average of the ground under the path."""
 PLANAR_TOL = 1e-3
 """A ground cell is one quad when its corners are this coplanar (m), else two triangles."""
-BLOCK_LENGTH = (15.0, 60.0)
-"""Length range (m) of a street block beside the path."""
-# kind: probability, lateral distance range (m), height range (m); "open" blocks stay empty.
-BLOCK_KINDS = {
-    "building": (0.6, (6.0, 16.0), (6.0, 25.0)),
-    "setback": (0.12, (16.0, 30.0), (8.0, 30.0)),
-    "fence": (0.16, (4.5, 8.0), (1.0, 2.5)),
-    "open": (0.12, (0.0, 0.0), (0.0, 0.0)),
-}
 FACADE_PIECE, FACADE_TOL, FOLD_MIN = 10.0, 0.15, 0.3
 """Longest facade piece (m); chord tolerance (m) of its polyline; an offset point is dropped
 where the offset curve shrinks below FOLD_MIN of the path's speed (inner side of tight turns)."""
 FOOT = 1.0
 """Facades and objects reach this far (m) below the ground, so none floats."""
-OBJECT_GAP = (5.0, 30.0)
-"""Range (m) of the distance along the path between consecutive objects on one side."""
-# name: probability, (width, length, height) ranges (m), lateral clearance beyond CLEARANCE (m).
-OBJECT_KINDS = {
-    "car": (0.55, ((1.6, 1.9), (3.8, 4.8), (1.3, 1.7)), (0.3, 2.5)),
-    "pole": (0.3, ((0.15, 0.35), (0.15, 0.35), (2.5, 7.0)), (0.5, 4.0)),
-    "kiosk": (0.15, ((1.5, 4.0), (1.5, 5.0), (2.0, 4.0)), (3.0, 10.0)),
-}
+TRUNK = (0.25, 0.45)
+"""Range of a tree trunk's side (m); the crown starts at 45–65 % of the tree's height."""
+LANE_MARGIN = 1.5
+"""Extra lateral clearance (m) of objects on the left where oncoming traffic drives."""
 FACADE_GAIN, OBJECT_GAIN = ((0.7, 1.25), (-25.0, 25.0)), ((0.6, 1.3), (-30.0, 30.0))
 """Ranges of the brightness gain and offset drawn per facade block and per object."""
-GROUND, FACADE, OBJECT = 0, 1, 2
+GROUND, FACADE, OBJECT, FOLIAGE = 0, 1, 2, 3
 """Material indices."""
-# mean grey, contrast of the 1/f noise, its spectral slope beta, contrast of per-texel grain.
-MATERIAL_LOOKS = ((110.0, 34.0, 0.9, 10.0), (140.0, 32.0, 1.0, 8.0), (120.0, 45.0, 0.8, 0.0))
-TEXTURE_SIZE = (2048, 2048, 1024)
-"""Texture side (texels) of the ground, facade and object materials."""
-TEXEL = (0.015, 0.025, 0.01)
-"""Texel size (m) at mip level 0 of the ground, facade and object materials."""
+MATERIAL_OF = {"facade": FACADE, "object": OBJECT, "foliage": FOLIAGE}
+TEXTURE_SIZE = (2048, 2048, 1024, 1024)
+"""Texture side (texels) of the ground, facade, object and foliage materials."""
+TEXEL = (0.015, 0.025, 0.01, 0.02)
+"""Texel size (m) at mip level 0 of the ground, facade, object and foliage materials."""
 SKY_SIZE = 1024
 """Texture side of a sky-box face (a face spans 90°, about 1400 pixels at KITTI's focal)."""
 WINDOW_GRID, WINDOW_SHADE = 16, 0.45
@@ -82,6 +64,10 @@ fraction of the wall's brightness."""
 SKY_LOOK = {"above": (150.0, 60.0), "below": (105.0, 20.0), "clouds": (24.0, 16.0, 0.9)}
 GROUND_NEIGHBOURS = 64
 """Stations averaged into the height of each ground-grid corner."""
+SUN_PEAK = 1.3
+"""Brightness factor of a surface facing the sun squarely (one facing away: SUN_PEAK · ambient)."""
+# The extra features of a family draw from their own streams of the seed.
+FOLIAGE_STREAM, TREE_STREAM, SUN_STREAM = 0xF01, 0x7EE, 0x5A9
 
 
 def pink_noise(rng: np.random.Generator, n: int, *, beta: float = 1.0) -> np.ndarray:
@@ -103,26 +89,31 @@ def _to_uint8(x: np.ndarray) -> np.ndarray:
     return np.clip(np.rint(x), 0, 255).astype(np.uint8)
 
 
-def make_materials(rng: np.random.Generator) -> tuple[tuple[Material, ...], tuple[np.ndarray, ...]]:
-    """The ground, facade and object textures (with mip levels) and the six sky-box faces.
+def _texture(rng: np.random.Generator, n: int, look, *, windows: bool) -> np.ndarray:
+    """(n, n) float32 tileable texture of a material look, with a window grid if asked."""
+    f32 = np.float32
+    tex = f32(look.mean) + f32(look.contrast) * pink_noise(rng, n, beta=look.beta)
+    if windows:
+        # Windows: darker panes on a grid that divides the period, so the texture still tiles.
+        cell = n // WINDOW_GRID
+        u = np.arange(n) % cell
+        pane = ((u > 0.2 * cell) & (u < 0.7 * cell))[:, None] & ((u > 0.3 * cell) & (u < 0.75 * cell))[None, :]
+        tex = np.where(pane, f32(WINDOW_SHADE) * tex, tex)
+    if look.grain:
+        tex += f32(look.grain) * rng.standard_normal((n, n), dtype=f32)
+    return tex
+
+
+def make_materials(rng: np.random.Generator, family: Family = FAMILIES["street"], *, seed: int = 0) -> tuple[tuple[Material, ...], tuple[np.ndarray, ...]]:
+    """The ground, facade, object (and foliage) textures with mip levels, and the six sky-box faces.
 
     The sky is brighter above the horizon and a hazy, ground-like grey below it (what shows
-    through gaps beyond the ground's edge), with clouds of 1/f noise: points at infinity.
+    through gaps beyond the ground's edge), with clouds of 1/f noise: points at infinity. The
+    foliage texture, made only for families that use it, draws from its own stream of ``seed``.
     """
     f32 = np.float32
-    textures = []
-    for n, (mean, contrast, beta, grain) in zip(TEXTURE_SIZE, MATERIAL_LOOKS):
-        tex = f32(mean) + f32(contrast) * pink_noise(rng, n, beta=beta)
-        if len(textures) == FACADE:
-            # Windows: darker panes on a grid that divides the period, so the texture still tiles.
-            cell = n // WINDOW_GRID
-            u = np.arange(n) % cell
-            pane = ((u > 0.2 * cell) & (u < 0.7 * cell))[:, None] & ((u > 0.3 * cell) & (u < 0.75 * cell))[None, :]
-            tex = np.where(pane, f32(WINDOW_SHADE) * tex, tex)
-        if grain:
-            tex += f32(grain) * rng.standard_normal((n, n), dtype=f32)
-        textures.append(tex)
-    materials = tuple(Material(mip_pyramid(_to_uint8(t)), texel=s) for t, s in zip(textures, TEXEL))
+    textures = [_texture(rng, n, look, windows=m == FACADE and family.windows) for m, (n, look) in enumerate(zip(TEXTURE_SIZE[:3], family.looks[:3]))]
+    materials = [Material(mip_pyramid(_to_uint8(t)), texel=s) for t, s in zip(textures, TEXEL)]
     a = (np.arange(SKY_SIZE, dtype=f32) + 0.5) / SKY_SIZE * 2 - 1
     grid = np.stack([*np.meshgrid(a, a, indexing="xy"), np.ones((SKY_SIZE, SKY_SIZE), f32)], -1)
     (hi_mean, hi_rise), (lo_mean, lo_rise), (c0, c1, beta) = SKY_LOOK["above"], SKY_LOOK["below"], SKY_LOOK["clouds"]
@@ -132,61 +123,10 @@ def make_materials(rng: np.random.Generator) -> tuple[tuple[Material, ...], tupl
         up = -d[..., 1] / np.sqrt((d * d).sum(-1))  # sine of the elevation
         base = np.where(up > 0, hi_mean + hi_rise * np.sqrt(np.abs(up)), lo_mean + lo_rise * up)
         faces.append(_to_uint8(base + (c0 + c1 * np.clip(up, 0, 1)) * pink_noise(rng, SKY_SIZE, beta=beta)))
-    return materials, tuple(faces)
-
-
-def _level_rotation(poses: np.ndarray) -> np.ndarray:
-    """(3, 3) rotation L taking world to levelled coordinates, where the mean camera y is +y."""
-    down = poses[:, :3, 1].mean(axis=0)
-    down /= np.linalg.norm(down)
-    axis, cos = np.cross(down, [0.0, 1.0, 0.0]), down[1]
-    if cos < -1 + 1e-12:
-        return np.diag([1.0, -1.0, -1.0])
-    skew = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
-    return np.eye(3) + skew + skew @ skew / (1.0 + cos)  # Rodrigues: the shortest rotation
-
-
-def _densify(points: np.ndarray, step: float) -> np.ndarray:
-    """(m, 3) points along the polyline through ``points`` (n, 3), at most ``step`` apart."""
-    seg = np.diff(points, axis=0)
-    counts = np.maximum(np.ceil(np.linalg.norm(seg, axis=1) / step).astype(int), 1)
-    t = np.concatenate([np.arange(c) / c for c in counts]) if len(seg) else np.zeros(0)
-    start = np.repeat(np.arange(len(seg)), counts)
-    return np.concatenate([points[start] + t[:, None] * seg[start], points[-1:]])
-
-
-def _heading_of(rotation: np.ndarray) -> np.ndarray:
-    """A camera's forward axis projected on the levelled horizontal plane, unit length."""
-    fwd = rotation[:, 2] * [1.0, 0.0, 1.0]
-    norm = np.linalg.norm(fwd)
-    return fwd / norm if norm > 1e-6 else np.array([0.0, 0.0, 1.0])
-
-
-def _stations(level_poses: np.ndarray) -> dict[str, np.ndarray]:
-    """Points every ``STATION_STEP`` m of horizontal arc length along a levelled path, which
-    runs on ``PATH_EXTENSION`` m straight ahead of the last camera and behind the first, so that
-    the end frames look down a street rather than into the void.
-
-    Returns:
-      pos (m, 3), tangent and right (m, 3) horizontal unit vectors, curvature (m,) 1/m
-      (positive turning right), s (m,) arc length, ground (m,) ground height (levelled y).
-    """
-    pos = level_poses[:, :3, 3]
-    moving = np.concatenate([[True], np.linalg.norm(np.diff(pos[:, [0, 2]], axis=0), axis=1) > 1e-6])
-    head, tail = _heading_of(level_poses[0, :3, :3]), _heading_of(level_poses[-1, :3, :3])
-    line = np.concatenate([pos[:1] - PATH_EXTENSION * head, pos[moving], pos[-1:] + PATH_EXTENSION * tail])
-    s_line = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(line[:, [0, 2]], axis=0), axis=1))])
-    grid = np.arange(0.0, s_line[-1] + 1e-9, STATION_STEP)
-    pts = np.stack([np.interp(grid, s_line, line[:, j]) for j in range(3)], axis=1)
-    span = 3  # stations each side for a smooth tangent
-    idx = np.arange(len(grid))
-    chord = pts[np.minimum(idx + span, len(grid) - 1)] - pts[np.maximum(idx - span, 0)]
-    chord[:, 1] = 0.0
-    tangent = chord / np.linalg.norm(chord, axis=1, keepdims=True)
-    heading = np.unwrap(np.arctan2(tangent[:, 0], tangent[:, 2]))
-    curvature = np.gradient(heading, STATION_STEP)
-    right = np.stack([tangent[:, 2], np.zeros(len(grid)), -tangent[:, 0]], axis=1)
-    return {"pos": pts, "tangent": tangent, "right": right, "curvature": curvature, "s": grid, "ground": pts[:, 1] + CAMERA_HEIGHT}
+    if family.uses_foliage:
+        leaves = _texture(np.random.default_rng([seed, FOLIAGE_STREAM]), TEXTURE_SIZE[FOLIAGE], family.looks[FOLIAGE], windows=False)
+        materials.append(Material(mip_pyramid(_to_uint8(leaves)), texel=TEXEL[FOLIAGE]))
+    return tuple(materials), tuple(faces)
 
 
 def _ground(st: dict[str, np.ndarray]) -> list[np.ndarray]:
@@ -232,24 +172,22 @@ def _chords(q: np.ndarray) -> list[tuple[int, int]]:
     return out
 
 
-def _facades(rng: np.random.Generator, st: dict[str, np.ndarray]) -> tuple[list[np.ndarray], list[int], list[tuple[float, float]]]:
-    """Vertical rectangles in blocks along both sides of the path: buildings, fences, openings.
+def _facades(rng: np.random.Generator, st: dict[str, np.ndarray], family: Family) -> tuple[list[np.ndarray], list[int], list[tuple[float, float]]]:
+    """Vertical rectangles in blocks along both sides of the path (the family's block kinds).
 
     Returns:
       polygons (4, 3), their materials and their brightness gains.
     """
-    kinds = list(BLOCK_KINDS)
-    probs = np.array([BLOCK_KINDS[k][0] for k in kinds])
+    probs = np.array([blk.probability for blk in family.blocks])
     polys, materials, gains = [], [], []
     for side in (-1.0, 1.0):
         s = 0.0
         while s < st["s"][-1]:
-            length = rng.uniform(*BLOCK_LENGTH)
-            kind = kinds[rng.choice(len(kinds), p=probs)]
-            _, offsets, heights = BLOCK_KINDS[kind]
-            offset, height = rng.uniform(*offsets), rng.uniform(*heights)
+            length = rng.uniform(*family.block_length)
+            blk = family.blocks[rng.choice(len(family.blocks), p=probs / probs.sum())]
+            offset, height = rng.uniform(*blk.offset), rng.uniform(*blk.height)
             gain = (rng.uniform(*FACADE_GAIN[0]), rng.uniform(*FACADE_GAIN[1]))
-            if kind != "open":
+            if blk.material is not None:
                 idx = np.flatnonzero((st["s"] >= s) & (st["s"] < s + length + STATION_STEP))
                 ok = 1.0 - side * offset * st["curvature"][idx] >= FOLD_MIN
                 q = st["pos"][idx] + side * offset * st["right"][idx]
@@ -263,13 +201,13 @@ def _facades(rng: np.random.Generator, st: dict[str, np.ndarray]) -> tuple[list[
                         g = st["ground"][idx[run[a : b + 1]]]
                         bottom, top = g.max() + FOOT, g.min() - height
                         polys.append(np.array([[qa[0], bottom, qa[2]], [qb[0], bottom, qb[2]], [qb[0], top, qb[2]], [qa[0], top, qa[2]]]))
-                        materials.append(OBJECT if kind == "fence" else FACADE)
+                        materials.append(MATERIAL_OF[blk.material])
                         gains.append(gain)
             s += length
     return polys, materials, gains
 
 
-def _box(centre: np.ndarray, along: np.ndarray, across: np.ndarray, size: tuple[float, float, float], bottom: float) -> list[np.ndarray]:
+def box(centre: np.ndarray, along: np.ndarray, across: np.ndarray, size: tuple[float, float, float], bottom: float) -> list[np.ndarray]:
     """The four sides and the top of a box standing on ``bottom``, wound to face outwards."""
     w, length, h = size
     top = bottom - h - FOOT * 0.3
@@ -285,23 +223,32 @@ def _box(centre: np.ndarray, along: np.ndarray, across: np.ndarray, size: tuple[
     return out
 
 
-def _objects(rng: np.random.Generator, st: dict[str, np.ndarray]) -> tuple[list[list[np.ndarray]], list[tuple[float, float]]]:
-    """Boxes (cars, poles, kiosks) along both sides of the path, each a list of five faces."""
-    kinds = list(OBJECT_KINDS)
-    probs = np.array([OBJECT_KINDS[k][0] for k in kinds])
-    boxes, gains = [], []
+def _objects(rng: np.random.Generator, st: dict[str, np.ndarray], family: Family, *, seed: int) -> list[tuple[list[np.ndarray], int, tuple[float, float]]]:
+    """Boxes along both sides of the path (the family's objects): (five faces, material, gain)
+    each; a tree is two boxes, its trunk and its crown."""
+    probs = np.array([t.probability for t in family.things])
+    tree_rng = np.random.default_rng([seed, TREE_STREAM])
+    out = []
     for side in (-1.0, 1.0):
-        s = rng.uniform(0.0, OBJECT_GAP[1])
+        margin = LANE_MARGIN if side < 0 and family.traffic.oncoming else 0.0
+        s = rng.uniform(0.0, family.object_gap[1])
         while s < st["s"][-1]:
-            _, ranges, (off_lo, off_hi) = OBJECT_KINDS[kinds[rng.choice(len(kinds), p=probs)]]
-            size = tuple(rng.uniform(*r) for r in ranges)
+            thing = family.things[rng.choice(len(family.things), p=probs / probs.sum())]
+            size = tuple(rng.uniform(*r) for r in thing.size)
             i = int(np.searchsorted(st["s"], s))
-            lateral = CLEARANCE + 0.5 * max(size[0], size[1]) + rng.uniform(off_lo, off_hi)
+            lateral = CLEARANCE + margin + 0.5 * max(size[0], size[1]) + rng.uniform(*thing.lateral)
             centre = st["pos"][i] + side * lateral * st["right"][i]
-            boxes.append(_box(centre, st["tangent"][i], st["right"][i], size, st["ground"][i] + FOOT * 0.3))
-            gains.append((rng.uniform(*OBJECT_GAIN[0]), rng.uniform(*OBJECT_GAIN[1])))
-            s += rng.uniform(*OBJECT_GAP)
-    return boxes, gains
+            gain = (rng.uniform(*OBJECT_GAIN[0]), rng.uniform(*OBJECT_GAIN[1]))
+            ground = st["ground"][i] + FOOT * 0.3
+            if thing.kind == "tree":
+                trunk, crown_from = tree_rng.uniform(*TRUNK), tree_rng.uniform(0.45, 0.65) * size[2]
+                out.append((box(centre, st["tangent"][i], st["right"][i], (trunk, trunk, crown_from), ground), OBJECT, gain))
+                crown = (size[0], size[1], size[2] - crown_from - FOOT * 0.3)
+                out.append((box(centre, st["tangent"][i], st["right"][i], crown, st["ground"][i] - crown_from), FOLIAGE, (1.0, 0.0)))
+            else:
+                out.append((box(centre, st["tangent"][i], st["right"][i], size, ground), OBJECT, gain))
+            s += rng.uniform(*family.object_gap)
+    return out
 
 
 def polygon_distance(poly: np.ndarray, points: np.ndarray) -> np.ndarray:
@@ -357,20 +304,42 @@ def _tex_axes(rng: np.random.Generator, polys: np.ndarray, material: np.ndarray)
     axes[rows, 0, pick[:, 0]] = 1.0
     axes[rows, 1, pick[:, 1]] = 1.0
     period = np.array([n * t for n, t in zip(TEXTURE_SIZE, TEXEL)])[material]
-    offset = rng.uniform(0, 1, size=(len(TEXTURE_SIZE), 2))[material] * period[:, None]
+    offsets = rng.uniform(0, 1, size=(3, 2))
+    if (material == FOLIAGE).any():  # drawn last, so worlds without foliage keep their offsets
+        offsets = np.concatenate([offsets, rng.uniform(0, 1, size=(1, 2))])
+    offset = offsets[material] * period[:, None]
     coord = np.einsum("pai,pi->pa", axes[:, :, :3], polys.mean(axis=1)) + offset
     axes[:, :, 3] = offset - period[:, None] * np.round(coord / period[:, None])
     return axes
 
 
-def build_world(poses: np.ndarray, *, seed: int, clearance: float = CLEARANCE) -> World:
-    """The street world around a whole camera path.
+def _sun_shading(rng: np.random.Generator, polys: np.ndarray, two_sided: np.ndarray, path: np.ndarray, family: Family) -> np.ndarray:
+    """(P,) Lambert brightness factor of each polygon under the family's sun (levelled frame).
+
+    A one-sided polygon's normal is its winding's (its visible side); a two-sided one (a
+    facade) is seen from the road, so its normal is turned towards the nearest path point.
+    """
+    elevation = np.radians(rng.uniform(*family.sun))
+    azimuth = rng.uniform(0.0, 2 * np.pi)
+    sun = np.array([np.cos(elevation) * np.sin(azimuth), -np.sin(elevation), np.cos(elevation) * np.cos(azimuth)])  # y is down
+    normal = np.cross(polys, np.roll(polys, -1, axis=1)).sum(axis=1)
+    normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+    centre = polys.mean(axis=1)
+    _, nearest = cKDTree(path).query(centre)
+    flip = two_sided & (np.einsum("pi,pi->p", normal, path[nearest] - centre) < 0)
+    normal[flip] *= -1
+    return SUN_PEAK * (family.ambient + (1 - family.ambient) * np.maximum(normal @ sun, 0.0))
+
+
+def build_world(poses: np.ndarray, *, seed: int, family: Family = FAMILIES["street"], clearance: float = CLEARANCE) -> World:
+    """The world of one family around a whole camera path.
 
     Args:
       poses: (n, 4, 4) world-from-camera poses of the path the world is built around.
-      seed: the random seed of the layout and the textures.
+      seed: the random seed of the layout, the textures and the light.
+      family: what the world is made of (:data:`vocal_jax.data.worlds.FAMILIES`).
       clearance: facades and objects keep at least this distance (m) from every point of the
-        path (the path densified to ``PATH_STEP``); the ground keeps ``GROUND_CLEARANCE``.
+        path (the path densified to ``road.PATH_STEP``); the ground keeps ``GROUND_CLEARANCE``.
 
     Returns:
       The world, ready for :func:`vocal_jax.data.render.render`.
@@ -380,64 +349,34 @@ def build_world(poses: np.ndarray, *, seed: int, clearance: float = CLEARANCE) -
     >>> bool(len(w.vertices) > 0 and (w.material == GROUND).any())
     True
     """
-    poses = check_poses(poses)
     rng = np.random.default_rng(seed)
-    level = _level_rotation(poses)
-    level_poses = poses.copy()
-    level_poses[:, :3, :3] = level @ poses[:, :3, :3]
-    level_poses[:, :3, 3] = poses[:, :3, 3] @ level.T
-    path = _densify(level_poses[:, :3, 3], PATH_STEP)
+    r = road(poses)
+    path, st, level = r.path, r.stations, r.level
     path_tree = cKDTree(path)
-    st = _stations(level_poses)
-    materials, sky = make_materials(rng)
+    materials, sky = make_materials(rng, family, seed=seed)
 
     ground = _ground(st)
-    facades, facade_material, facade_gain = _facades(rng, st)
-    boxes, box_gain = _objects(rng, st)
+    facades, facade_material, facade_gain = _facades(rng, st, family)
+    boxes = _objects(rng, st, family, seed=seed)
     polys = ground + facades
     keep = np.concatenate([_clear(ground, path_tree, path, GROUND_CLEARANCE), _clear(facades, path_tree, path, clearance)])
     material = [GROUND] * len(ground) + facade_material
     gain = [(1.0, 0.0)] * len(ground) + facade_gain
     two_sided = [False] * len(ground) + [True] * len(facades)
-    for faces, g in zip(boxes, box_gain):
+    for faces, mat, g in boxes:
         box_ok = _clear(faces, path_tree, path, clearance).all()
         polys += faces
         keep = np.concatenate([keep, np.full(len(faces), box_ok)])
-        material += [OBJECT] * len(faces)
+        material += [mat] * len(faces)
         gain += [g] * len(faces)
         two_sided += [False] * len(faces)
     vertices = np.stack(polys)[keep]
     material = np.array(material)[keep]
+    two_sided = np.array(two_sided)[keep]
+    gain = np.array(gain)[keep]
+    if family.sun is not None:
+        gain = gain * _sun_shading(np.random.default_rng([seed, SUN_STREAM]), vertices, two_sided, path, family)[:, None]
     axes = _tex_axes(rng, vertices, material)
     # Back to world coordinates: X_w = Lᵀ X_l, and a texture axis a_l · X_l = (a_l L) · X_w.
     axes[:, :, :3] = axes[:, :, :3] @ level
-    return make_world(
-        vertices @ level,
-        axes,
-        material,
-        materials,
-        sky,
-        two_sided=np.array(two_sided)[keep],
-        gain=np.array(gain)[keep],
-        sky_rotation=level,
-    )
-
-
-def check_poses(poses: np.ndarray) -> np.ndarray:
-    """The poses as (n, 4, 4) float64, checked to be finite rigid transforms.
-
-    Raises:
-      ValueError: naming the first bad pose and what is wrong with it.
-
-    >>> check_poses([np.eye(4)]).shape
-    (1, 4, 4)
-    """
-    poses = np.asarray(poses, dtype=np.float64)
-    if poses.ndim != 3 or poses.shape[1:] != (4, 4) or len(poses) == 0:
-        raise ValueError(f"poses must have shape (n, 4, 4) with n >= 1; got {poses.shape}")
-    if not np.isfinite(poses).all():
-        raise ValueError(f"pose {int(np.flatnonzero(~np.isfinite(poses).all(axis=(1, 2)))[0])} has non-finite entries")
-    err = np.abs(np.swapaxes(poses[:, :3, :3], 1, 2) @ poses[:, :3, :3] - np.eye(3)).max(axis=(1, 2))
-    if err.max() > 1e-4:
-        raise ValueError(f"pose {int(err.argmax())} has no rotation matrix (|RᵀR − I| = {err.max():.2g})")
-    return poses
+    return make_world(vertices @ level, axes, material, materials, sky, two_sided=two_sided, gain=gain, sky_rotation=level)

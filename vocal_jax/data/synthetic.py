@@ -1,27 +1,34 @@
 """Synthetic KITTI-layout sequences (``vocal-jax synth``).
 
 :func:`synthesize` writes, per sequence, ``ROOT/sequences/NN/image_0/000000.png …`` (8-bit
-grey), ``calib.txt`` (KITTI-like intrinsics), ``times.txt`` (10 Hz) and ``ROOT/poses/NN.txt``:
-the layout that :mod:`vocal_jax.data.kitti` reads. Each sequence follows a seeded car-like
-drive (:func:`vocal_jax.data.paths.car_path`) or replays a given trajectory exactly, through a
-street world built around its whole path (:func:`vocal_jax.data.scene.build_world`), drawn by
-:func:`vocal_jax.data.render.render`. Every file is written to a temporary name and renamed, so
-a killed run never leaves a truncated PNG that reads as valid.
+grey), ``calib.txt`` (KITTI-like intrinsics), ``times.txt`` (10 Hz), ``world.json`` (the
+family, seed and camera it was made with) and ``ROOT/poses/NN.txt``: the layout that
+:mod:`vocal_jax.data.kitti` reads. Each sequence follows a seeded car-like drive
+(:func:`vocal_jax.data.paths.car_path`) or replays a given trajectory exactly, through a world
+of its family built around its whole path (:func:`vocal_jax.data.scene.build_world`), with
+the family's traffic (:mod:`vocal_jax.data.traffic`) and camera
+(:mod:`vocal_jax.data.camera`), drawn by :func:`vocal_jax.data.render.render`. Every file is
+written to a temporary name and renamed, so a killed run never leaves a truncated PNG that
+reads as valid.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import zlib
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
 
-from vocal_jax.data import camera, kitti
+from vocal_jax.data import camera, kitti, traffic
 from vocal_jax.data.camera import CameraEffects
 from vocal_jax.data.paths import car_path
-from vocal_jax.data.render import render
-from vocal_jax.data.scene import build_world, check_poses
+from vocal_jax.data.render import World, render
+from vocal_jax.data.road import Road, check_poses, road
+from vocal_jax.data.scene import build_world
+from vocal_jax.data.worlds import Family, family
 from vocal_jax.progress import bar as progress_bar
 
 # The camera effects draw from their own stream of the sequence's seed: the world and the path
@@ -72,7 +79,8 @@ def synthesize(
     depth: bool = False,
     progress: bool = True,
     overwrite: bool = False,
-    effects: CameraEffects = CameraEffects(),
+    worlds: str | Mapping[str, str] = "street",
+    effects: CameraEffects | None = None,
 ) -> None:
     """Write synthetic sequences in the KITTI odometry layout.
 
@@ -81,9 +89,10 @@ def synthesize(
     and it follows those poses exactly (its ``poses/NN.txt`` is the input).
 
     Args:
-      root: dataset root; writes ``sequences/NN/{image_0/*.png, calib.txt, times.txt}`` and
-        ``poses/NN.txt``, plus ``sequences/NN/depth/*.npy`` (float32 metres, inf on the sky)
-        with ``depth``. Frames left from an earlier, longer run of a sequence are removed.
+      root: dataset root; writes ``sequences/NN/{image_0/*.png, calib.txt, times.txt,
+        world.json}`` and ``poses/NN.txt``, plus ``sequences/NN/depth/*.npy`` (float32 metres,
+        inf on the sky) with ``depth``. Frames left from an earlier, longer run of a sequence
+        are removed.
       sequences: sequence names, e.g. ``["00", "01"]``.
       frames: frames per generated sequence; with ``poses``, None replays all poses and a
         number keeps only the first ``frames``.
@@ -94,12 +103,15 @@ def synthesize(
       progress: show a progress bar.
       overwrite: replace sequences that exist already (otherwise they are refused, before
         anything is written).
-      effects: the camera's exposure changes, vignetting and noise
-        (:class:`vocal_jax.data.camera.CameraEffects`; default: none), seeded per sequence.
+      worlds: the world family of every sequence (a name of
+        :data:`vocal_jax.data.worlds.FAMILIES`), or a mapping from sequence name to family
+        (unlisted sequences: ``street``).
+      effects: the camera (:class:`vocal_jax.data.camera.CameraEffects`), seeded per
+        sequence; None: each family's own camera (``street``'s is ideal).
 
     Raises:
       OverwriteError: a sequence exists already and ``overwrite`` is False.
-      ValueError: bad names, frame counts or poses.
+      ValueError: bad names, frame counts, poses or families.
 
     >>> import tempfile
     >>> with tempfile.TemporaryDirectory() as d:
@@ -116,6 +128,7 @@ def synthesize(
     if poses is not None:
         poses = check_poses(poses)[:frames]
         names = names[:1]
+    families = {name: family(worlds if isinstance(worlds, str) else worlds.get(name, "street")) for name in names}
     k = kitti_intrinsics(size)
     root = Path(root)
     existing = [name for name in names if _exists(root, name)]
@@ -125,24 +138,80 @@ def synthesize(
             "pass --overwrite (overwrite=True) to replace it, or write to another --out"
         )
     for name in names:
-        seq_seed = sequence_seed(seed, name)
+        seq_seed, fam = sequence_seed(seed, name), families[name]
+        cam = fam.camera if effects is None else effects
         path = poses if poses is not None else car_path(frames, seed=seq_seed)
-        world = build_world(path, seed=seq_seed)
+        world = build_world(path, seed=seq_seed, family=fam)
         seq = root / "sequences" / name
         kitti.write_calib(seq / "calib.txt", k)
         kitti.write_times(seq / "times.txt", len(path))
         kitti.write_poses(root / "poses" / f"{name}.txt", path)
         _remove_stale(seq, len(path))
-        rng = np.random.default_rng([seq_seed, EFFECTS_STREAM])
-        gain = camera.gains(effects, len(path), rng)
-        falloff = camera.vignetting(effects, size) if effects.vignette else None
+        draw = Frames(world, path, k, size, family=fam, effects=cam, seed=seq_seed)
         for i in progress_bar(range(len(path)), desc=f"synth {name}", unit="frame", enabled=progress):
-            image, z = render(world, path[i], k, size)
-            if effects.enabled:
-                image = camera.apply(image, gain=gain[i], falloff=falloff, noise=effects.noise, rng=rng)
+            image, z, _ = draw(i)
             kitti.write_image(seq / "image_0" / f"{i:06d}.png", image)
             if depth:
                 _save_npy(seq / "depth" / f"{i:06d}.npy", z)
+        _write_json(seq / "world.json", {"family": fam.name, "seed": seed, "sequence_seed": seq_seed, "camera": dataclasses.asdict(cam)})
+
+
+class Frames:
+    """The frames of one sequence: the static world, its traffic, and the camera, frame by frame.
+
+    ``Frames(...)(i)`` returns frame i: the (H, W) uint8 image, the (H, W) float32 depth (of
+    the frame's own instant, before the lens) and the (H, W) bool mask of the pixels where a
+    moving vehicle is nearest. Call it with increasing i: the exposure and noise streams are
+    drawn in frame order.
+    """
+
+    def __init__(self, world: World, poses: np.ndarray, k: np.ndarray, size: tuple[int, int], *, family: Family, effects: CameraEffects, seed: int):
+        self.world, self.poses, self.k, self.size, self.effects = world, poses, k, size, effects
+        self.road: Road = road(poses)
+        self.vehicles = traffic.plan(self.road, family, seed=seed)
+        self.rng = np.random.default_rng([seed, EFFECTS_STREAM])
+        self.gain = camera.gains(effects, len(poses), self.rng)
+        self.falloff = camera.vignetting(effects, size) if effects.vignette else None
+        self.lens = camera.lens_maps(k, effects.distortion, size) if any(effects.distortion) else None
+
+    def instant(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The ideal image, depth and moving-vehicle mask at fractional frame ``t``."""
+        pose = camera.pose_at(self.poses, t) if t != int(t) else self.poses[int(t)]
+        image, z = render(self.world, pose, self.k, self.size)
+        moving = np.zeros(z.shape, bool)
+        cars = traffic.layer(self.vehicles, self.road, t, self.world)
+        if cars is not None:
+            car_image, car_z = render(cars, pose, self.k, self.size, sky=False)
+            moving = car_z < z
+            image, z = np.where(moving, car_image, image), np.where(moving, car_z, z)
+        return image, z, moving
+
+    def __call__(self, i: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        times = i + camera.shutter_samples(self.effects.shutter)
+        shots = [self.instant(float(t)) for t in times]
+        image, z, moving = shots[len(shots) // 2]
+        if len(shots) > 1:
+            image = np.clip(np.rint(np.mean([s[0].astype(np.float32) for s in shots], axis=0)), 0, 255).astype(np.uint8)
+        if self.lens is not None:
+            image = camera.through_lens(image, self.lens)
+        if self.effects.photometric:
+            image = camera.apply(image, gain=self.gain[i], falloff=self.falloff, noise=self.effects.noise, rng=self.rng)
+        return image, z, moving
+
+
+def read_world(root: str | Path, name: str) -> dict | None:
+    """What ``world.json`` says sequence ``name`` was made with (None: no such file, e.g. real data)."""
+    path = Path(root) / "sequences" / name / "world.json"
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def _write_json(path: Path, data: dict) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(data, indent=1) + "\n")
+    tmp.replace(path)
 
 
 def _exists(root: Path, name: str) -> bool:
