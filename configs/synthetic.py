@@ -27,18 +27,23 @@ import ml_collections
 from vocal_jax.config import base_config
 
 
+# docs/conventions.md §10: train on three families, test on two of them and on two never seen.
+WORLDS = ("00=street", "01=downtown", "02=suburb", "03=downtown", "04=street", "05=street", "06=suburb", "07=parking", "08=countryside")
+
+
 def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c = base_config()
     c.data.update(
         train_sequences=("00", "01", "02", "03"),
-        test_sequences=("05", "06"),
+        # 05, 06: families seen in training (street, suburb); 07, 08: families never seen.
+        test_sequences=("05", "06", "07", "08"),
         # Its own held-out sequence, so checkpoint selection never sees the test drives.
         val_sequences=("04",),
         flow_mode="crop_resize",  # the centre 224 crop (docs/conventions.md §3), then resized to 64
         prepare_workers=2,
         loader_workers=0,
     )
-    c.data.synthetic.update(enabled=True, name="synthetic-v1", frames=400, size="1241x376", seed=0)
+    c.data.synthetic.update(enabled=True, name="synthetic-v2", frames=400, size="1241x376", seed=0, worlds=WORLDS)
     # Width 8 (64-d features): on a 2-core CPU a step of six width-16 heads costs ~2×, and the
     # narrow heads already meet the learning target (z, pitch |error| < 0.5 × the mean's).
     c.model.update(width=8, input_size=64, decoder=(64, 32))
@@ -48,6 +53,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     )
     if arg == "runlocal":
         c.data.synthetic.update(name="synthetic-runlocal", frames=40, size="621x188")
+        c.data.synthetic.worlds = ("00=street", "01=suburb", "02=parking")
         c.data.update(train_sequences=("00", "01"), test_sequences=("02",), val_sequences=("02",), crop=112, prepare_workers=1)
         c.model.update(width=8, input_size=32, decoder=(16, 8))
         c.train.update(steps=6, batch_size=8, warmup_steps=1, checkpoint_every=3, log_every=1, eval_every=3, val_pairs=32, pca_fit_pairs=32)

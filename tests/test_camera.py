@@ -89,3 +89,71 @@ def test_a_gain_change_between_frames_moves_farneback_error_as_brightness_consta
     assert abs(steps[0] - same) < 0.1 * same, (same, steps)  # 5 %: within Farneback's own scatter
     assert steps[1] < steps[2] < steps[3] and steps[3] > 3 * same, (same, steps)
     assert abs(common - same) < 0.1 * same, (same, common)  # a common gain is not motion
+
+
+def _true_flow(depth: np.ndarray, pose0: np.ndarray, pose1: np.ndarray, k: np.ndarray) -> np.ndarray:
+    h, w = depth.shape
+    u, v = np.meshgrid(np.arange(w), np.arange(h))
+    ray = np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(k).T
+    finite = np.isfinite(depth)
+    x = ray * np.where(finite, depth, 1.0)[..., None]
+    to_next = geometry.invert_se3(pose1) @ pose0
+    x = x @ to_next[:3, :3].T + np.where(finite[..., None], to_next[:3, 3], 0.0)
+    p = x @ k.T
+    return p[..., :2] / p[..., 2:] - np.stack([u, v], -1)
+
+
+def test_pose_at_interpolates_and_the_shutter_is_centred() -> None:
+    rel = np.tile([0.02, 0.0, 1.0, 0.0, 0.04, 0.0], (3, 1))
+    poses = geometry.chain(geometry.se3_from_6dof(rel))
+    np.testing.assert_allclose(camera.pose_at(poses, 2.0), poses[2], atol=1e-12)
+    half = camera.pose_at(poses, 1.5)
+    np.testing.assert_allclose(geometry.relative_6dof(np.stack([poses[1], half]))[0], 0.5 * rel[0], atol=1e-12)
+    np.testing.assert_allclose(camera.pose_at(poses, -0.5), poses[0] @ geometry.se3_from_6dof(-0.5 * rel[0]), atol=1e-12)
+    times = camera.shutter_samples(0.02)
+    assert len(times) % 2 == 1 and times[len(times) // 2] == 0.0 and times.max() == pytest.approx(0.1) and times.min() == pytest.approx(-0.1)
+
+
+def test_motion_blur_smears_where_the_image_moves_fast() -> None:
+    """A 20 ms shutter at 1.5 m/frame smears by ±10 % of each pixel's flow: the change it makes
+    to a frame grows with the flow (near facades and road), and is nil where nothing moves.
+    Seen: mean |change| 0.13 grey levels where the flow is under 1 px, 4.6 where it is 15–60 px."""
+    rel = np.tile([0.0, 0.0, 1.5, 0.0, 0.0, 0.0], (20, 1))
+    poses = geometry.chain(geometry.se3_from_6dof(rel))
+    k = synthetic.kitti_intrinsics(SIZE)
+    world = scene.build_world(poses, seed=5)
+    fam = scene.FAMILIES["street"]
+    sharp = synthetic.Frames(world, poses, k, SIZE, family=fam, effects=camera.CameraEffects(), seed=5)
+    blurred = synthetic.Frames(world, poses, k, SIZE, family=fam, effects=camera.CameraEffects(shutter=0.02), seed=5)
+    (a, depth, _), (b, _, _) = sharp(10), blurred(10)
+    flow = np.linalg.norm(_true_flow(depth, poses[10], poses[11], k), axis=-1)
+    change = np.abs(a.astype(float) - b.astype(float))
+    slow, fast = change[flow < 1.0].mean(), change[(flow > 15) & (flow < 60)].mean()
+    assert slow < 1.0 and fast > 4 * max(slow, 0.5), (slow, fast)
+
+
+def test_lens_distortion_is_rectified_away_leaving_only_resampling() -> None:
+    """A KITTI-like barrel lens (k1 −0.25, k2 0.08) moves the image corners by tens of pixels; its
+    rectification (OpenCV's, same K) brings the frame back to the pinhole frame but for the
+    blur of two bilinear resamplings, and Farneback's flow on it stays within 0.1 px of the
+    flow on pinhole frames. Seen: the corner moves 71 px; median |rectified − pinhole| 2 grey
+    levels; Farneback's median end-point error 0.191 px on pinhole frames, 0.201 px through the lens."""
+    rel = np.tile([0.0, 0.0, 0.6, 0.0, 0.01, 0.0], (30, 1))
+    poses = geometry.chain(geometry.se3_from_6dof(rel))
+    k = synthetic.kitti_intrinsics((620, 188))
+    world = scene.build_world(poses, seed=13)
+    (img0, d0), (img1, _) = render(world, poses[15], k, (620, 188)), render(world, poses[16], k, (620, 188))
+    maps = camera.lens_maps(k, (-0.25, 0.08), (620, 188))
+    h, w = d0.shape
+    shift = np.linalg.norm(maps[0] - np.stack(np.meshgrid(np.arange(w), np.arange(h)), -1), axis=-1)
+    assert shift[0, 0] > 20 and shift[h // 2, w // 2] < 0.01
+    lens0, lens1 = camera.through_lens(img0, maps), camera.through_lens(img1, maps)
+    inner = (slice(10, h - 10), slice(10, w - 10))
+    assert np.median(np.abs(lens0.astype(float) - img0)[inner]) < 4
+    truth = _true_flow(d0, poses[15], poses[16], k)
+    ok = np.zeros((h, w), bool)
+    ok[inner] = True
+    ok &= np.linalg.norm(truth, axis=-1) < 15
+    ideal = np.median(np.linalg.norm(farneback(img0, img1) - truth, axis=-1)[ok])
+    through = np.median(np.linalg.norm(farneback(lens0, lens1) - truth, axis=-1)[ok])
+    assert abs(through - ideal) < 0.1, (ideal, through)

@@ -30,7 +30,8 @@ def _config(root: Path, cache: Path, *extra: str):
 def trained(tmp_path_factory):
     base = tmp_path_factory.mktemp("eval")
     root = base / "data"
-    synthetic.synthesize(root, ["00", "01", "02"], frames=150, seed=5, size=(320, 120), progress=False)
+    # 02, the test sequence, is of a world family the run never trains on.
+    synthetic.synthesize(root, ["00", "01", "02"], frames=150, seed=5, size=(320, 120), progress=False, worlds={"02": "parking"})
     run = base / "run"
     train_and_evaluate(_config(root, base / "cache"), run, progress=False)
     return root, run
@@ -68,6 +69,13 @@ def test_evaluate_run_writes_everything(trained):
     for name in ("trajectory_02", "latent_02", "predictions_02", "drift_vs_length", "drift_vs_speed"):
         assert _png_ok(out / "figures" / f"{name}.png"), name
     assert res["kitti"]["all"]["segments"] == saved["kitti"]["all"]["segments"]
+    # Drift grouped by world family: 02 is out of family, and its group's drift is its own.
+    by_world = saved["by_world"]
+    assert by_world["families"] == {"02": "parking"} and by_world["train_families"] == ["street"]
+    assert "in_family" not in by_world and by_world["out_of_family"]["sequences"] == ["02"]
+    assert by_world["out_of_family"]["vocal"]["t_rel"] == pytest.approx(saved["kitti"]["02"]["t_rel"], rel=1e-9)
+    assert by_world["out_of_family"]["classical"]["t_rel"] == pytest.approx(saved["baselines"]["classical"]["kitti"]["02"]["t_rel"], rel=1e-9)
+    assert "## Drift by world family" in text and "Trained on street. 02: parking." in text
 
 
 def test_eval_cli_with_a_chosen_step(trained, capsys):

@@ -148,3 +148,18 @@ def test_write_metrics_json_and_report_md(tmp_path: Path) -> None:
     ):
         assert row in text, row
     assert not any(p.name.startswith(".") for p in (tmp_path / "eval").iterdir()), "no temporary file left"
+
+
+def test_world_table_states_the_gap_between_seen_and_unseen_families() -> None:
+    fig = lambda t, r: {"t_rel": t, "r_rel": r, "segments": 3}  # noqa: E731
+    by_world = {
+        "families": {"05": "street", "07": "parking"}, "train_families": ["street", "suburb"],
+        "in_family": {"vocal": fig(4.0, 2.0), "classical": fig(1.0, 0.5), "sequences": ["05"]},
+        "out_of_family": {"vocal": fig(6.0, 3.0), "classical": fig(1.2, 0.6), "sequences": ["07"]},
+    }
+    text = report.world_table(by_world)
+    assert "Trained on street, suburb. 05: street, 07: parking." in text
+    assert "| in-family (05) | out-of-family (07) |" in text
+    assert "| VOCAL (this run) | 4.00 / 2.00 | 6.00 / 3.00 |" in text
+    assert "| Classical VO (essential matrix, GT scale) | 1.00 / 0.50 | 1.20 / 0.60 |" in text
+    assert "Out-of-family t_rel is 1.50× the in-family t_rel." in text

@@ -2,7 +2,7 @@
 
 ::
 
-    vocal-jax synth   --out ROOT [--sequences 00 01 …] [--frames N] [--seed S] [--poses FILE] [--size 1241x376]
+    vocal-jax synth   --out ROOT [--sequences 00 01 …] [--frames N] [--seed S] [--poses FILE] [--size 1241x376] [--world FAMILY]
     vocal-jax prepare --data ROOT --cache DIR [--sequences …] [--workers K] [--size 224] [--crop 224] [--mode crop]
     vocal-jax train   [--config FILE|NAME[:ARG]] [--set KEY=VALUE …] [--out RUN_DIR] [--restart]
     vocal-jax eval    RUN_DIR [--data ROOT] [--sequences …] [--out DIR] [--step best|latest|N]
@@ -94,15 +94,19 @@ def _synth(args: argparse.Namespace) -> None:
     from vocal_jax.data import kitti
     from vocal_jax.data.camera import CameraEffects
     from vocal_jax.data.synthetic import synthesize
+    from vocal_jax.data.worlds import family
 
     poses = kitti.read_poses(args.poses) if args.poses else None
     frames = args.frames if args.frames is not None or poses is not None else 200
+    given = {key: getattr(args, key) for key in ("exposure", "vignette", "noise", "shutter") if getattr(args, key) is not None}
     try:
-        effects = CameraEffects(exposure=args.exposure, vignette=args.vignette, noise=args.noise)
+        # Any camera option: that camera (the options not given are off); none: each family's own.
+        effects = CameraEffects(**given) if given else None
+        family(args.world)
     except ValueError as e:
         args.parser.error(str(e))
     synthesize(args.out, args.sequences, frames=frames, seed=args.seed, poses=poses, size=args.size, depth=args.depth,
-               progress=not args.no_progress, overwrite=args.overwrite, effects=effects)
+               progress=not args.no_progress, overwrite=args.overwrite, worlds=args.world, effects=effects)
     print(f"wrote {', '.join(args.sequences if poses is None else args.sequences[:1])} to {args.out}")
 
 
@@ -251,9 +255,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--poses", type=Path, help="replay this KITTI pose file as the first sequence")
     p.add_argument("--size", default=(1241, 376), type=_size, help="image size WIDTHxHEIGHT (default 1241x376; intrinsics scale with it)")
     p.add_argument("--depth", action="store_true", help="also write depth maps (sequences/NN/depth/*.npy)")
-    p.add_argument("--exposure", type=float, default=0.0, help="camera: σ of the frame-to-frame log-gain change (e.g. 0.05; default 0)")
-    p.add_argument("--vignette", type=float, default=0.0, help="camera: brightness lost in the corners, 0 ≤ v < 1 (default 0)")
-    p.add_argument("--noise", type=float, default=0.0, help="camera: Gaussian sensor noise σ in grey levels (default 0)")
+    p.add_argument("--world", default="street", metavar="FAMILY",
+                   help="world family: street (default), downtown, suburb, parking, countryside (layout, textures, light, traffic, camera)")
+    g = p.add_argument_group("camera (any of these replaces the family's camera; the ones not given are off)")
+    g.add_argument("--exposure", type=float, default=None, help="σ of the frame-to-frame log-gain change (e.g. 0.05)")
+    g.add_argument("--vignette", type=float, default=None, help="brightness lost in the corners, 0 ≤ v < 1")
+    g.add_argument("--noise", type=float, default=None, help="Gaussian sensor noise σ in grey levels")
+    g.add_argument("--shutter", type=float, default=None, help="exposure time in seconds (motion blur), at most 0.05")
     p.add_argument("--overwrite", action="store_true", help="replace sequences that exist already in --out (refused otherwise)")
 
     p = command("prepare", _prepare, "compute the flow and labels of every consecutive pair into a cache", parents=[configured])

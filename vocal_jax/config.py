@@ -62,7 +62,8 @@ def base_config() -> ml_collections.ConfigDict:
             prepare_workers=max(1, min(8, os.cpu_count() or 1)),
             loader_workers=4,  # grain worker processes (0: in the training process)
             mirror=0.0,  # probability of a left–right mirrored training pair (docs/conventions.md §9)
-            synthetic=ml_collections.ConfigDict(dict(enabled=False, name="", frames=0, size="1241x376", seed=0)),
+            # worlds: "NN=family" entries (vocal_jax/data/worlds.py); unlisted sequences are "street".
+            synthetic=ml_collections.ConfigDict(dict(enabled=False, name="", frames=0, size="1241x376", seed=0, worlds=())),
         )
     )
     c.model = ml_collections.ConfigDict(

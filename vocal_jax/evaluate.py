@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from vocal_jax import DOF_NAMES, baselines, metrics, plots, report
-from vocal_jax.data import cache, kitti, pipeline
+from vocal_jax.data import cache, kitti, pipeline, synthetic
 from vocal_jax.inference import predict_rows
 from vocal_jax.predict import LoadedRun, Trajectory, load_run, predict_trajectory, write_sequence
 from vocal_jax.progress import bar as progress_bar
@@ -131,6 +131,9 @@ def evaluate_run(
     for method in methods:
         methods[method]["kitti"]["all"] = metrics.drift_summary(segments[method])
     results["baselines"] = methods
+    by_world = world_groups(c, own_root, root, names, segments)
+    if by_world is not None:
+        results["by_world"] = by_world
     summaries = {"VOCAL": results["kitti"]["all"], **{report.METHOD_NAMES[m]: methods[m]["kitti"]["all"] for m in methods}}
     plots.drift_vs_length(summaries, out / "figures" / "drift_vs_length.png")
     plots.drift_vs_speed(summaries, out / "figures" / "drift_vs_speed.png")
@@ -140,6 +143,29 @@ def evaluate_run(
     notes.append(f"Feature-ranking principal directions: {ranking_note}.")
     report.write(out, results, notes=notes)
     return results
+
+
+def world_groups(c, own_root: Path, root: Path, names: list[str], segments: dict[str, list]) -> dict[str, Any] | None:
+    """Drift of the test sequences whose world family the run trained on, and of the others.
+
+    The families come from each sequence's ``world.json`` (written by ``vocal-jax synth``);
+    real footage has none, and then there are no groups (None).
+
+    Returns:
+      ``{"families": {seq: family}, "train_families": [...], "in_family": {method: summary},
+      "out_of_family": {...}}`` with :func:`vocal_jax.metrics.drift_summary` summaries.
+    """
+    test = {n: (synthetic.read_world(root, n) or {}).get("family") for n in names}
+    train = sorted({(synthetic.read_world(own_root, n) or {}).get("family") for n in c.data.train_sequences} - {None})
+    if not train or None in test.values():
+        return None
+    groups: dict[str, Any] = {"families": test, "train_families": train}
+    for group, inside in (("in_family", True), ("out_of_family", False)):
+        picked = [i for i, n in enumerate(names) if (test[n] in train) == inside]
+        if picked:
+            groups[group] = {method: metrics.drift_summary([segs[i] for i in picked]) for method, segs in segments.items()}
+            groups[group]["sequences"] = [names[i] for i in picked]
+    return groups
 
 
 def _baselines(run: LoadedRun, seq: kitti.KittiSequence, trajectory: Trajectory, methods: dict, *, classical: bool) -> dict[str, np.ndarray]:

@@ -25,6 +25,7 @@ from jax.sharding import Mesh
 from vocal_jax import DOF_NAMES, lowering, metrics
 from vocal_jax.config import ConfigError, parse_size, to_json, validate
 from vocal_jax.data import cache, pipeline
+from vocal_jax.data.worlds import parse_worlds
 from vocal_jax.flow import FlowWindow
 from vocal_jax.inference import Predict, make_predict, predict_rows, to_metric
 from vocal_jax.parallel import global_batch, make_mesh, sync_processes
@@ -187,7 +188,13 @@ def _train(config: ml_collections.ConfigDict, workdir: Path, mesh: Mesh, *, rest
     fraction = float(config.data.train_fraction)
     spec = FlowWindow(config.data.flow_mode, config.data.crop, config.model.input_size)
     synth = config.data.synthetic
-    synthetic = cache.SynthOptions(synth.frames, parse_size(synth.size), synth.seed) if synth.enabled else None
+    synthetic = None
+    if synth.enabled:
+        try:  # before any rendering: a misspelt family fails now
+            worlds = parse_worlds(tuple(synth.worlds), tuple(dict.fromkeys(train_names + val_names + tuple(config.data.test_sequences))))
+        except ValueError as e:
+            raise ConfigError(f"data.synthetic.worlds: {e}") from None
+        synthetic = cache.SynthOptions(synth.frames, parse_size(synth.size), synth.seed, worlds)
     steps, batch_size, log_every = config.train.steps, config.train.batch_size, config.train.log_every
     checkpoint_every, eval_every = config.train.checkpoint_every, config.train.eval_every
     temperature, weight, sigma = config.loss.temperature, config.loss.weight, config.loss.augment_sigma

@@ -117,6 +117,23 @@ def ranking_tables(ranking: dict[str, dict[str, dict]]) -> str:
     return out
 
 
+def world_table(by_world: dict[str, Any], method: str = "vocal") -> str:
+    """Markdown: drift on world families seen in training against families never seen."""
+    fams = by_world["families"]
+    text = "## Drift by world family (t_rel % / r_rel deg/100 m)\n\n"
+    text += f"Trained on {', '.join(by_world['train_families'])}. " + ", ".join(f"{s}: {f}" for s, f in fams.items()) + ".\n\n"
+    groups = [g for g in ("in_family", "out_of_family") if g in by_world]
+    text += "| Method | " + " | ".join(f"{g.replace('_', '-')} ({', '.join(by_world[g]['sequences'])})" for g in groups) + " |\n|---|" + "---|" * len(groups) + "\n"
+    for m in by_world[groups[0]]:
+        if m == "sequences":
+            continue
+        text += f"| {METHOD_NAMES.get(m, m)} | " + " | ".join(f"{_fmt(by_world[g][m]['t_rel'])} / {_fmt(by_world[g][m]['r_rel'])}" for g in groups) + " |\n"
+    if len(groups) == 2 and by_world["in_family"][method]["t_rel"] and by_world["out_of_family"][method]["t_rel"] is not None:
+        ratio = by_world["out_of_family"][method]["t_rel"] / by_world["in_family"][method]["t_rel"]
+        text += f"\nOut-of-family t_rel is {ratio:.2f}× the in-family t_rel.\n"
+    return text + "\n"
+
+
 def write(out: str | Path, results: dict[str, Any], *, notes: list[str], method: str = "vocal") -> Path:
     """Write ``OUT/metrics.json`` and ``OUT/report.md``; returns the report's path."""
     out = Path(out)
@@ -134,6 +151,8 @@ def write(out: str | Path, results: dict[str, Any], *, notes: list[str], method:
         text += (f"Bins of ±{DEVKIT_SPEED_HALF_WIDTH:g} m/s around each centre (they overlap: a segment counts in one or two); "
                  f"† fewer than {DEVKIT_MIN_SEGMENTS} segments, a bin the devkit does not write; bins without segments are left out.\n\n")
         text += speed_table(per_speed) + "\n"
+    if "by_world" in results:
+        text += world_table(results["by_world"], method)
     text += "## Absolute trajectory error (m)\n\n| Sequence | ATE after SE(3) alignment |\n|---|---|\n"
     for s in sequences:
         text += f"| {s} | {_fmt(results['ate'][s]['se3'], 3)} |\n"

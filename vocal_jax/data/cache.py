@@ -362,6 +362,7 @@ class SynthOptions:
     frames: int
     size: tuple[int, int]
     seed: int
+    worlds: dict[str, str] = dataclasses.field(default_factory=dict)  # sequence → world family (default street)
 
 
 def ensure_data(
@@ -370,18 +371,46 @@ def ensure_data(
     """Render missing synthetic sequences (when asked), then bring the flow cache up to date."""
     if synthetic is not None:
         check_window(spec, synthetic.size, "data.synthetic.size")  # before an hour of rendering
-        missing = [n for n in sequences if not _complete_sequence(root, n, synthetic.frames)]
+        missing = [n for n in sequences if not _complete_sequence(root, n, synthetic.frames, synthetic.worlds.get(n, "street"))]
         if missing:
-            from vocal_jax.data.synthetic import synthesize
-
-            # Missing or incomplete (a killed render, another frame count): the project's own
-            # synthetic data, so re-rendering it in place is intended.
-            synthesize(root, missing, frames=synthetic.frames, seed=synthetic.seed, size=synthetic.size, progress=progress, overwrite=True)
+            # Missing, incomplete (a killed render, another frame count) or of another family:
+            # the project's own synthetic data, so re-rendering it in place is intended.
+            _render(root, missing, synthetic, workers=workers, progress=progress)
     prepare(root, cache_dir, sequences, spec=spec, workers=workers, progress=progress)
 
 
-def _complete_sequence(root: Path, name: str, frames: int) -> bool:
+def _render(root: Path, names: list[str], synthetic: SynthOptions, *, workers: int, progress: bool) -> None:
+    """Render sequences, one process per sequence on up to ``workers`` cores (each sequence is
+    seeded on its own, so the frames are the same however many workers draw them)."""
+    from vocal_jax.data.synthetic import synthesize
+
+    options = dict(frames=synthetic.frames, seed=synthetic.seed, size=synthetic.size, overwrite=True, worlds=synthetic.worlds)
+    if workers <= 1 or len(names) == 1:
+        synthesize(root, names, progress=progress, **options)
+        return
+    ctx = multiprocessing.get_context("spawn")
+    pool = cf.ProcessPoolExecutor(max_workers=min(workers, len(names)), mp_context=ctx, initializer=init_flow_worker, initargs=(os.getpid(),))
     try:
-        return len(kitti.open_sequence(root, name)) == frames
+        futures = [pool.submit(synthesize, root, [name], progress=False, **options) for name in names]
+        for fut in progress_bar(cf.as_completed(futures), total=len(futures), desc="synth", unit="seq", enabled=progress):
+            fut.result()
+    except BaseException:
+        _stop(pool)
+        raise
+    pool.shutdown()
+
+
+def _complete_sequence(root: Path, name: str, frames: int, family: str) -> bool:
+    """All frames are there, of the family asked (sequences rendered before families: street)."""
+    try:
+        if len(kitti.open_sequence(root, name)) != frames:
+            return False
     except kitti.KittiFormatError:
         return False
+    try:
+        made = json.loads((root / "sequences" / name / "world.json").read_text()).get("family", "street")
+    except FileNotFoundError:
+        made = "street"
+    except (OSError, ValueError):
+        return False
+    return made == family

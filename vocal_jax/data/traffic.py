@@ -84,6 +84,31 @@ def plan(r: Road, family: Family, *, seed: int) -> list[Vehicle]:
     return out
 
 
+def body(v: Vehicle, r: Road, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """Where vehicle ``v`` is at fractional frame ``t`` (levelled frame): its centre on the
+    ground, forward and right axes (unit, horizontal), and its ground height. Between frames
+    its arc length is interpolated, beyond the ends extrapolated."""
+    n = len(v.s)
+    if n == 1:
+        s = float(v.s[0])
+    else:
+        j = min(max(int(np.floor(t)), 0), n - 2)
+        s = float(v.s[j] + (t - j) * (v.s[j + 1] - v.s[j]))
+    at = r.at(np.array([s]))
+    along, across = at["tangent"][0], at["right"][0]
+    return at["pos"][0] + v.lateral * across, along, across, float(at["ground"][0])
+
+
+def body_pose(v: Vehicle, r: Road, t: float) -> np.ndarray:
+    """(4, 4) world-from-body transform of vehicle ``v`` at fractional frame ``t`` (body axes:
+    forward, right, down): a point of the car at X_b is at ``body_pose @ X_b`` in the world."""
+    centre, along, across, _ = body(v, r, t)
+    out = np.eye(4)
+    out[:3, :3] = r.level.T @ np.stack([along, across, np.cross(along, across)], axis=1)
+    out[:3, 3] = r.level.T @ centre
+    return out
+
+
 def layer(vehicles: list[Vehicle], r: Road, t: float, world: World) -> World | None:
     """The moving world at fractional frame ``t``: each vehicle a textured box (None: no vehicle).
 
@@ -92,19 +117,11 @@ def layer(vehicles: list[Vehicle], r: Road, t: float, world: World) -> World | N
     """
     if not vehicles:
         return None
-    frames = np.arange(len(r.frame_s))
     polys, axes, gains = [], [], []
+    up = np.array([0.0, -1.0, 0.0])
     for v in vehicles:
-        s = float(np.interp(t, frames, v.s, left=None, right=None)) if len(frames) > 1 else float(v.s[0])
-        if len(frames) > 1 and not 0 <= t <= frames[-1]:  # beyond the ends: extrapolate linearly
-            j = 0 if t < 0 else len(frames) - 2
-            s = float(v.s[j] + (t - j) * (v.s[j + 1] - v.s[j]))
-        at = r.at(np.array([s]))
-        along, across = at["tangent"][0], at["right"][0]
-        centre = at["pos"][0] + v.lateral * across
-        faces = scene.box(centre, along, across, v.size, at["ground"][0] + scene.FOOT * 0.3)
-        up = np.array([0.0, -1.0, 0.0])
-        for f in faces:
+        centre, along, across, ground = body(v, r, t)
+        for f in scene.box(centre, along, across, v.size, ground + scene.FOOT * 0.3):
             normal = np.cross(f, np.roll(f, -1, axis=0)).sum(axis=0)
             # The two body axes across the face: texture coordinates fixed to the car.
             basis = sorted((along, across, up), key=lambda a: abs(a @ normal))[:2]

@@ -106,8 +106,9 @@ TREE = ((2.0, 5.0), (2.0, 5.0), (4.0, 9.0))
 FOLIAGE = Look(95.0, 50.0, 0.6, 14.0)
 """Leaves: darker, more contrast, flatter spectrum (more fine detail) than masonry."""
 # A camera like a car's: a few per cent of exposure change per frame, some falloff and noise,
-# a 5 ms shutter, KITTI-like barrel distortion (rectified away, leaving its resampling).
-CAR_CAMERA = CameraEffects(exposure=0.03, vignette=0.25, noise=1.5, shutter=0.005, distortion=(-0.25, 0.08))
+# KITTI-like barrel distortion (rectified away, leaving its resampling); a short shutter (no
+# blur worth its renders) except at dusk in the countryside.
+CAR_CAMERA = CameraEffects(exposure=0.03, vignette=0.25, noise=1.5, distortion=(-0.25, 0.08))
 
 FAMILIES: dict[str, Family] = {
     "street": Family(
@@ -163,7 +164,7 @@ FAMILIES: dict[str, Family] = {
         things=(Thing("car", 0.85, CAR, (0.2, 1.0)), Thing("pole", 0.15, POLE, (0.5, 3.0))),
         looks=(Look(100.0, 24.0, 1.1, 14.0), Look(150.0, 22.0, 0.9, 6.0), Look(130.0, 55.0, 0.7, 0.0), FOLIAGE),
         block_length=(30.0, 90.0),
-        object_gap=(2.6, 6.0),
+        object_gap=(5.0, 8.0),
         windows=False,
         sun=(35.0, 70.0),
         ambient=0.4,
