@@ -69,7 +69,16 @@ def test_built_in_configs_and_their_runlocal_variants():
     assert (kitti.loss.temperature, kitti.loss.weight, kitti.loss.augment_sigma) == (2.0, 2.0, 0.05)
     assert (kitti.model.width, tuple(kitti.model.decoder), kitti.model.bn_momentum) == (64, (256, 128), 0.9)
     synthetic = config_lib.load_config(None)  # the default
-    assert synthetic.data.synthetic.enabled and synthetic.data.synthetic.name == "synthetic-v1"
+    assert synthetic.data.synthetic.enabled and synthetic.data.synthetic.name == "synthetic-v2"
+    # Trained on street, downtown and suburb; tested on two of those and on two families never seen.
+    from vocal_jax.data.worlds import parse_worlds
+
+    worlds = parse_worlds(synthetic.data.synthetic.worlds, ())
+    seen = {worlds[n] for n in synthetic.data.train_sequences}
+    assert seen == {"street", "downtown", "suburb"}
+    assert {worlds[n] in seen for n in synthetic.data.test_sequences} == {True, False}
+    with pytest.raises(config_lib.ConfigError, match="data.synthetic.drives must be 'random' or 'kitti'"):
+        config_lib.validate(config_lib.apply_overrides(config_lib.load_config(None), ["data.synthetic.drives=fast"]), device_count=1)
     for name in ("synthetic", "kitti"):
         full, small = config_lib.load_config(name), config_lib.load_config(f"{name}:runlocal")
         assert small.train.steps < full.train.steps and small.model.input_size < full.model.input_size
@@ -100,8 +109,8 @@ def test_load_config_from_a_file(tmp_path: Path):
 def test_resolve_paths_fills_synthetic_paths_under_xdg_cache_home(tmp_path: Path, monkeypatch: pytest.MonkeyPatch):
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
     cfg = config_lib.resolve_paths(config_lib.load_config("synthetic"))
-    assert cfg.data.root == str(tmp_path / "xdg" / "vocal-jax" / "synthetic-v1" / "data")
-    assert cfg.data.cache == str(tmp_path / "xdg" / "vocal-jax" / "synthetic-v1" / "flow")
+    assert cfg.data.root == str(tmp_path / "xdg" / "vocal-jax" / "synthetic-v2" / "data")
+    assert cfg.data.cache == str(tmp_path / "xdg" / "vocal-jax" / "synthetic-v2" / "flow")
     small = config_lib.resolve_paths(config_lib.load_config("synthetic:runlocal"))
     assert small.data.root == str(tmp_path / "xdg" / "vocal-jax" / "synthetic-runlocal" / "data")
     # Given paths are kept; real data gets its cache inside the root.

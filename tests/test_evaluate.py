@@ -136,6 +136,23 @@ def test_sweep_writes_table_and_figure(trained, tmp_path, capsys):
     assert _png_ok(tmp_path / "sweep" / "sweep.png")
 
 
+@pytest.mark.slow
+def test_worlds_sweep_varies_the_worlds_at_equal_pairs(trained, tmp_path):
+    root, _ = trained
+    argv = ["sweep", "--config", "synthetic:runlocal", "--worlds", "1", "2", "--out", str(tmp_path / "sweep"), "--no-progress"]
+    for s in [f"data.root={root}", f"data.cache={tmp_path / 'cache'}", *SETS]:
+        argv += ["--set", s]
+    assert cli.main(argv) == 0
+    runs = {k: json.loads((tmp_path / "sweep" / f"worlds_{k}" / "config.json").read_text())["data"] for k in (1, 2)}
+    assert runs[1]["train_sequences"] == ["00"] and runs[1]["train_fraction"] == 1.0
+    assert runs[2]["train_sequences"] == ["00", "01"] and runs[2]["train_fraction"] == 0.5  # the pairs of one sequence
+    rows = json.loads((tmp_path / "sweep" / "sweep.json").read_text())
+    assert [r["worlds"] for r in rows] == [1, 2] and all("out_of_family_t_rel" in r for r in rows)  # 02 is a parking world
+    text = (tmp_path / "sweep" / "sweep.md").read_text()
+    assert text.startswith("# Variety study") and "out-of-family t_rel %" in text
+    assert cli.main([*argv[:4], "7", *argv[6:]]) == 2  # more worlds than training sequences
+
+
 def _ate_by_kabsch(gt: np.ndarray, est: np.ndarray) -> float:
     """ATE (SE(3)) by hand: the best rotation (scipy's Kabsch) of the centred positions."""
     from scipy.spatial.transform import Rotation

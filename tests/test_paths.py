@@ -63,3 +63,22 @@ def test_turns_accumulate_to_intersections(labels: dict[int, np.ndarray]) -> Non
         window = 150  # 15 s
         change = heading[window:] - heading[:-window]
         assert change.max() > np.pi / 3 and change.min() < -np.pi / 3
+
+
+def test_kitti_drives_follow_kittis_speeds_and_turn_rates() -> None:
+    """Drives of the ``kitti`` prior against the statistics of KITTI's training sequences that
+    paths.py records. Seen (16 drives × 600 frames): median speed 9.26 m/s (KITTI 9.67),
+    |yaw rate| 90 % quantile 0.257 rad/s (0.27), 3 % of the frames standing (the random
+    drives: 6.47 m/s, 0.287 rad/s, 9.5 %)."""
+    speed, yaw = [], []
+    for seed in range(16):
+        rel = geometry.relative_6dof(paths.car_path(600, seed=seed, prior=paths.DRIVES["kitti"]))
+        speed.append(np.linalg.norm(rel[:, :3], axis=1) * paths.FRAME_HZ)
+        yaw.append(np.abs(rel[:, 4]) * paths.FRAME_HZ)
+    speed, yaw = np.concatenate(speed), np.concatenate(yaw)
+    kitti_median = np.interp(0.5, paths.KITTI_QUANTILES, paths.KITTI_SPEED)
+    assert abs(np.median(speed) - kitti_median) < 0.1 * kitti_median
+    assert abs(np.quantile(yaw, 0.9) - 0.27) < 0.15 * 0.27
+    assert (speed < 0.3).mean() < 0.05
+    random = np.concatenate([np.linalg.norm(geometry.relative_6dof(paths.car_path(600, seed=s))[:, :3], axis=1) for s in range(16)]) * paths.FRAME_HZ
+    assert np.median(random) < 0.8 * kitti_median  # the prior is what moves the speeds

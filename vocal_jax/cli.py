@@ -8,7 +8,7 @@
     vocal-jax eval    RUN_DIR [--data ROOT] [--sequences …] [--out DIR] [--step best|latest|N]
     vocal-jax eval    --results DIR --gt-poses DIR [--sequences …] [--out DIR]
     vocal-jax predict RUN_DIR --out DIR (--data ROOT [--sequences 11 …] | --images DIR | --video FILE) [--step …]
-    vocal-jax sweep   [--config …] [--set …] --fractions 0.2 0.4 0.6 0.8 1.0 [--out DIR]
+    vocal-jax sweep   [--config …] [--set …] (--fractions 0.2 0.4 … 1.0 | --worlds 1 2 4) [--out DIR]
 
 Every subcommand has one handler (``set_defaults(handler=…)``); the config options and the
 load → override → resolve sequence are written once (:func:`load_experiment`). Wrong usage is
@@ -106,7 +106,7 @@ def _synth(args: argparse.Namespace) -> None:
     except ValueError as e:
         args.parser.error(str(e))
     synthesize(args.out, args.sequences, frames=frames, seed=args.seed, poses=poses, size=args.size, depth=args.depth,
-               progress=not args.no_progress, overwrite=args.overwrite, worlds=args.world, effects=effects)
+               progress=not args.no_progress, overwrite=args.overwrite, worlds=args.world, drives=args.drives, effects=effects)
     print(f"wrote {', '.join(args.sequences if poses is None else args.sequences[:1])} to {args.out}")
 
 
@@ -190,13 +190,25 @@ def _sweep(args: argparse.Namespace) -> None:
     from vocal_jax.evaluate import evaluate_run
     from vocal_jax.loop import train_and_evaluate
 
+    if (args.fractions is None) == (args.worlds is None):
+        args.parser.error("give --fractions (the data-scale study) or --worlds (the variety study), not both")
+    if args.fractions is not None:
+        points = [(f, f"fraction_{f:g}", (f"data.train_fraction={f}",)) for f in sorted(args.fractions)]
+    else:
+        # The first k training sequences (each its own world), thinned to the pairs of the
+        # smallest k: the runs differ in variety, not in quantity.
+        names = list(load_experiment(args.config, args.overrides).data.train_sequences)
+        counts = sorted(set(args.worlds))
+        if counts[0] < 1 or counts[-1] > len(names):
+            args.parser.error(f"--worlds counts must be between 1 and the config's {len(names)} training sequences; got {counts}")
+        points = [(k, f"worlds_{k}", (f"data.train_sequences={','.join(names[:k])}", f"data.train_fraction={counts[0] / k}")) for k in counts]
     rows = []
-    for fraction in sorted(args.fractions):
-        config = load_experiment(args.config, args.overrides, f"data.train_fraction={fraction}")
-        run_dir = args.out / f"fraction_{fraction:g}"
+    for value, folder, extra in points:
+        config = load_experiment(args.config, args.overrides, *extra)
+        run_dir = args.out / folder
         train_and_evaluate(config, run_dir, progress=not args.no_progress)
-        rows.append((fraction, evaluate_run(run_dir, classical=False, progress=not args.no_progress)))
-    report.write_sweep(args.out, rows)
+        rows.append((value, evaluate_run(run_dir, classical=False, progress=not args.no_progress)))
+    report.write_sweep(args.out, rows, axis="fraction" if args.fractions is not None else "worlds")
     print(f"sweep: {args.out / 'sweep.md'}  figure: {args.out / 'sweep.png'}")
 
 
@@ -255,6 +267,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--poses", type=Path, help="replay this KITTI pose file as the first sequence")
     p.add_argument("--size", default=(1241, 376), type=_size, help="image size WIDTHxHEIGHT (default 1241x376; intrinsics scale with it)")
     p.add_argument("--depth", action="store_true", help="also write depth maps (sequences/NN/depth/*.npy)")
+    p.add_argument("--drives", default="random", choices=("random", "kitti"), help="motion prior: random (default) or kitti (KITTI's training speeds)")
     p.add_argument("--world", default="street", metavar="FAMILY",
                    help="world family: street (default), downtown, suburb, parking, countryside (layout, textures, light, traffic, camera)")
     g = p.add_argument_group("camera (any of these replaces the family's camera; the ones not given are off)")
@@ -304,8 +317,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--submission", action="store_true", help="also write OUT/submission.zip for the KITTI odometry server (11.txt … 21.txt)")
     p.add_argument("--workers", type=int, default=max(1, (os.cpu_count() or 2) - 1), help="flow worker processes (default: cores − 1)")
 
-    p = command("sweep", _sweep, "the data-scale study: train on nested fractions of the training pairs and evaluate each", parents=[configured])
-    p.add_argument("--fractions", nargs="+", type=float, required=True, help="e.g. 0.2 0.4 0.6 0.8 1.0")
+    p = command("sweep", _sweep, "the data-scale study (nested fractions of the training pairs) or the variety study (distinct worlds)", parents=[configured])
+    p.add_argument("--fractions", nargs="+", type=float, default=None, help="e.g. 0.2 0.4 0.6 0.8 1.0")
+    p.add_argument("--worlds", nargs="+", type=int, default=None,
+                   help="numbers k of training sequences (distinct worlds), each run on the first k with the pairs of the smallest k, e.g. 1 2 4")
     p.add_argument("--out", type=Path, default=Path("runs/sweep"), help="sweep folder (default runs/sweep)")
     return parser
 

@@ -62,8 +62,9 @@ def base_config() -> ml_collections.ConfigDict:
             prepare_workers=max(1, min(8, os.cpu_count() or 1)),
             loader_workers=4,  # grain worker processes (0: in the training process)
             mirror=0.0,  # probability of a left–right mirrored training pair (docs/conventions.md §9)
-            # worlds: "NN=family" entries (vocal_jax/data/worlds.py); unlisted sequences are "street".
-            synthetic=ml_collections.ConfigDict(dict(enabled=False, name="", frames=0, size="1241x376", seed=0, worlds=())),
+            # worlds: "NN=family" entries (vocal_jax/data/worlds.py; unlisted sequences: "street");
+            # drives: the motion prior, "random" or "kitti" (vocal_jax/data/paths.py).
+            synthetic=ml_collections.ConfigDict(dict(enabled=False, name="", frames=0, size="1241x376", seed=0, worlds=(), drives="random")),
         )
     )
     c.model = ml_collections.ConfigDict(
@@ -280,6 +281,8 @@ def validate(config: ml_collections.ConfigDict, *, device_count: int) -> None:
             raise ConfigError(f"data.synthetic.size: {e}") from None
         if c.data.synthetic.frames < 2:
             raise ConfigError(f"data.synthetic.frames must be at least 2; got {c.data.synthetic.frames}")
+        if c.data.synthetic.drives not in ("random", "kitti"):
+            raise ConfigError(f"data.synthetic.drives must be 'random' or 'kitti'; got {c.data.synthetic.drives!r}")
     else:
         if not c.data.root:
             raise ConfigError("data.root is empty: set it to a KITTI odometry root (see bin/prepare_kitti.sh)")

@@ -194,7 +194,7 @@ def _train(config: ml_collections.ConfigDict, workdir: Path, mesh: Mesh, *, rest
             worlds = parse_worlds(tuple(synth.worlds), tuple(dict.fromkeys(train_names + val_names + tuple(config.data.test_sequences))))
         except ValueError as e:
             raise ConfigError(f"data.synthetic.worlds: {e}") from None
-        synthetic = cache.SynthOptions(synth.frames, parse_size(synth.size), synth.seed, worlds)
+        synthetic = cache.SynthOptions(synth.frames, parse_size(synth.size), synth.seed, worlds, str(synth.drives))
     steps, batch_size, log_every = config.train.steps, config.train.batch_size, config.train.log_every
     checkpoint_every, eval_every = config.train.checkpoint_every, config.train.eval_every
     temperature, weight, sigma = config.loss.temperature, config.loss.weight, config.loss.augment_sigma

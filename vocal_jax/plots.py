@@ -155,16 +155,19 @@ def drift_vs_speed(summaries: dict[str, dict], out: str | os.PathLike) -> Path:
     return _save(fig, out)
 
 
-def sweep(rows: list[dict], out: str | os.PathLike) -> Path:
-    """The data-scale figure: r_s per DoF, and t_rel / r_rel, against the training fraction."""
-    fractions = [r["fraction"] for r in rows]
+def sweep(rows: list[dict], out: str | os.PathLike, *, axis: str = "fraction", label: str = "fraction of training pairs") -> Path:
+    """The sweep figure: r_s per DoF, and t_rel / r_rel, against the swept value ``rows[i][axis]``."""
+    fractions = [r[axis] for r in rows]
     fig, axes = plt.subplots(1, 2, figsize=(12, 4))
     for name in DOF_NAMES:
         axes[0].plot(fractions, [r["spearman"][name] for r in rows], "o-", label=name)
-    axes[0].set(xlabel="fraction of training pairs", ylabel="Spearman r_s", title="feature ranking", ylim=(-0.1, 1.05))
+    axes[0].set(xlabel=label, ylabel="Spearman r_s", title="feature ranking", ylim=(-0.1, 1.05))
     axes[0].legend(fontsize=8, ncol=2)
     axes[1].plot(fractions, [r["t_rel"] for r in rows], "o-", label="t_rel (%)")
     axes[1].plot(fractions, [r["r_rel"] for r in rows], "s-", label="r_rel (deg/100 m)")
-    axes[1].set(xlabel="fraction of training pairs", title="VO drift")
+    for key, name in (("in_family_t_rel", "t_rel in-family (%)"), ("out_of_family_t_rel", "t_rel out-of-family (%)")):
+        if any(key in r for r in rows):
+            axes[1].plot(fractions, [r.get(key, np.nan) for r in rows], "^--", label=name)
+    axes[1].set(xlabel=label, title="VO drift")
     axes[1].legend(fontsize=8)
     return _save(fig, out)

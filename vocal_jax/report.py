@@ -170,21 +170,41 @@ def write(out: str | Path, results: dict[str, Any], *, notes: list[str], method:
     return out / "report.md"
 
 
-def write_sweep(out: str | Path, rows: list[tuple[float, dict[str, Any]]]) -> Path:
-    """The data-scale study: ``sweep.json``, ``sweep.md`` and ``sweep.png`` (paper Fig. 6)."""
+SWEEP_AXES = {
+    "fraction": ("Data-scale study (paper Fig. 6)", "fraction of training pairs"),
+    "worlds": ("Variety study: distinct training worlds, equal training pairs", "distinct training worlds"),
+}
+
+
+def write_sweep(out: str | Path, rows: list[tuple[float, dict[str, Any]]], *, axis: str = "fraction") -> Path:
+    """A sweep: ``sweep.json``, ``sweep.md`` and ``sweep.png`` (paper Fig. 6 layout).
+
+    Args:
+      out: the sweep folder.
+      rows: (value on the axis, the run's eval metrics) per run.
+      axis: ``"fraction"`` (the data-scale study) or ``"worlds"`` (the variety study).
+    """
     from vocal_jax.plots import sweep as sweep_figure
 
     out = Path(out)
+    title, label = SWEEP_AXES[axis]
     table: list[dict[str, Any]] = []
-    for fraction, res in rows:
+    for value, res in rows:
         spearman = {d: float(np.nanmean([res["ranking"][s][d]["spearman"] for s in res["ranking"]])) for d in DOF_NAMES}
         overall = res["kitti"]["all"]
-        table.append({"fraction": fraction, "spearman": spearman, "t_rel": overall["t_rel"], "r_rel": overall["r_rel"]})
+        row = {axis: value, "spearman": spearman, "t_rel": overall["t_rel"], "r_rel": overall["r_rel"]}
+        for group in ("in_family", "out_of_family"):
+            if group in res.get("by_world", {}):
+                row[f"{group}_t_rel"] = res["by_world"][group]["vocal"]["t_rel"]
+        table.append(row)
     _write(out / "sweep.json", json.dumps(jsonable(table), indent=2, allow_nan=False))
-    text = "# Data-scale study (paper Fig. 6)\n\nr_s: mean over the test sequences of the PC-1 Spearman correlation.\n\n"
-    text += "| fraction | " + " | ".join(f"r_s {d}" for d in DOF_NAMES) + " | t_rel % | r_rel deg/100 m |\n|---|" + "---|" * 8 + "\n"
+    groups = [g for g in ("in_family", "out_of_family") if any(f"{g}_t_rel" in r for r in table)]
+    text = f"# {title}\n\nr_s: mean over the test sequences of the PC-1 Spearman correlation.\n\n"
+    text += f"| {axis} | " + " | ".join(f"r_s {d}" for d in DOF_NAMES) + " | t_rel % | r_rel deg/100 m |"
+    text += "".join(f" {g.replace('_', '-')} t_rel % |" for g in groups) + "\n|---|" + "---|" * (8 + len(groups)) + "\n"
     for r in table:
-        text += f"| {r['fraction']:g} | " + " | ".join(_fmt(r["spearman"][d], 3) for d in DOF_NAMES) + f" | {_fmt(r['t_rel'])} | {_fmt(r['r_rel'])} |\n"
+        text += f"| {r[axis]:g} | " + " | ".join(_fmt(r["spearman"][d], 3) for d in DOF_NAMES) + f" | {_fmt(r['t_rel'])} | {_fmt(r['r_rel'])} |"
+        text += "".join(f" {_fmt(r.get(f'{g}_t_rel'))} |" for g in groups) + "\n"
     _write(out / "sweep.md", text)
-    sweep_figure(table, out / "sweep.png")
+    sweep_figure(table, out / "sweep.png", axis=axis, label=label)
     return out / "sweep.md"

@@ -363,6 +363,7 @@ class SynthOptions:
     size: tuple[int, int]
     seed: int
     worlds: dict[str, str] = dataclasses.field(default_factory=dict)  # sequence → world family (default street)
+    drives: str = "random"  # the motion prior (data/paths.DRIVES)
 
 
 def ensure_data(
@@ -371,7 +372,7 @@ def ensure_data(
     """Render missing synthetic sequences (when asked), then bring the flow cache up to date."""
     if synthetic is not None:
         check_window(spec, synthetic.size, "data.synthetic.size")  # before an hour of rendering
-        missing = [n for n in sequences if not _complete_sequence(root, n, synthetic.frames, synthetic.worlds.get(n, "street"))]
+        missing = [n for n in sequences if not _complete_sequence(root, n, synthetic.frames, synthetic.worlds.get(n, "street"), synthetic.drives)]
         if missing:
             # Missing, incomplete (a killed render, another frame count) or of another family:
             # the project's own synthetic data, so re-rendering it in place is intended.
@@ -384,7 +385,7 @@ def _render(root: Path, names: list[str], synthetic: SynthOptions, *, workers: i
     seeded on its own, so the frames are the same however many workers draw them)."""
     from vocal_jax.data.synthetic import synthesize
 
-    options = dict(frames=synthetic.frames, seed=synthetic.seed, size=synthetic.size, overwrite=True, worlds=synthetic.worlds)
+    options = dict(frames=synthetic.frames, seed=synthetic.seed, size=synthetic.size, overwrite=True, worlds=synthetic.worlds, drives=synthetic.drives)
     if workers <= 1 or len(names) == 1:
         synthesize(root, names, progress=progress, **options)
         return
@@ -400,17 +401,18 @@ def _render(root: Path, names: list[str], synthetic: SynthOptions, *, workers: i
     pool.shutdown()
 
 
-def _complete_sequence(root: Path, name: str, frames: int, family: str) -> bool:
-    """All frames are there, of the family asked (sequences rendered before families: street)."""
+def _complete_sequence(root: Path, name: str, frames: int, family: str, drives: str) -> bool:
+    """All frames are there, of the family and drives asked (rendered before they existed:
+    street and random)."""
     try:
         if len(kitti.open_sequence(root, name)) != frames:
             return False
     except kitti.KittiFormatError:
         return False
     try:
-        made = json.loads((root / "sequences" / name / "world.json").read_text()).get("family", "street")
+        made = json.loads((root / "sequences" / name / "world.json").read_text())
     except FileNotFoundError:
-        made = "street"
+        made = {}
     except (OSError, ValueError):
         return False
-    return made == family
+    return made.get("family", "street") == family and made.get("drives", "random") == drives

@@ -124,7 +124,7 @@ def pose_at(poses: np.ndarray, t: float) -> np.ndarray:
     """(4, 4) pose at fractional frame ``t``: the relative motion of the frame interval
     around ``t`` (the first or last beyond the ends), scaled in its 6-DoF parameters.
 
-    >>> p = geometry.chain(np.tile([0.0, 0.0, 1.0, 0.0, 0.0, 0.0], (2, 1)))
+    >>> p = geometry.chain(geometry.se3_from_6dof(np.tile([0.0, 0.0, 1.0, 0.0, 0.0, 0.0], (2, 1))))
     >>> pose_at(p, 1.5)[:3, 3].round(6).tolist()
     [0.0, 0.0, 1.5]
     """

@@ -14,6 +14,7 @@ Poses are 4×4 world-from-camera ``T_w←c`` with world = camera 0 (x right, y d
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -63,6 +64,52 @@ STOPPED_SPEED = 0.05
 
 _DECK = ("cruise", "cruise", "curve", "left", "right", "stop")
 
+# Speed (m/s) at quantiles 0, 5, 10, 25, 50, 75, 90, 95, 100 % of 2,795 frame pairs of KITTI
+# odometry's training sequences 00, 02, 08 and 09 (six segments of ~117 frames spread over
+# each; ground-truth poses; never the test sequences 03–07, 10). None of those frames stands
+# still; |yaw rate| there: median 0.029 rad/s, 90 % 0.27, 95 % 0.42 (the random drives: 0.029,
+# 0.27, 0.39, so the manoeuvres are kept).
+KITTI_QUANTILES = (0.0, 0.05, 0.1, 0.25, 0.5, 0.75, 0.9, 0.95, 1.0)
+KITTI_SPEED = (1.79, 4.21, 5.39, 7.37, 9.67, 11.2, 12.62, 13.79, 14.88)
+
+
+@dataclasses.dataclass(frozen=True)
+class DrivePrior:
+    """What drives look like: the manoeuvre deck and how cruising speeds are drawn.
+
+    Attributes:
+      name: ``random`` (the original drives) or ``kitti``.
+      deck: the manoeuvres of one shuffled deck (cruise, curve, left, right, stop).
+      speed_quantiles: (quantiles, speeds m/s) of an empirical distribution that cruising and
+        starting speeds are drawn from (inverse CDF); None: uniform in ``CRUISE_SPEED``.
+    """
+
+    name: str
+    deck: tuple[str, ...] = _DECK
+    speed_quantiles: tuple[tuple[float, ...], tuple[float, ...]] | None = None
+
+    def speed(self, rng: np.random.Generator, low: float = CRUISE_SPEED[0]) -> float:
+        """A cruising speed (m/s); ``low`` is the uniform draw's lower end."""
+        if self.speed_quantiles is None:
+            return float(rng.uniform(low, CRUISE_SPEED[1]))
+        return float(np.interp(rng.uniform(), *self.speed_quantiles))
+
+
+KITTI_CRUISE = (0.25, 1.0)
+"""Cruising targets come from this quantile range of KITTI's speeds: turns, stops and the
+ramps between manoeuvres already make the slowest quarter."""
+DRIVES = {
+    "random": DrivePrior("random"),
+    # A third more cruising than the random drives and one stop in three decks: KITTI's
+    # training drives rarely stand still.
+    "kitti": DrivePrior(
+        "kitti",
+        deck=("cruise", "cruise", "cruise", "curve", "left", "right") * 3 + ("stop",),
+        speed_quantiles=(KITTI_QUANTILES, tuple(float(v) for v in np.interp(np.linspace(*KITTI_CRUISE, len(KITTI_QUANTILES)), KITTI_QUANTILES, KITTI_SPEED))),
+    ),
+}
+"""The motion priors, by name."""
+
 
 def _grade(rng: np.random.Generator):
     """A road grade angle (rad) as a function of distance: three sinusoids bounded by ``GRADE_MAX``."""
@@ -73,14 +120,14 @@ def _grade(rng: np.random.Generator):
     return lambda s: math.atan(sum(a * math.sin(k * s + p) for a, k, p in zip(amp, wave, phase)))
 
 
-def _manoeuvres(rng: np.random.Generator):
-    """Endless manoeuvres: each shuffled deck of ``_DECK`` yields every kind once or twice."""
+def _manoeuvres(rng: np.random.Generator, prior: DrivePrior):
+    """Endless manoeuvres: each shuffled deck of ``prior.deck`` yields its kinds."""
     while True:
-        for kind in rng.permutation(_DECK):
+        for kind in rng.permutation(prior.deck):
             if kind in ("cruise", "curve"):
                 lo, hi = GENTLE_CURVATURE if kind == "cruise" else CURVE_CURVATURE
                 sign = rng.choice([-1.0, 1.0])
-                yield {"kind": "cruise", "speed": rng.uniform(*CRUISE_SPEED), "time": rng.uniform(*CRUISE_TIME), "curvature": sign * rng.uniform(lo, hi)}
+                yield {"kind": "cruise", "speed": prior.speed(rng), "time": rng.uniform(*CRUISE_TIME), "curvature": sign * rng.uniform(lo, hi)}
             elif kind == "stop":
                 yield {"kind": "stop", "time": rng.uniform(*STOP_TIME)}
             else:
@@ -94,12 +141,14 @@ def _manoeuvres(rng: np.random.Generator):
                 }
 
 
-def car_path(n_frames: int, *, seed: int) -> np.ndarray:
+def car_path(n_frames: int, *, seed: int, prior: DrivePrior = DRIVES["random"]) -> np.ndarray:
     """A seeded car-like camera trajectory at 10 Hz.
 
     Args:
       n_frames: number of poses (≥ 1).
       seed: the random seed; equal seeds give equal paths.
+      prior: the motion prior (:data:`DRIVES`): the original random drives, or drives whose
+        speeds follow KITTI's training sequences.
 
     Returns:
       (n_frames, 4, 4) world-from-camera poses, the first the identity.
@@ -118,11 +167,11 @@ def car_path(n_frames: int, *, seed: int) -> np.ndarray:
     n_steps = (n_frames - 1) * steps_per_frame + 1
     kicks = (jitter_rng.normal(size=(n_steps, 2)) * np.sqrt(2 * dt / JITTER_TAU) * (NOD_STD, ROLL_STD)).tolist()
     grade_at = _grade(rng)
-    plan = _manoeuvres(rng)
+    plan = _manoeuvres(rng, prior)
     task = next(plan)
     task_time = turned = 0.0
 
-    speed, accel, curvature = float(rng.uniform(0.0, CRUISE_SPEED[1])), 0.0, 0.0
+    speed, accel, curvature = prior.speed(rng, low=0.0), 0.0, 0.0
     heading = distance = 0.0
     px = py = pz = 0.0
     nod = roll = 0.0

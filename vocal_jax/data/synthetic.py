@@ -24,7 +24,7 @@ import numpy as np
 
 from vocal_jax.data import camera, kitti, traffic
 from vocal_jax.data.camera import CameraEffects
-from vocal_jax.data.paths import car_path
+from vocal_jax.data.paths import DRIVES, car_path
 from vocal_jax.data.render import World, render
 from vocal_jax.data.road import Road, check_poses, road
 from vocal_jax.data.scene import build_world
@@ -80,6 +80,7 @@ def synthesize(
     progress: bool = True,
     overwrite: bool = False,
     worlds: str | Mapping[str, str] = "street",
+    drives: str = "random",
     effects: CameraEffects | None = None,
 ) -> None:
     """Write synthetic sequences in the KITTI odometry layout.
@@ -106,6 +107,8 @@ def synthesize(
       worlds: the world family of every sequence (a name of
         :data:`vocal_jax.data.worlds.FAMILIES`), or a mapping from sequence name to family
         (unlisted sequences: ``street``).
+      drives: the motion prior of the generated drives (:data:`vocal_jax.data.paths.DRIVES`):
+        ``random`` or ``kitti`` (speeds as in KITTI's training sequences).
       effects: the camera (:class:`vocal_jax.data.camera.CameraEffects`), seeded per
         sequence; None: each family's own camera (``street``'s is ideal).
 
@@ -128,6 +131,8 @@ def synthesize(
     if poses is not None:
         poses = check_poses(poses)[:frames]
         names = names[:1]
+    if drives not in DRIVES:
+        raise ValueError(f"unknown drives {drives!r} (known: {', '.join(DRIVES)})")
     families = {name: family(worlds if isinstance(worlds, str) else worlds.get(name, "street")) for name in names}
     k = kitti_intrinsics(size)
     root = Path(root)
@@ -140,7 +145,7 @@ def synthesize(
     for name in names:
         seq_seed, fam = sequence_seed(seed, name), families[name]
         cam = fam.camera if effects is None else effects
-        path = poses if poses is not None else car_path(frames, seed=seq_seed)
+        path = poses if poses is not None else car_path(frames, seed=seq_seed, prior=DRIVES[drives])
         world = build_world(path, seed=seq_seed, family=fam)
         seq = root / "sequences" / name
         kitti.write_calib(seq / "calib.txt", k)
@@ -153,7 +158,7 @@ def synthesize(
             kitti.write_image(seq / "image_0" / f"{i:06d}.png", image)
             if depth:
                 _save_npy(seq / "depth" / f"{i:06d}.npy", z)
-        _write_json(seq / "world.json", {"family": fam.name, "seed": seed, "sequence_seed": seq_seed, "camera": dataclasses.asdict(cam)})
+        _write_json(seq / "world.json", {"family": fam.name, "drives": "replayed" if poses is not None else drives, "seed": seed, "sequence_seed": seq_seed, "camera": dataclasses.asdict(cam)})
 
 
 class Frames:
