@@ -51,7 +51,7 @@ def _common_options() -> argparse.ArgumentParser:
 
 def _config_options() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(add_help=False)
-    p.add_argument("--config", default=None, help="config file or built-in name (synthetic, kitti), optionally NAME:ARG (e.g. kitti:runlocal)")
+    p.add_argument("--config", default=None, help="config file or built-in name (synthetic, synthetic_worlds, kitti), optionally NAME:ARG (e.g. kitti:runlocal)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE", help="override a config value (repeatable)")
     return p
 

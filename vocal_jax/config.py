@@ -129,7 +129,7 @@ def load_config(spec: str | os.PathLike | None = None) -> ml_collections.ConfigD
         except Exception as e:
             raise ConfigError(f"{path}: failed to load: {type(e).__name__}: {e}") from e
     else:
-        raise ConfigError(f"no built-in config named {spec!r} (built-in: synthetic, kitti; or give a path to a .py file)")
+        raise ConfigError(f"no built-in config named {spec!r} (built-in: synthetic, synthetic_worlds, kitti; or give a path to a .py file)")
     if not hasattr(module, "get_config"):
         raise ConfigError(f"{spec}: a config file must define get_config()")
     try:
