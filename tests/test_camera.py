@@ -40,11 +40,14 @@ def test_vignetting_darkens_the_corners_by_the_fraction_asked(tmp_path):
     assert centre == pytest.approx(1.0, abs=0.02) and corner == pytest.approx(0.6, abs=0.03)
 
 
-def test_exposure_is_a_random_walk_of_the_gain_and_noise_has_its_sigma(tmp_path):
+def test_exposure_walks_the_gain_under_auto_exposure_and_noise_has_its_sigma(tmp_path):
     effects = camera.CameraEffects(exposure=0.05)
     g = camera.gains(effects, 4000, np.random.default_rng(0))
     steps = np.diff(np.log(g))[(g[1:] > 0.5) & (g[1:] < 2.0) & (g[:-1] > 0.5) & (g[:-1] < 2.0)]
     assert g[0] == 1.0 and steps.std() == pytest.approx(0.05, rel=0.1) and g.min() >= 0.5 and g.max() <= 2.0
+    # Auto-exposure: log gain stays near 0 with the AR(1) process's stationary spread.
+    rho = camera.AUTO_EXPOSURE_RHO
+    assert np.log(g).std() == pytest.approx(0.05 / np.sqrt(1 - rho**2), rel=0.25)
     plain, _ = _frames(tmp_path / "a")
     bright, _ = _frames(tmp_path / "b", exposure=0.1)
     expected = camera.gains(camera.CameraEffects(exposure=0.1), 6, np.random.default_rng([synthetic.sequence_seed(3, "00"), synthetic.EFFECTS_STREAM]))

@@ -17,11 +17,16 @@ import math
 
 import cv2
 import numpy as np
+import scipy.signal
 
 from vocal_jax import geometry
 
 # The exposure random walk stays within these gains (a camera's auto-exposure range).
 GAIN_RANGE = (0.5, 2.0)
+AUTO_EXPOSURE_TAU = 2.0
+"""Time constant (s) with which auto-exposure pulls the gain back to 1 (a free random walk
+drifts until the frames saturate)."""
+AUTO_EXPOSURE_RHO = math.exp(-0.1 / AUTO_EXPOSURE_TAU)
 MAX_SHUTTER = 0.05
 """Longest exposure time (s): half the frame interval at 10 Hz."""
 SHUTTER_STEP = 0.0025
@@ -33,8 +38,8 @@ class CameraEffects:
     """Per-frame photometric effects of a camera.
 
     Attributes:
-      exposure: standard deviation of the frame-to-frame change of log gain (a random walk;
-        0.05 ≈ 5 % per frame); the gain multiplies the frame.
+      exposure: standard deviation of the frame-to-frame change of log gain (0.05 ≈ 5 % per
+        frame), pulled back to 1 by auto-exposure (:func:`gains`); the gain multiplies the frame.
       vignette: fraction of brightness lost in the image corners: the frame is multiplied by
         1 − vignette · (r / r_corner)², r the distance from the image centre.
       noise: standard deviation of additive Gaussian sensor noise, in grey levels.
@@ -69,10 +74,12 @@ class CameraEffects:
 
 
 def gains(effects: CameraEffects, frames: int, rng: np.random.Generator) -> np.ndarray:
-    """(frames,) exposure gains: a random walk of log gain from 1, kept within :data:`GAIN_RANGE`."""
+    """(frames,) exposure gains from 1: log gain takes a random step each frame and auto-exposure
+    pulls it back towards 0 with time constant :data:`AUTO_EXPOSURE_TAU` (an AR(1) process,
+    stationary σ = exposure / sqrt(1 − ρ²), ρ = exp(−0.1 s / τ)); kept within :data:`GAIN_RANGE`."""
     steps = rng.normal(scale=effects.exposure, size=frames) if effects.exposure else np.zeros(frames)
     steps[0] = 0.0
-    return np.clip(np.exp(np.cumsum(steps)), *GAIN_RANGE)
+    return np.clip(np.exp(scipy.signal.lfilter([1.0], [1.0, -AUTO_EXPOSURE_RHO], steps)), *GAIN_RANGE)
 
 
 def vignetting(effects: CameraEffects, size: tuple[int, int]) -> np.ndarray:
