@@ -1,23 +1,30 @@
-"""The built-in default: VOCAL on rendered KITTI-layout sequences, small enough for a CPU.
+"""The built-in default: VOCAL on rendered KITTI-layout sequences of five world families, on a CPU.
 
-On first use it renders the sequences below into the user cache folder
-(``~/.cache/vocal-jax/<data.synthetic.name>/``), computes their Farneback flow (docs/conventions.md §3, centre
-crop then resize to ``model.input_size``) and trains six narrow ResNet-18 heads. Everything
-downstream (labels, loss, checkpoints, evaluation) is the code path that real KITTI takes.
+On first use it renders the nine drives below into the user cache folder
+(``~/.cache/vocal-jax/<data.synthetic.name>/``, one process per drive), computes their Farneback
+flow (docs/conventions.md §3, centre crop then resize to ``model.input_size``) and trains six
+narrow ResNet-18 heads. It trains on three world families (street, downtown, suburb:
+docs/conventions.md §10) and tests on two of them (05 street, 06 suburb) and on two families
+it never saw (07 parking, 08 countryside); the report's "Drift by world family" compares them.
+Everything downstream (labels, loss, checkpoints, evaluation) is the code path that real KITTI
+takes.
 
 Run::
 
     vocal-jax train --out runs/synthetic          # this config is the default
     vocal-jax eval runs/synthetic
 
-Expected on our 2-core CPU: rendering + flow about 3 minutes on first use, training under 10
-minutes; on the held-out sequences the mean |error| of z and of pitch is at most half that of
-predicting the training mean (the validation log in ``runs/synthetic/metrics.jsonl`` shows it).
-Seen (commit c39f978, 2026-12-13, a quiet machine): ``vocal-jax train`` 391 s in all (render,
-flow and 800 steps at ~3.5 steps/s); validation |error| ÷ the mean's at step 800: z 0.08, pitch
-0.08 (x 0.10, roll 0.09, y 0.61, yaw 0.81); ``vocal-jax eval`` 47 s, on 05 + 06 t_rel 6.87 % /
-r_rel 6.87 deg/100 m against 52.8 / 51.9 for constant mean motion (classical VO with the
-ground-truth scale: 0.24 / 0.33), feature–DoF Spearman 0.97–0.98 for z and pitch.
+Expected on our 2-core CPU: rendering + flow about 7 minutes on first use, training under 10
+minutes; on the validation drive the mean |error| of z and of pitch is at most a fifth of that
+of predicting the training mean (``runs/synthetic/metrics.jsonl``), and the out-of-family t_rel
+is within 1.5× of the in-family t_rel. Seen (2026-12-15, benchmarks/RESULTS.md "Synthetic
+worlds"): ``vocal-jax train`` 667 s in all (render + flow 390 s, 800 steps 274 s); validation
+|error| ÷ the mean's at step 800: z 0.13, pitch 0.05; ``vocal-jax eval`` 81 s: t_rel / r_rel
+in-family 26.8 % / 25.1 deg/100 m, out-of-family 10.3 % / 8.7 (0.39×), all four 18.2 % / 16.6,
+against 45.0 / 36.9 for constant mean motion (classical VO with the ground-truth scale: 1.8 /
+1.3); feature–DoF Spearman 0.95–0.98 for z, 0.83–0.99 for pitch. Most of the drift is made in
+the sharpest intersection turns (over 0.03 rad/frame), which the four 40-second training drives
+hardly hold: ``configs/synthetic_worlds.py`` trains on more.
 
 ``--config synthetic:runlocal``: a seconds-long smoke variant (tiny data and network).
 """

@@ -63,3 +63,23 @@ def test_prepare_with_a_config_writes_the_window_that_config_trains_on(tmp_path,
     assert cli.main(argv) == 0 and "00: cached" in capsys.readouterr().out
     assert cli.main(["prepare", "--config", "synthetic:runlocal", "--mode", "crop"]) == 2
     assert "come from the config" in capsys.readouterr().err
+
+
+def test_synth_world_options_and_their_errors(tmp_path, capsys):
+    import json
+
+    root = tmp_path / "d"
+    argv = ["synth", "--out", str(root), "--sequences", "00", "--frames", "3", "--size", "200x80", "--no-progress", "--world", "suburb", "--drives", "kitti"]
+    assert cli.main([*argv, "--noise", "2"]) == 0
+    made = json.loads((root / "sequences" / "00" / "world.json").read_text())
+    assert (made["family"], made["drives"]) == ("suburb", "kitti")
+    # A camera option replaces the family's camera; the options not given are off.
+    assert made["camera"] == {"exposure": 0.0, "vignette": 0.0, "noise": 2.0, "shutter": 0.0, "distortion": [0.0, 0.0]}
+    assert cli.main(["synth", "--out", str(tmp_path / "e"), "--world", "mars"]) == 2
+    assert "unknown world family 'mars' (known: street, downtown, suburb, parking, countryside)" in capsys.readouterr().err
+    assert cli.main(["synth", "--out", str(tmp_path / "e"), "--shutter", "0.2"]) == 2
+    assert "shutter" in capsys.readouterr().err
+    assert cli.main(["sweep", "--fractions", "0.5", "--worlds", "1"]) == 2
+    assert "not both" in capsys.readouterr().err
+    assert cli.main(["train", "--set", "data.synthetic.worlds=00=mars", "--out", str(tmp_path / "r"), "--no-progress"]) == 2
+    assert "data.synthetic.worlds: unknown world family 'mars'" in capsys.readouterr().err
