@@ -132,3 +132,27 @@ def test_a_cache_of_another_window_is_named_before_it_is_recomputed(toy_root, tm
     assert status == {"00": "computed"}
     assert "holds the flow of another window (centre 96×96 crop); computing the centre 96×96 crop resized to 32×32" in err
     assert cache.load_sequence(out, "00")[0].shape[1:] == (32, 32, 2)
+
+
+def test_a_frame_skip_is_the_same_drive_k_times_as_fast(toy_root, tmp_path):
+    """``NN@2`` (docs/conventions.md §11): every second frame; each pair's label is the motion
+    over two frames, the composition of the two one-frame motions, and its flow is the flow
+    between frames 2i and 2i + 2."""
+    out = tmp_path / "cache"
+    assert cache.prepare(toy_root, out, ["00", "00@2"], spec=SMALL, chunk=3, progress=False) == {"00": "computed", "00@2": "computed"}
+    seq = kitti.open_sequence(toy_root, "00")
+    flows, labels = cache.load_sequence(out, "00@2")
+    assert flows.shape == (4, 32, 32, 2)  # frames 0, 2, 4, 6, 8
+    one = cache.load_sequence(out, "00")[1]
+    for i in range(4):
+        composed = geometry.se3_from_6dof(one[2 * i]) @ geometry.se3_from_6dof(one[2 * i + 1])
+        np.testing.assert_allclose(geometry.se3_from_6dof(labels[i]), composed, atol=1e-9)
+    direct = pair_flow(kitti.read_image(seq.images[2]), kitti.read_image(seq.images[4]), SMALL)
+    np.testing.assert_allclose(flows[1].astype(np.float32), direct, atol=2e-3 * (1 + np.abs(direct).max()))
+    # The files it reads are 00's: a changed pose file of 00 makes 00@2 stale too.
+    manifest = json.loads((out / "00@2" / "manifest.json").read_text())
+    assert len(manifest["sources"]["images"]) == 5
+    with pytest.raises(kitti.KittiFormatError, match="a frame skip is NAME@K"):
+        kitti.open_sequence(toy_root, "00@x")
+    with pytest.raises(kitti.KittiFormatError, match="hold no pair 20 frames apart"):
+        kitti.open_sequence(toy_root, "00@20")

@@ -62,7 +62,8 @@ def _fingerprint(path: Path) -> list[int]:
 
 def build_manifest(seq: kitti.KittiSequence, spec: FlowWindow, params: FarnebackParams) -> dict:
     """The manifest that a cache of ``seq`` made with these settings must carry."""
-    seq_dir = seq.root / "sequences" / seq.name
+    base = kitti.split_skip(seq.name)[0]  # NN@K reads NN's files
+    seq_dir = seq.root / "sequences" / base
     return {
         "version": CACHE_VERSION,
         "sequence": seq.name,
@@ -72,7 +73,7 @@ def build_manifest(seq: kitti.KittiSequence, spec: FlowWindow, params: Farneback
         "window": dataclasses.asdict(spec),
         "sources": {
             "images": [_fingerprint(p) for p in seq.images],
-            "poses": _fingerprint(seq.root / "poses" / f"{seq.name}.txt"),
+            "poses": _fingerprint(seq.root / "poses" / f"{base}.txt"),
             "calib": _fingerprint(seq_dir / "calib.txt"),
         },
     }
@@ -372,7 +373,8 @@ def ensure_data(
     """Render missing synthetic sequences (when asked), then bring the flow cache up to date."""
     if synthetic is not None:
         check_window(spec, synthetic.size, "data.synthetic.size")  # before an hour of rendering
-        missing = [n for n in sequences if not _complete_sequence(root, n, synthetic.frames, synthetic.worlds.get(n, "street"), synthetic.drives)]
+        bases = list(dict.fromkeys(kitti.split_skip(n)[0] for n in sequences))  # NN@K is drawn from NN
+        missing = [n for n in bases if not _complete_sequence(root, n, synthetic.frames, synthetic.worlds.get(n, "street"), synthetic.drives)]
         if missing:
             # Missing, incomplete (a killed render, another frame count) or of another family:
             # the project's own synthetic data, so re-rendering it in place is intended.

@@ -250,16 +250,45 @@ def write_image(path: str | os.PathLike, image: np.ndarray) -> None:
     _write_bytes(path, buf.tobytes())
 
 
+def split_skip(name: str) -> tuple[str, int]:
+    """A sequence name and its frame skip: ``"05@2"`` is every second frame of ``05``.
+
+    Raises:
+      KittiFormatError: a skip that is not a whole number ≥ 1.
+
+    >>> split_skip("05@2"), split_skip("05")
+    (('05', 2), ('05', 1))
+    """
+    base, sep, skip = name.partition("@")
+    if not sep:
+        return name, 1
+    if not skip.isdigit() or int(skip) < 1:
+        raise KittiFormatError(f"sequence {name!r}: a frame skip is NAME@K with K a whole number ≥ 1, e.g. 05@2")
+    return base, int(skip)
+
+
 def open_sequence(root: str | os.PathLike, name: str, *, camera: str = "image_0", require_poses: bool = True) -> KittiSequence:
-    """Open and validate ``ROOT/sequences/NAME``.
+    """Open and validate ``ROOT/sequences/NAME``; ``NAME@K`` is every K-th frame of it.
 
     Checks: the image folder exists with contiguous names; ``calib.txt`` has P0–P3; the pose
     file (``ROOT/poses/NAME.txt``) has one valid line per image; ``times.txt`` (if present)
     has one line per image. Images are decoded later, one by one, by :func:`read_image`.
 
+    ``NAME@K`` (docs/conventions.md §11) is the same drive K times as fast: frames 0, K, 2K, …
+    with their own poses and times, so each pair's label is the motion over K frames.
+
     Raises:
       KittiFormatError: for the first problem found, naming the file.
     """
+    base, skip = split_skip(name)
+    if skip > 1:
+        full = open_sequence(root, base, camera=camera, require_poses=require_poses)
+        if len(full) <= skip:
+            raise KittiFormatError(f"sequence {name!r}: {len(full)} frames hold no pair {skip} frames apart")
+        return dataclasses.replace(
+            full, name=name, images=full.images[::skip], poses=None if full.poses is None else full.poses[::skip],
+            times=None if full.times is None else full.times[::skip],
+        )
     if camera not in CAMERAS:
         raise ValueError(f"camera must be one of {CAMERAS}; got {camera!r}")
     root = Path(root)

@@ -205,8 +205,9 @@ class Frames:
 
 
 def read_world(root: str | Path, name: str) -> dict | None:
-    """What ``world.json`` says sequence ``name`` was made with (None: no such file, e.g. real data)."""
-    path = Path(root) / "sequences" / name / "world.json"
+    """What ``world.json`` says sequence ``name`` (``NN@K``: NN's) was made with (None: no such
+    file, e.g. real data)."""
+    path = Path(root) / "sequences" / kitti.split_skip(name)[0] / "world.json"
     try:
         return json.loads(path.read_text())
     except (OSError, ValueError):
