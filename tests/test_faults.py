@@ -144,6 +144,17 @@ def test_3_synth_refuses_to_replace_a_sequence(tmp_path, capsys):
     options = cache.SynthOptions(frames=3, size=(96, 32), seed=0)
     cache.ensure_data(root, tmp_path / "cache", ["00"], synthetic=options, spec=FlowWindow("crop_resize", 32, 32), workers=1, progress=False)
     assert len(kitti.open_sequence(root, "00")) == 3
+    # A render killed before its last frame leaves its record marked incomplete: drawn again.
+    record = root / "sequences" / "00" / "world.json"
+    made = json.loads(record.read_text())
+    assert made["complete"] is True
+    record.write_text(json.dumps({**made, "complete": False}))
+    cache.ensure_data(root, tmp_path / "cache", ["00"], synthetic=options, spec=FlowWindow("crop_resize", 32, 32), workers=1, progress=False)
+    assert json.loads(record.read_text())["complete"] is True
+    # A sequence of another world family than the config asks is drawn again, in that family.
+    parking = cache.SynthOptions(frames=3, size=(96, 32), seed=0, worlds={"00": "parking"})
+    cache.ensure_data(root, tmp_path / "cache", ["00"], synthetic=parking, spec=FlowWindow("crop_resize", 32, 32), workers=1, progress=False)
+    assert json.loads(record.read_text())["family"] == "parking"
 
 
 # ---------------------------------------------------------------------------------------------

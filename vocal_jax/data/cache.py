@@ -417,4 +417,4 @@ def _complete_sequence(root: Path, name: str, frames: int, family: str, drives: 
         made = {}
     except (OSError, ValueError):
         return False
-    return made.get("family", "street") == family and made.get("drives", "random") == drives
+    return made.get("complete", True) and made.get("family", "street") == family and made.get("drives", "random") == drives

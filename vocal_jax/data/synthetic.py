@@ -152,13 +152,16 @@ def synthesize(
         kitti.write_times(seq / "times.txt", len(path))
         kitti.write_poses(root / "poses" / f"{name}.txt", path)
         _remove_stale(seq, len(path))
+        made = {"family": fam.name, "drives": "replayed" if poses is not None else drives, "seed": seed, "sequence_seed": seq_seed, "camera": dataclasses.asdict(cam)}
+        # Until the last frame is written, the record says so: a killed render never vouches for a mix of old and new frames.
+        _write_json(seq / "world.json", {**made, "complete": False})
         draw = Frames(world, path, k, size, family=fam, effects=cam, seed=seq_seed)
         for i in progress_bar(range(len(path)), desc=f"synth {name}", unit="frame", enabled=progress):
             image, z, _ = draw(i)
             kitti.write_image(seq / "image_0" / f"{i:06d}.png", image)
             if depth:
                 _save_npy(seq / "depth" / f"{i:06d}.npy", z)
-        _write_json(seq / "world.json", {"family": fam.name, "drives": "replayed" if poses is not None else drives, "seed": seed, "sequence_seed": seq_seed, "camera": dataclasses.asdict(cam)})
+        _write_json(seq / "world.json", {**made, "complete": True})
 
 
 class Frames:
