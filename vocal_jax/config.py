@@ -231,8 +231,9 @@ def validate(config: ml_collections.ConfigDict, *, device_count: int) -> None:
     _check_types(c, base_config())
     names = list(c.data.train_sequences) + list(c.data.test_sequences) + list(c.data.val_sequences)
     for name in names:
-        if not (isinstance(name, str) and name.isdigit()):
-            raise ConfigError(f"data: sequence names are digit strings like '00'; got {name!r}")
+        base, sep, skip = name.partition("@") if isinstance(name, str) else ("", "", "")
+        if not (base.isdigit() and (not sep or (skip.isdigit() and int(skip) >= 1))):
+            raise ConfigError(f"data: sequence names are digit strings like '00', or '00@2' for every second frame (docs/conventions.md §11); got {name!r}")
     if not c.data.train_sequences:
         raise ConfigError("data.train_sequences is empty")
     if not 0.0 < c.data.train_fraction <= 1.0:
