@@ -6,9 +6,11 @@ the conventions they implement: docs/conventions.md):
 - ``vocal_jax.paper``: the paper's values (τ, λ, σ, the 224 window, width, split), once.
 - ``vocal_jax.geometry``: the 6-DoF label convention, SE(3) helpers.
 - ``vocal_jax.flow``: Farneback flow, the crop/resize window, the on-device noise view.
-- ``vocal_jax.data``: ``kitti`` (KITTI-layout I/O and validation), ``paths``, ``scene`` and
-  ``render`` (the synthetic street world), ``camera`` (exposure, vignetting, noise),
-  ``synthetic`` (``vocal-jax synth``), ``cache`` (the flow cache), ``pipeline`` (the grain
+- ``vocal_jax.data``: ``kitti`` (KITTI-layout I/O and validation, ``NN@K`` frame skips),
+  ``paths`` (drives, random or KITTI-like), ``road`` (the levelled path and its stations),
+  ``worlds`` (world families), ``scene`` and ``render`` (a family's world and its rasteriser),
+  ``traffic`` (cars that move on their own), ``camera`` (exposure, vignetting, noise, shutter,
+  lens), ``synthetic`` (``vocal-jax synth``), ``cache`` (the flow cache), ``pipeline`` (the grain
   input pipeline, label statistics, the mirror augmentation), ``frames`` (footage: KITTI
   sequences, image folders, videos, and their streamed flow).
 - ``vocal_jax.rnc_loss``: the Rank-N-Contrast and SupRNC losses.

@@ -20,6 +20,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+import ml_collections
 import numpy as np
 
 from vocal_jax import DOF_NAMES, baselines, metrics, plots, report
@@ -145,7 +146,7 @@ def evaluate_run(
     return results
 
 
-def world_groups(c, own_root: Path, root: Path, names: list[str], segments: dict[str, list]) -> dict[str, Any] | None:
+def world_groups(c: ml_collections.ConfigDict, own_root: Path, root: Path, names: list[str], segments: dict[str, list]) -> dict[str, Any] | None:
     """Drift of the test sequences whose world family the run trained on, and of the others.
 
     The families come from each sequence's ``world.json`` (written by ``vocal-jax synth``);

@@ -188,10 +188,11 @@ def _train(config: ml_collections.ConfigDict, workdir: Path, mesh: Mesh, *, rest
     fraction = float(config.data.train_fraction)
     spec = FlowWindow(config.data.flow_mode, config.data.crop, config.model.input_size)
     synth = config.data.synthetic
+    all_names = tuple(dict.fromkeys(train_names + val_names + tuple(config.data.test_sequences)))
     synthetic = None
     if synth.enabled:
         try:  # before any rendering: a misspelt family fails now
-            worlds = parse_worlds(tuple(synth.worlds), tuple(dict.fromkeys(train_names + val_names + tuple(config.data.test_sequences))))
+            worlds = parse_worlds(tuple(synth.worlds), all_names)
         except ValueError as e:
             raise ConfigError(f"data.synthetic.worlds: {e}") from None
         synthetic = cache.SynthOptions(synth.frames, parse_size(synth.size), synth.seed, worlds, str(synth.drives))
@@ -203,7 +204,6 @@ def _train(config: ml_collections.ConfigDict, workdir: Path, mesh: Mesh, *, rest
     model, schedule, tx = build_model(config, kernels)
     config_json = to_json(config)
 
-    all_names = tuple(dict.fromkeys(train_names + val_names + tuple(config.data.test_sequences)))
     if primary:
         cache.ensure_data(root, cache_dir, all_names, synthetic=synthetic, spec=spec, workers=config.data.prepare_workers, progress=progress)
         _check_batch(cache_dir, train_names, fraction, batch_size)
