@@ -70,6 +70,13 @@ def toy_data(tmp_path_factory) -> Path:
     return root
 
 
+TINY_SETS = (
+    "data.synthetic.enabled=False", "data.train_sequences=00,01", "data.val_sequences=02", "data.test_sequences=02",
+    "data.crop=96", "model.width=4", "model.decoder=(8, 4)", "train.log_every=1",
+)
+"""The ``--set`` overrides of :func:`tiny_config` on ``synthetic:runlocal``, for CLI tests."""
+
+
 def tiny_config(root: Path, cache: Path, *extra: str):
     """The tiny training config of the loop tests: width 4, 96 px crop resized to 32, batch 8.
 
@@ -79,14 +86,7 @@ def tiny_config(root: Path, cache: Path, *extra: str):
     from vocal_jax import config as config_lib
 
     cfg = config_lib.load_config("synthetic:runlocal")
-    config_lib.apply_overrides(
-        cfg,
-        [
-            f"data.root={root}", f"data.cache={cache}", "data.synthetic.enabled=False",
-            "data.train_sequences=00,01", "data.val_sequences=02", "data.test_sequences=02", "data.crop=96",
-            "model.width=4", "model.decoder=(8, 4)", "train.log_every=1", *extra,
-        ],
-    )
+    config_lib.apply_overrides(cfg, [f"data.root={root}", f"data.cache={cache}", *TINY_SETS, *extra])
     return cfg
 
 

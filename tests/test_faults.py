@@ -18,7 +18,8 @@ import numpy as np
 import orbax.checkpoint as ocp
 import pytest
 
-from tests.conftest import make_toy_sequence
+from tests.conftest import TINY_SETS, make_toy_sequence
+from tests.conftest import tiny_config as conftest_tiny_config
 from vocal_jax import cli, loop
 from vocal_jax import config as config_lib
 from vocal_jax.data import cache, kitti
@@ -27,27 +28,14 @@ from vocal_jax.workdir import RunDirError, RunLock, prepare_run_dir
 
 REPO = Path(__file__).resolve().parents[1]
 SMALL = FlowWindow("crop_resize", crop=96, size=32)
-# The tiny training run of tests/test_train.py and tests/test_evaluate.py (the same programs,
+# The tiny training run of tests/conftest.py at 12 steps (the programs of tests/test_loop.py,
 # so the session's compilation cache serves all of them).
-TINY_SETS = (
-    "data.synthetic.enabled=False", "data.train_sequences=00,01", "data.val_sequences=02", "data.test_sequences=02",
-    "data.crop=96", "model.width=4", "model.decoder=(8, 4)", "train.log_every=1", "train.steps=12",
-    "train.checkpoint_every=4", "train.eval_every=100",
-)
-
-
-@pytest.fixture(scope="module")
-def toy_data(tmp_path_factory) -> Path:
-    root = tmp_path_factory.mktemp("faults") / "data"
-    for k, name in enumerate(("00", "01", "02")):
-        make_toy_sequence(root, name, frames=24, seed=k)
-    return root
+RUN_SETS = ("train.steps=12", "train.checkpoint_every=4", "train.eval_every=100")
+FAULT_SETS = (*TINY_SETS, *RUN_SETS)
 
 
 def tiny_config(root: Path, cache_dir: Path, *extra: str):
-    cfg = config_lib.load_config("synthetic:runlocal")
-    config_lib.apply_overrides(cfg, [f"data.root={root}", f"data.cache={cache_dir}", *TINY_SETS, *extra])
-    return cfg
+    return conftest_tiny_config(root, cache_dir, *RUN_SETS, *extra)
 
 
 def one_line_error(capsys, *fragments: str) -> str:
@@ -327,7 +315,7 @@ def test_8_batch_larger_than_the_training_pairs(toy_root, tmp_path, capsys):
     """Fault: a batch larger than the training pairs was a ValueError from the pipeline. Now a
     ConfigError naming train.batch_size, before the run folder is claimed."""
     argv = ["train", "--config", "synthetic:runlocal", "--no-progress", "--out", str(tmp_path / "run")]
-    for s in (f"data.root={toy_root}", f"data.cache={tmp_path / 'cache'}", *TINY_SETS, "data.val_sequences=01",
+    for s in (f"data.root={toy_root}", f"data.cache={tmp_path / 'cache'}", *FAULT_SETS, "data.val_sequences=01",
               "data.test_sequences=01", "data.prepare_workers=1", "train.batch_size=200"):
         argv += ["--set", s]
     assert cli.main(argv) == 2
