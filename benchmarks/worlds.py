@@ -19,7 +19,6 @@ Example::
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -29,6 +28,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run as a script 
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
+from benchmarks import harness  # noqa: E402
 from vocal_jax.config import parse_size  # noqa: E402
 from vocal_jax.data import synthetic  # noqa: E402
 from vocal_jax.data.paths import DRIVES, car_path  # noqa: E402
@@ -86,7 +86,7 @@ def main() -> None:
         args.gallery.parent.mkdir(parents=True, exist_ok=True)
         cv2.imwrite(str(args.gallery), np.concatenate(rows, axis=0), [cv2.IMWRITE_JPEG_QUALITY, 85])
     if args.json:
-        args.json.write_text(json.dumps({"size": list(args.size), "frames": args.frames, "families": figures}, indent=2) + "\n")
+        harness.write_json(args.json, {"size": list(args.size), "frames": args.frames, "families": figures})
 
 
 if __name__ == "__main__":
