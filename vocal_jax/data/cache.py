@@ -31,8 +31,10 @@ import sys
 import signal
 import threading
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from functools import partial
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -270,14 +272,21 @@ def _run_jobs(jobs: list, spec: FlowWindow, params: FarnebackParams, workers: in
         finally:
             cv2.setNumThreads(threads)
         return
+    yield from _on_workers(workers, [partial(_compute_chunk, images, spec, params, out) for _, images, out in jobs])
+
+
+def _on_workers(workers: int, calls: list[Callable[[], Any]]) -> Iterator[Any]:
+    """Run ``calls`` on up to ``workers`` worker processes; their results, as each finishes.
+
+    Any failure, Ctrl-C, SIGTERM or the consumer stopping ends every worker now.
+    """
     # spawn, not fork: the parent may already hold JAX's threads, which fork would corrupt.
     ctx = multiprocessing.get_context("spawn")
-    pool = cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=init_flow_worker, initargs=(os.getpid(),))
+    pool = cf.ProcessPoolExecutor(max_workers=min(workers, len(calls)), mp_context=ctx, initializer=init_flow_worker, initargs=(os.getpid(),))
     try:
-        futures = [pool.submit(_compute_chunk, images, spec, params, out) for _, images, out in jobs]
-        for fut in cf.as_completed(futures):
+        for fut in cf.as_completed([pool.submit(call) for call in calls]):
             yield fut.result()
-    except BaseException:  # a failed chunk, Ctrl-C, SIGTERM, or the consumer stopping
+    except BaseException:
         _stop(pool)
         raise
     pool.shutdown()
@@ -391,16 +400,9 @@ def _render(root: Path, names: list[str], synthetic: SynthOptions, *, workers: i
     if workers <= 1 or len(names) == 1:
         synthesize(root, names, progress=progress, **options)
         return
-    ctx = multiprocessing.get_context("spawn")
-    pool = cf.ProcessPoolExecutor(max_workers=min(workers, len(names)), mp_context=ctx, initializer=init_flow_worker, initargs=(os.getpid(),))
-    try:
-        futures = [pool.submit(synthesize, root, [name], progress=False, **options) for name in names]
-        for fut in progress_bar(cf.as_completed(futures), total=len(futures), desc="synth", unit="seq", enabled=progress):
-            fut.result()
-    except BaseException:
-        _stop(pool)
-        raise
-    pool.shutdown()
+    calls = [partial(synthesize, root, [name], progress=False, **options) for name in names]
+    for _ in progress_bar(_on_workers(workers, calls), total=len(calls), desc="synth", unit="seq", enabled=progress):
+        pass
 
 
 def _complete_sequence(root: Path, name: str, frames: int, family: str, drives: str) -> bool:

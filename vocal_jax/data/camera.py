@@ -68,10 +68,6 @@ class CameraEffects:
         """Whether :func:`apply` changes a frame."""
         return bool(self.exposure or self.vignette or self.noise)
 
-    @property
-    def enabled(self) -> bool:
-        return self.photometric or bool(self.shutter) or any(self.distortion)
-
 
 def gains(effects: CameraEffects, frames: int, rng: np.random.Generator) -> np.ndarray:
     """(frames,) exposure gains from 1: log gain takes a random step each frame and auto-exposure

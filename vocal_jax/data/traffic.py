@@ -7,7 +7,7 @@ when the camera stops), and oncoming cars in the lane to the left, each at its o
 speed. Cars follow the road's stations (:class:`vocal_jax.data.road.Road`), and their texture
 is fixed to their body, so their image motion is exactly the one their own motion and the
 camera's induce. :func:`layer` builds the moving world of one instant, drawn over the static
-world by depth (:func:`vocal_jax.data.synthetic.render_frame`). The labels stay the camera's
+world by depth (:class:`vocal_jax.data.synthetic.Frames`). The labels stay the camera's
 motion: what the model must learn to ignore.
 """
 
