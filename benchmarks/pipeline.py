@@ -8,7 +8,7 @@ same config (``state.build_model`` + ``train.make_train_step``) on one batch of 
 figure of merit is ``loader batches/s ÷ step steps/s``; the target is at least 3.
 
 The data are the config's own: rendered and flow-prepared on first use exactly as
-``vocal-jax train`` does (``cache.ensure_data``), then reused from the cache.
+``vocal-jax train`` does (``loop.prepare_data``), then reused from the cache.
 
     python benchmarks/pipeline.py --json out.json
     python benchmarks/pipeline.py --config kitti --set data.root=/data/kitti   # real KITTI
@@ -29,11 +29,9 @@ import jax  # noqa: E402
 
 from benchmarks import harness  # noqa: E402
 from vocal_jax import config as config_lib  # noqa: E402
-from vocal_jax import lowering, train  # noqa: E402
+from vocal_jax import loop, lowering, train  # noqa: E402
 from vocal_jax import state as state_lib  # noqa: E402
-from vocal_jax.config import parse_size  # noqa: E402
-from vocal_jax.data import cache, pipeline  # noqa: E402
-from vocal_jax.flow import FlowWindow  # noqa: E402
+from vocal_jax.data import pipeline  # noqa: E402
 from vocal_jax.parallel import global_batch, make_mesh  # noqa: E402
 
 PACKAGES = ("jax", "jaxlib", "grain", "numpy")
@@ -80,11 +78,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     config_lib.apply_overrides(config, args.set)
     config_lib.resolve_paths(config)
     root, cache_dir = pathlib.Path(config.data.root).expanduser(), pathlib.Path(config.data.cache).expanduser()
-    synth = config.data.synthetic
-    synthetic = cache.SynthOptions(synth.frames, parse_size(synth.size), synth.seed) if synth.enabled else None
-    spec = FlowWindow(config.data.flow_mode, config.data.crop, config.model.input_size)
     names = tuple(config.data.train_sequences)
-    cache.ensure_data(root, cache_dir, names, synthetic=synthetic, spec=spec, workers=config.data.prepare_workers, progress=True)
+    loop.prepare_data(root, cache_dir, names, synthetic=loop.render_options(config), spec=config_lib.flow_window(config),
+                      workers=config.data.prepare_workers, progress=True)
     batch_size = int(config.train.batch_size)
     dataset = pipeline.train_dataset(cache_dir, names, batch_size=batch_size, seed=0)
     step = step_rate(config, dataset, repeats=args.repeats)

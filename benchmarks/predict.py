@@ -2,7 +2,7 @@
 PyTorch twin of the heads in the same pipeline, and where the time goes.
 
 The JAX side is the code ``vocal-jax predict`` runs: :func:`vocal_jax.predict.load_run` on a run
-folder, :func:`vocal_jax.data.frames.kitti_footage` / ``video_footage`` and
+folder, :func:`vocal_jax.data.footage.kitti_footage` / ``video_footage`` and
 :func:`vocal_jax.predict.predict_footage` (streamed Farneback flow on worker processes, fixed-size
 batches, the jitted six-head program, metres and radians, chaining, the four output files). The
 run folders are built without training: ``config.json`` of a resolved config plus an orbax
@@ -12,7 +12,7 @@ metric conversion, chaining and writers, with the heads of ``benchmarks/torch_tw
 batch norm, ``torch.inference_mode()``, channels-last) in float32 or under
 ``torch.autocast("cpu", dtype=torch.bfloat16)`` in place of the JAX program.
 
-Two settings, on the same rendered footage (1241×376, ``vocal_jax.data.synthetic``):
+Two settings, on the same rendered footage (1241×376, ``vocal_jax.synth.dataset``):
 
 - ``default``: config ``synthetic`` (centre 224 crop resized to 64, six width-8 heads, decoder
   (64, 32));
@@ -86,13 +86,13 @@ from benchmarks import harness  # noqa: E402
 from benchmarks.train_step import forward_flops, jax_param_count  # noqa: E402
 from vocal_jax import DOF_NAMES, geometry, lowering, models  # noqa: E402
 from vocal_jax import config as config_lib  # noqa: E402
-from vocal_jax.data import frames as footage_lib  # noqa: E402
-from vocal_jax.data.synthetic import synthesize  # noqa: E402
+from vocal_jax.data import footage as footage_lib  # noqa: E402
+from vocal_jax.synth.dataset import synthesize  # noqa: E402
 from vocal_jax.inference import predict_rows, to_metric  # noqa: E402
 from vocal_jax.parallel import global_batch, make_mesh  # noqa: E402
 from vocal_jax.predict import LoadedRun, Trajectory, flow_batches, load_run, predict_footage, write_sequence  # noqa: E402
 from vocal_jax.state import build_model, create_train_state  # noqa: E402
-from vocal_jax.workdir import make_manager, save  # noqa: E402
+from vocal_jax.checkpoints import make_manager, save  # noqa: E402
 
 PACKAGES = ("jax", "jaxlib", "flax", "orbax-checkpoint", "numpy", "opencv-python-headless", "torch")
 FRAME_SIZE = (1241, 376)  # KITTI's grey camera, (width, height)

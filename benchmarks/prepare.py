@@ -30,7 +30,7 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))  # run as a
 
 from benchmarks import harness  # noqa: E402
 from vocal_jax.data import cache, kitti  # noqa: E402
-from vocal_jax.data.synthetic import synthesize  # noqa: E402
+from vocal_jax.synth.dataset import synthesize  # noqa: E402
 from vocal_jax.flow import FlowWindow  # noqa: E402
 
 PACKAGES = ("numpy", "opencv-python-headless")

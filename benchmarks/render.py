@@ -1,6 +1,6 @@
 """Frames per second of the synthetic renderer, and rotation recovery on a replayed trajectory.
 
-Speed: frames of a car-like drive (:func:`vocal_jax.data.paths.car_path`) through its world,
+Speed: frames of a car-like drive (:func:`vocal_jax.synth.paths.car_path`) through its world,
 rendered at ``--size`` on one core: the script pins itself to CPU ``--cpu`` and runs OpenCV
 and the BLAS/OpenMP pools with one thread. One warm-up pass, then ``--repeats`` passes over the
 same frames; medians are reported. Figures:
@@ -44,9 +44,10 @@ import numpy as np  # noqa: E402
 
 from benchmarks import harness  # noqa: E402
 from vocal_jax import baselines, geometry  # noqa: E402
-from vocal_jax.data import kitti, scene, synthetic  # noqa: E402
-from vocal_jax.data.paths import car_path  # noqa: E402
-from vocal_jax.data.render import render  # noqa: E402
+from vocal_jax.data import kitti
+from vocal_jax.synth import scene, dataset  # noqa: E402
+from vocal_jax.synth.paths import car_path  # noqa: E402
+from vocal_jax.synth.render import render  # noqa: E402
 
 TARGET_FPS = 10.0
 """The issue's speed target at 1241×376 on one core."""
@@ -59,7 +60,7 @@ def speed(*, frames: int, repeats: int, size: tuple[int, int], seed: int, drive:
     start = time.perf_counter()
     world = scene.build_world(poses, seed=seed)
     build_s = time.perf_counter() - start
-    k = synthetic.kitti_intrinsics(size)
+    k = dataset.kitti_intrinsics(size)
     # Spread over the drive: its variety of views rather than consecutive near-identical ones.
     chosen = poses[:: max(len(poses) // frames, 1)][:frames]
 
@@ -108,7 +109,7 @@ def replay(pose_file: Path, *, frames: int, seed: int) -> dict[str, float]:
     poses = kitti.read_poses(pose_file)[:frames]
     labels = geometry.relative_6dof(poses)
     with tempfile.TemporaryDirectory() as tmp:
-        synthetic.synthesize(tmp, ["00"], frames=None, seed=seed, poses=poses, progress=False)
+        dataset.synthesize(tmp, ["00"], frames=None, seed=seed, poses=poses, progress=False)
         seq = kitti.open_sequence(tmp, "00")
         images = [kitti.read_image(p) for p in seq.images]
     out: dict[str, float] = {"frames": float(len(poses)), "max_abs_heading_change_rad": float(np.abs(labels[:, 4]).max())}

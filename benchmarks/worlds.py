@@ -1,8 +1,8 @@
 """The world families side by side: a gallery of frames and flows, and what each costs to render.
 
-For each family of :data:`vocal_jax.data.worlds.FAMILIES`, a drive of the ``kitti`` motion
+For each family of :data:`vocal_jax.synth.worlds.FAMILIES`, a drive of the ``kitti`` motion
 prior through a world of that family (seed ``--seed``), drawn by the code ``vocal-jax synth``
-runs (:class:`vocal_jax.data.synthetic.Frames`: static world, traffic layer, the family's
+runs (:class:`vocal_jax.synth.dataset.Frames`: static world, traffic layer, the family's
 camera). Written:
 
 - ``--gallery``: one row per family, the frame (moving cars tinted red) beside the magnitude
@@ -30,10 +30,10 @@ import numpy as np  # noqa: E402
 
 from benchmarks import harness  # noqa: E402
 from vocal_jax.config import parse_size  # noqa: E402
-from vocal_jax.data import synthetic  # noqa: E402
-from vocal_jax.data.paths import DRIVES, car_path  # noqa: E402
-from vocal_jax.data.scene import build_world  # noqa: E402
-from vocal_jax.data.worlds import FAMILIES  # noqa: E402
+from vocal_jax.synth import dataset  # noqa: E402
+from vocal_jax.synth.paths import DRIVES, car_path  # noqa: E402
+from vocal_jax.synth.scene import build_world  # noqa: E402
+from vocal_jax.synth.worlds import FAMILIES  # noqa: E402
 from vocal_jax.flow import farneback  # noqa: E402
 
 TILE_WIDTH = 620
@@ -49,13 +49,13 @@ def main() -> None:
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args()
     cv2.setNumThreads(1)
-    k = synthetic.kitti_intrinsics(args.size)
+    k = dataset.kitti_intrinsics(args.size)
     rows, figures = [], {}
     for name, fam in FAMILIES.items():
-        seed = synthetic.sequence_seed(args.seed, name)
+        seed = dataset.sequence_seed(args.seed, name)
         poses = car_path(40 + args.frames + 2, seed=seed, prior=DRIVES["kitti"])
         world = build_world(poses, seed=seed, family=fam)
-        draw = synthetic.Frames(world, poses, k, args.size, family=fam, effects=fam.camera, seed=seed)
+        draw = dataset.Frames(world, poses, k, args.size, family=fam, effects=fam.camera, seed=seed)
         times, shots = [], []
         for i in range(40, 40 + args.frames + 1):
             t0 = time.perf_counter()

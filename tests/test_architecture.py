@@ -118,7 +118,8 @@ def test_the_import_graph_has_no_cycles():
 
 def test_no_module_imports_a_higher_layer():
     layers, before = _doc_layers()
-    layers.setdefault("vocal_jax.data", layers["vocal_jax"])  # the data package's __init__: a docstring only
+    for package in ("vocal_jax.data", "vocal_jax.synth"):  # the packages' __init__: a docstring only
+        layers.setdefault(package, layers["vocal_jax"])
     graph = _graph()
     missing = sorted(set(graph) - set(layers))
     assert not missing, f"docs/architecture.md's layering does not place {missing}"

@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 
 from vocal_jax import baselines, geometry
-from vocal_jax.data import kitti, synthetic
-from vocal_jax.data.paths import car_path
+from vocal_jax.data import kitti
+from vocal_jax.synth import dataset
+from vocal_jax.synth.paths import car_path
 
 
 def test_constant_motion_chains_the_mean_exactly():
@@ -36,7 +37,7 @@ def drive(tmp_path_factory) -> kitti.KittiSequence:
     poses = geometry.invert_se3(drive[start]) @ drive[start : start + window + 1]
     assert np.abs(geometry.relative_6dof(poses)[:, 4]).max() > 0.02  # it turns
     root = tmp_path_factory.mktemp("drive")
-    synthetic.synthesize(root, ["00"], frames=None, seed=3, poses=poses, progress=False)
+    dataset.synthesize(root, ["00"], frames=None, seed=3, poses=poses, progress=False)
     return kitti.open_sequence(root, "00")
 
 

@@ -7,15 +7,16 @@ import numpy as np
 import pytest
 
 from vocal_jax import geometry
-from vocal_jax.data import camera, kitti, scene, synthetic
-from vocal_jax.data.render import render
+from vocal_jax.data import kitti
+from vocal_jax.synth import camera, scene, dataset
+from vocal_jax.synth.render import render
 from vocal_jax.flow import farneback
 
 SIZE = (320, 120)
 
 
 def _frames(root, **effects):
-    synthetic.synthesize(root, ["00"], frames=6, seed=3, size=SIZE, progress=False, effects=camera.CameraEffects(**effects))
+    dataset.synthesize(root, ["00"], frames=6, seed=3, size=SIZE, progress=False, effects=camera.CameraEffects(**effects))
     seq = kitti.open_sequence(root, "00")
     return np.stack([kitti.read_image(p) for p in seq.images]).astype(np.float64), seq.poses
 
@@ -50,7 +51,7 @@ def test_exposure_walks_the_gain_under_auto_exposure_and_noise_has_its_sigma(tmp
     assert np.log(g).std() == pytest.approx(0.05 / np.sqrt(1 - rho**2), rel=0.25)
     plain, _ = _frames(tmp_path / "a")
     bright, _ = _frames(tmp_path / "b", exposure=0.1)
-    expected = camera.gains(camera.CameraEffects(exposure=0.1), 6, np.random.default_rng([synthetic.sequence_seed(3, "00"), synthetic.EFFECTS_STREAM]))
+    expected = camera.gains(camera.CameraEffects(exposure=0.1), 6, np.random.default_rng([dataset.sequence_seed(3, "00"), dataset.EFFECTS_STREAM]))
     unclipped = (plain > 10) & (plain < 100)
     measured = [np.median((bright[k] / plain[k])[unclipped[k]]) for k in range(6)]
     np.testing.assert_allclose(measured, expected, rtol=0.02)
@@ -67,7 +68,7 @@ def test_a_gain_change_between_frames_moves_farneback_error_as_brightness_consta
     5 / 15 / 40 / 100 %."""
     rel = np.tile([0.0, 0.0, 0.6, 0.0, 0.01, 0.0], (30, 1))
     poses = geometry.chain(geometry.se3_from_6dof(rel))
-    k = synthetic.kitti_intrinsics((620, 188))
+    k = dataset.kitti_intrinsics((620, 188))
     world = scene.build_world(poses, seed=13)
     (img0, d0), (img1, _) = render(world, poses[15], k, (620, 188)), render(world, poses[16], k, (620, 188))
     h, w = d0.shape
@@ -123,11 +124,11 @@ def test_motion_blur_smears_where_the_image_moves_fast() -> None:
     Seen: mean |change| 0.13 grey levels where the flow is under 1 px, 4.6 where it is 15–60 px."""
     rel = np.tile([0.0, 0.0, 1.5, 0.0, 0.0, 0.0], (20, 1))
     poses = geometry.chain(geometry.se3_from_6dof(rel))
-    k = synthetic.kitti_intrinsics(SIZE)
+    k = dataset.kitti_intrinsics(SIZE)
     world = scene.build_world(poses, seed=5)
     fam = scene.FAMILIES["street"]
-    sharp = synthetic.Frames(world, poses, k, SIZE, family=fam, effects=camera.CameraEffects(), seed=5)
-    blurred = synthetic.Frames(world, poses, k, SIZE, family=fam, effects=camera.CameraEffects(shutter=0.02), seed=5)
+    sharp = dataset.Frames(world, poses, k, SIZE, family=fam, effects=camera.CameraEffects(), seed=5)
+    blurred = dataset.Frames(world, poses, k, SIZE, family=fam, effects=camera.CameraEffects(shutter=0.02), seed=5)
     (a, depth, _), (b, _, _) = sharp(10), blurred(10)
     flow = np.linalg.norm(_true_flow(depth, poses[10], poses[11], k), axis=-1)
     change = np.abs(a.astype(float) - b.astype(float))
@@ -143,7 +144,7 @@ def test_lens_distortion_is_rectified_away_leaving_only_resampling() -> None:
     levels; Farneback's median end-point error 0.191 px on pinhole frames, 0.201 px through the lens."""
     rel = np.tile([0.0, 0.0, 0.6, 0.0, 0.01, 0.0], (30, 1))
     poses = geometry.chain(geometry.se3_from_6dof(rel))
-    k = synthetic.kitti_intrinsics((620, 188))
+    k = dataset.kitti_intrinsics((620, 188))
     world = scene.build_world(poses, seed=13)
     (img0, d0), (img1, _) = render(world, poses[15], k, (620, 188)), render(world, poses[16], k, (620, 188))
     maps = camera.lens_maps(k, (-0.25, 0.08), (620, 188))

@@ -32,7 +32,8 @@ def test_bad_config_messages(overrides, message):
     with pytest.raises(config_lib.ConfigError, match=message):
         cfg = config_lib.load_config("synthetic")
         config_lib.apply_overrides(cfg, overrides)
-        config_lib.validate(cfg, device_count=2)
+        config_lib.validate(cfg)
+        config_lib.check_devices(cfg, device_count=2)
 
 
 def test_overrides_parse_literals_sequences_and_text():
@@ -72,14 +73,14 @@ def test_built_in_configs_and_their_runlocal_variants():
     synthetic = config_lib.load_config(None)  # the default
     assert synthetic.data.synthetic.enabled and synthetic.data.synthetic.name == "synthetic-v2"
     # Trained on street, downtown and suburb; tested on two of those and on two families never seen.
-    from vocal_jax.data.worlds import parse_worlds
+    from vocal_jax.synth.worlds import parse_worlds
 
     worlds = parse_worlds(synthetic.data.synthetic.worlds, ())
     seen = {worlds[n] for n in synthetic.data.train_sequences}
     assert seen == {"street", "downtown", "suburb"}
     assert {worlds[n] in seen for n in synthetic.data.test_sequences} == {True, False}
     with pytest.raises(config_lib.ConfigError, match="data.synthetic.drives must be 'random' or 'kitti'"):
-        config_lib.validate(config_lib.apply_overrides(config_lib.load_config(None), ["data.synthetic.drives=fast"]), device_count=1)
+        config_lib.validate(config_lib.apply_overrides(config_lib.load_config(None), ["data.synthetic.drives=fast"]))
     for name in ("synthetic", "kitti"):
         full, small = config_lib.load_config(name), config_lib.load_config(f"{name}:runlocal")
         assert small.train.steps < full.train.steps and small.model.input_size < full.model.input_size

@@ -10,7 +10,8 @@ import pytest
 
 from vocal_jax import DOF_NAMES, baselines, cli, geometry, metrics
 from vocal_jax import config as config_lib
-from vocal_jax.data import kitti, synthetic
+from vocal_jax.data import kitti
+from vocal_jax.synth import dataset
 from vocal_jax.evaluate import evaluate_run, score_results
 from vocal_jax.loop import train_and_evaluate
 
@@ -31,7 +32,7 @@ def trained(tmp_path_factory):
     base = tmp_path_factory.mktemp("eval")
     root = base / "data"
     # 02, the test sequence, is of a world family the run never trains on.
-    synthetic.synthesize(root, ["00", "01", "02"], frames=150, seed=5, size=(320, 120), progress=False, worlds={"02": "parking"})
+    dataset.synthesize(root, ["00", "01", "02"], frames=150, seed=5, size=(320, 120), progress=False, worlds={"02": "parking"})
     run = base / "run"
     train_and_evaluate(_config(root, base / "cache"), run, progress=False)
     return root, run
@@ -185,7 +186,7 @@ def test_a_model_that_predicts_the_labels_gives_back_the_ground_truth(trained, t
             flows, _ = cache.load_sequence(config["data"]["cache"], name)
             labels = geometry.relative_6dof(kitti.open_sequence(root, name).poses)
             for f, y in zip(flows, labels):
-                truth[np.asarray(f, np.float16).tobytes()] = (y - run.label_mean) / run.label_std
+                truth[np.asarray(f, np.float16).tobytes()] = (y - run.meta.label_mean) / run.meta.label_std
         assert len(truth) == sum(len(cache.load_sequence(config["data"]["cache"], n)[1]) for n in names), "flows must be distinct"
 
         def predict(variables, x):

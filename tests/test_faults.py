@@ -23,6 +23,7 @@ from tests.conftest import tiny_config as conftest_tiny_config
 from vocal_jax import cli, loop
 from vocal_jax import config as config_lib
 from vocal_jax.data import cache, kitti
+from vocal_jax.synth.dataset import RenderOptions, ensure_rendered
 from vocal_jax.flow import FlowWindow
 from vocal_jax.workdir import RunDirError, RunLock, prepare_run_dir
 
@@ -118,7 +119,7 @@ def test_2_eval_never_writes_over_input_data(tmp_path, capsys):
 
 def test_3_synth_refuses_to_replace_a_sequence(tmp_path, capsys):
     """Fault: `synth --out ROOT` silently replaced an existing sequence (30 frames became 10). Now
-    it is refused unless --overwrite; the project's own cache (ensure_data) still re-renders an
+    it is refused unless --overwrite; the project's own cache (ensure_rendered) still re-renders an
     incomplete synthetic sequence."""
     root = tmp_path / "root"
     synth = ["synth", "--out", str(root), "--size", "96x32", "--no-progress"]
@@ -129,19 +130,19 @@ def test_3_synth_refuses_to_replace_a_sequence(tmp_path, capsys):
     assert len(kitti.open_sequence(root, "00")) == 3
     assert cli.main([*synth, "--frames", "2", "--overwrite"]) == 0
     assert len(kitti.open_sequence(root, "00")) == 2
-    options = cache.SynthOptions(frames=3, size=(96, 32), seed=0)
-    cache.ensure_data(root, tmp_path / "cache", ["00"], synthetic=options, spec=FlowWindow("crop_resize", 32, 32), workers=1, progress=False)
+    options = RenderOptions(frames=3, size=(96, 32), seed=0)
+    ensure_rendered(root, ["00"], options, progress=False)
     assert len(kitti.open_sequence(root, "00")) == 3
     # A render killed before its last frame leaves its record marked incomplete: drawn again.
     record = root / "sequences" / "00" / "world.json"
     made = json.loads(record.read_text())
     assert made["complete"] is True
     record.write_text(json.dumps({**made, "complete": False}))
-    cache.ensure_data(root, tmp_path / "cache", ["00"], synthetic=options, spec=FlowWindow("crop_resize", 32, 32), workers=1, progress=False)
+    ensure_rendered(root, ["00"], options, progress=False)
     assert json.loads(record.read_text())["complete"] is True
     # A sequence of another world family than the config asks is drawn again, in that family.
-    parking = cache.SynthOptions(frames=3, size=(96, 32), seed=0, worlds={"00": "parking"})
-    cache.ensure_data(root, tmp_path / "cache", ["00"], synthetic=parking, spec=FlowWindow("crop_resize", 32, 32), workers=1, progress=False)
+    parking = RenderOptions(frames=3, size=(96, 32), seed=0, worlds={"00": "parking"})
+    ensure_rendered(root, ["00"], parking, progress=False)
     assert json.loads(record.read_text())["family"] == "parking"
 
 

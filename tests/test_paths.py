@@ -1,4 +1,4 @@
-"""Tests of vocal_jax.data.paths: the car-like trajectories and their label statistics."""
+"""Tests of vocal_jax.synth.paths: the car-like trajectories and their label statistics."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from vocal_jax import geometry
-from vocal_jax.data import paths
+from vocal_jax.synth import paths
 
 SEEDS = (0, 1, 2)
 FRAMES = 3000  # 5 minutes of driving: several decks of manoeuvres

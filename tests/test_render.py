@@ -1,4 +1,4 @@
-"""Tests of vocal_jax.data.render: the polygon rasteriser, its z-buffer, clipping and sky."""
+"""Tests of vocal_jax.synth.render: the polygon rasteriser, its z-buffer, clipping and sky."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import pytest
 from scipy import ndimage
 
 from vocal_jax import geometry
-from vocal_jax.data import render
+from vocal_jax.synth import render
 
 K = np.array([[300.0, 0, 160.0], [0, 300.0, 60.0], [0, 0, 1]])
 SIZE = (320, 120)

@@ -1,4 +1,4 @@
-"""Tests of vocal_jax.data.road: pose checks, the levelled frame, the stations and arc lengths."""
+"""Tests of vocal_jax.synth.road: pose checks, the levelled frame, the stations and arc lengths."""
 
 from __future__ import annotations
 
@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from vocal_jax import geometry
-from vocal_jax.data import road, scene
-from vocal_jax.data.paths import car_path
+from vocal_jax.synth import road, scene
+from vocal_jax.synth.paths import car_path
 
 
 def test_check_poses_messages() -> None:

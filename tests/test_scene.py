@@ -1,4 +1,4 @@
-"""Tests of vocal_jax.data.scene: the street world around a path and its clearance guarantee."""
+"""Tests of vocal_jax.synth.scene: the street world around a path and its clearance guarantee."""
 
 from __future__ import annotations
 
@@ -7,9 +7,9 @@ import pytest
 from scipy.spatial import cKDTree
 
 from vocal_jax import geometry
-from vocal_jax.data import scene, synthetic
-from vocal_jax.data.paths import car_path
-from vocal_jax.data.render import render
+from vocal_jax.synth import scene, dataset
+from vocal_jax.synth.paths import car_path
+from vocal_jax.synth.render import render
 
 
 def test_same_seed_same_world() -> None:
@@ -76,7 +76,7 @@ def test_level_ground_under_a_tilted_first_camera() -> None:
     down = poses[:, :3, 1].mean(axis=0)
     np.testing.assert_allclose(world.plane[ground, :3], np.broadcast_to(-down, (ground.sum(), 3)), atol=2e-3)
     # The camera rides CAMERA_HEIGHT above it.
-    k = synthetic.kitti_intrinsics((320, 96))
+    k = dataset.kitti_intrinsics((320, 96))
     _, depth = render(world, poses[10], k, (320, 96))
     v = 95
     assert depth[v, 160] == pytest.approx(scene.CAMERA_HEIGHT * k[1, 1] / (v - k[1, 2]), rel=0.02)
@@ -85,7 +85,7 @@ def test_level_ground_under_a_tilted_first_camera() -> None:
 def test_depth_varies_from_road_to_sky() -> None:
     poses = car_path(200, seed=2)
     world = scene.build_world(poses, seed=2)
-    k = synthetic.kitti_intrinsics()
-    depths = np.concatenate([render(world, poses[i], k, synthetic.KITTI_SIZE)[1].ravel() for i in (0, 60, 120)])
+    k = dataset.kitti_intrinsics()
+    depths = np.concatenate([render(world, poses[i], k, dataset.KITTI_SIZE)[1].ravel() for i in (0, 60, 120)])
     bins = np.histogram(np.where(np.isinf(depths), 1e9, depths), bins=[0, 10, 30, 1e5, np.inf])[0] / depths.size
     assert (bins > 0.05).all(), bins  # near road and objects, facades, far geometry, sky

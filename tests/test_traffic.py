@@ -1,4 +1,4 @@
-"""Tests of vocal_jax.data.traffic: cars that move on their own, measured on rendered frames.
+"""Tests of vocal_jax.synth.traffic: cars that move on their own, measured on rendered frames.
 
 The claim to check is the one that matters for odometry: where a moving car is, the image
 moves as the car's own motion and the camera's say, not as the camera's motion alone.
@@ -12,12 +12,12 @@ import cv2
 import numpy as np
 
 from vocal_jax import geometry
-from vocal_jax.data import synthetic, traffic
-from vocal_jax.data.camera import CameraEffects
-from vocal_jax.data.render import render
-from vocal_jax.data.road import road
-from vocal_jax.data.scene import build_world
-from vocal_jax.data.worlds import Traffic, family
+from vocal_jax.synth import dataset, traffic
+from vocal_jax.synth.camera import CameraEffects
+from vocal_jax.synth.render import render
+from vocal_jax.synth.road import road
+from vocal_jax.synth.scene import build_world
+from vocal_jax.synth.worlds import Traffic, family
 from vocal_jax.flow import farneback
 
 SIZE = (620, 188)
@@ -63,10 +63,10 @@ def test_a_moving_cars_flow_is_its_own_motion_not_the_cameras() -> None:
     (seed 4, 5285 car pixels): median end-point error 0.058 px against the car's own flow, 4.69 px
     against the camera-only flow; 0.27 px on the static pixels."""
     poses = _straight(60)
-    k = synthetic.kitti_intrinsics(SIZE)
+    k = dataset.kitti_intrinsics(SIZE)
     seed = 4
     world = build_world(poses, seed=seed, family=BUSY)
-    frames = synthetic.Frames(world, poses, k, SIZE, family=BUSY, effects=CameraEffects(), seed=seed)
+    frames = dataset.Frames(world, poses, k, SIZE, family=BUSY, effects=CameraEffects(), seed=seed)
     best = max(range(10, 50), key=lambda i: frames.instant(i)[2].mean())  # the frame with the most car in view
     (img0, d0, moving0), (img1, _, _) = frames.instant(best), frames.instant(best + 1)
     flow = farneback(img0, img1)

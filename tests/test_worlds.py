@@ -1,4 +1,4 @@
-"""Tests of vocal_jax.data.worlds and of what each family changes in the worlds it builds."""
+"""Tests of vocal_jax.synth.worlds and of what each family changes in the worlds it builds."""
 
 from __future__ import annotations
 
@@ -7,9 +7,9 @@ import dataclasses
 import numpy as np
 import pytest
 
-from vocal_jax.data import scene, synthetic
-from vocal_jax.data.paths import car_path
-from vocal_jax.data.worlds import FAMILIES, family, parse_worlds
+from vocal_jax.synth import scene, dataset
+from vocal_jax.synth.paths import car_path
+from vocal_jax.synth.worlds import FAMILIES, family, parse_worlds
 
 
 def test_parse_worlds_and_its_messages() -> None:
@@ -59,9 +59,9 @@ def test_sun_shading_follows_lamberts_law() -> None:
 
 
 def test_each_family_renders_and_writes_its_name(tmp_path) -> None:
-    synthetic.synthesize(tmp_path, list(FAMILIES)[:3], frames=2, seed=0, size=(160, 48), progress=False,
+    dataset.synthesize(tmp_path, list(FAMILIES)[:3], frames=2, seed=0, size=(160, 48), progress=False,
                          worlds={n: n for n in list(FAMILIES)[:3]})
     for name in list(FAMILIES)[:3]:
-        assert synthetic.read_world(tmp_path, name)["family"] == name
+        assert dataset.read_world(tmp_path, name)["family"] == name
     with pytest.raises(ValueError, match="unknown world family"):
-        synthetic.synthesize(tmp_path / "x", ["00"], frames=2, seed=0, worlds="mars", progress=False)
+        dataset.synthesize(tmp_path / "x", ["00"], frames=2, seed=0, worlds="mars", progress=False)

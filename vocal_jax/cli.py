@@ -30,7 +30,7 @@ import warnings
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
-from vocal_jax.config import DEFAULT_CONFIG, ConfigError, apply_overrides, load_config, parse_size, resolve_paths
+from vocal_jax.config import DEFAULT_CONFIG, ConfigError, apply_overrides, flow_window, load_config, parse_size, resolve_paths, user_cache, validate
 from vocal_jax.flow import CROP_SIZE, FLOW_MODES
 
 EXIT_USAGE = 2
@@ -64,9 +64,10 @@ def _cluster_options(p: argparse.ArgumentParser) -> None:
 
 
 def load_experiment(config: str | None, overrides: Sequence[str], *extra: str):
-    """Load a config by name or path, apply ``--set`` overrides (then ``extra``), resolve paths."""
+    """Load a config by name or path, apply ``--set`` overrides (then ``extra``), validate it, resolve paths."""
     cfg = load_config(config)
     apply_overrides(cfg, [*overrides, *extra])
+    validate(cfg)
     return resolve_paths(cfg)
 
 
@@ -92,9 +93,9 @@ def _step(text: str) -> str | int:
 
 def _synth(args: argparse.Namespace) -> None:
     from vocal_jax.data import kitti
-    from vocal_jax.data.camera import CameraEffects
-    from vocal_jax.data.synthetic import synthesize
-    from vocal_jax.data.worlds import family
+    from vocal_jax.synth.camera import CameraEffects
+    from vocal_jax.synth.dataset import synthesize
+    from vocal_jax.synth.worlds import family
 
     poses = kitti.read_poses(args.poses) if args.poses else None
     frames = args.frames if args.frames is not None or poses is not None else 200
@@ -122,7 +123,7 @@ def _prepare(args: argparse.Namespace) -> None:
         cfg = load_experiment(args.config, args.overrides)
         if cfg.data.synthetic.enabled and args.data is None:
             args.parser.error("a synthetic config renders its data in `vocal-jax train`; give --data ROOT to prepare rendered sequences")
-        spec = FlowWindow(cfg.data.flow_mode, cfg.data.crop, cfg.model.input_size)
+        spec = flow_window(cfg)
         data, cache_dir = args.data or Path(cfg.data.root).expanduser(), args.cache or Path(cfg.data.cache).expanduser()
         default_names = list(dict.fromkeys([*cfg.data.train_sequences, *cfg.data.val_sequences, *cfg.data.test_sequences]))
         workers = args.workers or cfg.data.prepare_workers
@@ -213,7 +214,7 @@ def _sweep(args: argparse.Namespace) -> None:
 
 
 def _predict(args: argparse.Namespace) -> None:
-    from vocal_jax.data import frames, kitti
+    from vocal_jax.data import footage, kitti
     from vocal_jax.predict import KITTI_TEST_SEQUENCES, load_run, predict_footage, write_submission
     from vocal_jax.workdir import check_output_dir
 
@@ -226,11 +227,11 @@ def _predict(args: argparse.Namespace) -> None:
     # Every source is opened and checked before the model is loaded or any flow computed.
     if args.data:
         names = args.sequences or kitti.list_sequences(args.data)
-        footages = [frames.kitti_footage(args.data, n, fps=args.fps or frames.DEFAULT_FPS) for n in names]
+        footages = [footage.kitti_footage(args.data, n, fps=args.fps or footage.DEFAULT_FPS) for n in names]
     elif args.images:
-        footages = [frames.image_footage(args.images, fps=args.fps or frames.DEFAULT_FPS)]
+        footages = [footage.image_footage(args.images, fps=args.fps or footage.DEFAULT_FPS)]
     else:
-        footages = [frames.video_footage(args.video, every=args.every, fps=args.fps)]
+        footages = [footage.video_footage(args.video, every=args.every, fps=args.fps)]
     check_output_dir(args.out, inputs=[args.data] if args.data else [])  # never over a data root's poses/ or sequences/
     run = load_run(args.run_dir, step=args.step)
     for footage in footages:
@@ -337,8 +338,7 @@ def _enable_compilation_cache() -> None:
     import jax
 
     if not jax.config.jax_compilation_cache_dir:
-        base = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache"))
-        jax.config.update("jax_compilation_cache_dir", str(base / "vocal-jax" / "xla"))
+        jax.config.update("jax_compilation_cache_dir", str(user_cache() / "xla"))
 
 
 def _quiet_libraries() -> None:
@@ -358,11 +358,13 @@ def _expected_errors() -> tuple[type[BaseException], ...]:
     from vocal_jax.data.cache import CacheError
     from vocal_jax.data.kitti import KittiFormatError, OverwriteError
     from vocal_jax.loop import NonFiniteError
+    from vocal_jax.checkpoints import CheckpointError
+    from vocal_jax.flow import WindowError
     from vocal_jax.workdir import RunDirError
 
-    from vocal_jax.data.frames import FootageError
+    from vocal_jax.data.footage import FootageError
 
-    return (ConfigError, KittiFormatError, CacheError, RunDirError, NonFiniteError, FileNotFoundError, FootageError, OverwriteError)
+    return (ConfigError, KittiFormatError, CacheError, RunDirError, CheckpointError, WindowError, NonFiniteError, FileNotFoundError, FootageError, OverwriteError)
 
 
 def _raise_interrupt(signum: int, frame: object) -> None:

@@ -31,7 +31,8 @@ from typing import Any
 import ml_collections
 
 from vocal_jax import paper
-from vocal_jax.flow import FLOW_MODES
+from vocal_jax.flow import FLOW_MODES, FlowWindow
+from vocal_jax.synth.worlds import parse_worlds
 
 DEFAULT_CONFIG = "synthetic"
 DTYPES = ("float32", "bfloat16")
@@ -62,8 +63,8 @@ def base_config() -> ml_collections.ConfigDict:
             prepare_workers=max(1, min(8, os.cpu_count() or 1)),
             loader_workers=4,  # grain worker processes (0: in the training process)
             mirror=0.0,  # probability of a left–right mirrored training pair (docs/conventions.md §9)
-            # worlds: "NN=family" entries (vocal_jax/data/worlds.py; unlisted sequences: "street");
-            # drives: the motion prior, "random" or "kitti" (vocal_jax/data/paths.py).
+            # worlds: "NN=family" entries (vocal_jax/synth/worlds.py; unlisted sequences: "street");
+            # drives: the motion prior, "random" or "kitti" (vocal_jax/synth/paths.py).
             synthetic=ml_collections.ConfigDict(dict(enabled=False, name="", frames=0, size="1241x376", seed=0, worlds=(), drives="random")),
         )
     )
@@ -225,8 +226,12 @@ def _check_types(config: ml_collections.ConfigDict, schema: ml_collections.Confi
             raise ConfigError(f"{name} must be a finite number; got {value}")
 
 
-def validate(config: ml_collections.ConfigDict, *, device_count: int) -> None:
-    """Check values and their consistency; raise :class:`ConfigError` naming the key."""
+def validate(config: ml_collections.ConfigDict) -> None:
+    """Check values and their consistency; raise :class:`ConfigError` naming the key.
+
+    Every command that loads a config calls this before any work (``load_experiment`` in
+    the CLI); what depends on the machine (the device count) is :func:`check_devices`'s.
+    """
     c = config
     _check_types(c, base_config())
     names = list(c.data.train_sequences) + list(c.data.test_sequences) + list(c.data.val_sequences)
@@ -244,6 +249,10 @@ def validate(config: ml_collections.ConfigDict, *, device_count: int) -> None:
         raise ConfigError(f"data.flow_mode must be one of {FLOW_MODES}; got {c.data.flow_mode!r}")
     if c.data.flow_mode == "crop" and c.model.input_size != c.data.crop:
         raise ConfigError(f"model.input_size ({c.model.input_size}) must equal data.crop ({c.data.crop}) when data.flow_mode is 'crop'")
+    try:
+        flow_window(c)
+    except ValueError as e:
+        raise ConfigError(f"data.flow_mode / data.crop / model.input_size: {e}") from None
     if c.model.dtype not in DTYPES:
         raise ConfigError(f"model.dtype must be one of {DTYPES}; got {c.model.dtype!r}")
     for key in ("model.width", "model.input_size", "train.steps", "train.batch_size", "train.checkpoint_every", "train.log_every", "train.eval_every", "eval.batch_size"):
@@ -252,10 +261,6 @@ def validate(config: ml_collections.ConfigDict, *, device_count: int) -> None:
             raise ConfigError(f"{key} must be positive; got {c[section][leaf]}")
     if c.model.input_size < 32:
         raise ConfigError(f"model.input_size must be at least 32 (five stride-2 stages); got {c.model.input_size}")
-    for key in ("train.batch_size", "eval.batch_size"):
-        section, leaf = key.split(".")
-        if c[section][leaf] % device_count:
-            raise ConfigError(f"{key} = {c[section][leaf]} is not divisible by the {device_count} devices")
     if c.train.batch_size < 2:
         raise ConfigError("train.batch_size must be at least 2 (the ranking loss compares samples)")
     if c.train.learning_rate <= 0:
@@ -284,6 +289,10 @@ def validate(config: ml_collections.ConfigDict, *, device_count: int) -> None:
             raise ConfigError(f"data.synthetic.frames must be at least 2; got {c.data.synthetic.frames}")
         if c.data.synthetic.drives not in ("random", "kitti"):
             raise ConfigError(f"data.synthetic.drives must be 'random' or 'kitti'; got {c.data.synthetic.drives!r}")
+        try:  # before any rendering: a misspelt family fails now
+            synthetic_worlds(c)
+        except ValueError as e:
+            raise ConfigError(f"data.synthetic.worlds: {e}") from None
     else:
         if not c.data.root:
             raise ConfigError("data.root is empty: set it to a KITTI odometry root (see bin/prepare_kitti.sh)")
@@ -291,9 +300,34 @@ def validate(config: ml_collections.ConfigDict, *, device_count: int) -> None:
             raise ConfigError(f"data.root {c.data.root!r}: folder not found (expected ROOT/sequences and ROOT/poses)")
 
 
+def check_devices(config: ml_collections.ConfigDict, *, device_count: int) -> None:
+    """Refuse batches that the ``device_count`` devices do not divide (where training starts)."""
+    for key in ("train.batch_size", "eval.batch_size"):
+        section, leaf = key.split(".")
+        if config[section][leaf] % device_count:
+            raise ConfigError(f"{key} = {config[section][leaf]} is not divisible by the {device_count} devices")
+
+
+def flow_window(config: ml_collections.ConfigDict) -> FlowWindow:
+    """The flow window a config trains on (``data.flow_mode``, ``data.crop``, ``model.input_size``)."""
+    return FlowWindow(config.data.flow_mode, config.data.crop, config.model.input_size)
+
+
+def synthetic_worlds(config: ml_collections.ConfigDict) -> dict[str, str]:
+    """``data.synthetic.worlds`` as sequence name → world family, checked against the catalogue."""
+    c = config.data
+    names = tuple(dict.fromkeys([*c.train_sequences, *c.val_sequences, *c.test_sequences]))
+    return parse_worlds(tuple(c.synthetic.worlds), names)
+
+
+def user_cache() -> Path:
+    """The user's cache folder for vocal-jax (``$XDG_CACHE_HOME/vocal-jax``, default ``~/.cache/vocal-jax``)."""
+    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "vocal-jax"
+
+
 def resolve_paths(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
     """Fill empty ``data.root`` / ``data.cache`` for synthetic data with the user cache folder."""
-    base = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "vocal-jax"
+    base = user_cache()
     with config.unlocked():
         if config.data.synthetic.enabled and not config.data.root:
             config.data.root = str(base / config.data.synthetic.name / "data")

@@ -8,7 +8,7 @@ Two modes:
   (``OUT/poses/NN.txt``, ``.tum``, ``_motion.csv``); then the trajectories are scored with the
   devkit's drift, ATE and RPE, beside two baselines, and the features are ranked against the
   ground truth (paper Table 1) along the principal directions the checkpoint stores (fitted on
-  training pairs; older runs: fitted again from the run's own cache).
+  training pairs).
 - ``score_results(RESULTS, GT)``: score any KITTI-format results folder against ground truth.
 
 Both write ``OUT/metrics.json``, ``OUT/report.md`` and ``OUT/figures/*.png``
@@ -24,38 +24,11 @@ import ml_collections
 import numpy as np
 
 from vocal_jax import DOF_NAMES, baselines, metrics, plots, report
-from vocal_jax.data import cache, kitti, pipeline, synthetic
-from vocal_jax.inference import predict_rows
+from vocal_jax.data import cache, kitti, pipeline
+from vocal_jax.synth import dataset
 from vocal_jax.predict import LoadedRun, Trajectory, load_run, predict_trajectory, write_sequence
 from vocal_jax.progress import bar as progress_bar
 from vocal_jax.workdir import check_output_dir
-
-Directions = list[tuple[np.ndarray, np.ndarray]]
-
-
-def ranking_directions(run: LoadedRun, *, fit_pairs: int | None = None, progress: bool = True) -> tuple[Directions | None, str]:
-    """Per head, the (mean, direction) of the features' first principal component (docs/conventions.md §7).
-
-    Stored in the checkpoint at training time; for runs saved before that, fitted again on
-    ``fit_pairs`` (default ``train.pca_fit_pairs``) training pairs of the run's own data.
-
-    Returns:
-      ``(directions or None, a note for the report)``: None when neither is available.
-    """
-    if run.ranking is not None:
-        mean, direction = run.ranking
-        return [(mean[h], direction[h]) for h in range(len(DOF_NAMES))], "fitted on training pairs when the checkpoint was saved (stored in it)"
-    c = run.config
-    root, cache_path, names = Path(c.data.root).expanduser(), Path(c.data.cache).expanduser(), list(c.data.train_sequences)
-    try:
-        cache.prepare(root, cache_path, names, spec=run.window, workers=c.data.prepare_workers, progress=progress)
-    except (kitti.KittiFormatError, cache.CacheError) as e:
-        return None, f"not computed: the checkpoint stores no principal directions and the training data cannot be read ({e})"
-    fit_idx = pipeline.spread_indices(pipeline.sequence_length(cache_path, names), fit_pairs or c.train.pca_fit_pairs)
-    fitted = predict_rows(run.predict, run.variables, run.mesh, pipeline.fixed_batches(cache_path, names, fit_idx, batch_size=run.batch_size))
-    directions = [metrics.fit_principal_direction(fitted["features"][h], fitted["labels"][:, h]) for h in range(len(DOF_NAMES))]
-    return directions, f"fitted now on {len(fit_idx)} training pairs of {cache_path} (the checkpoint stores none)"
-
 
 def _score(gt: np.ndarray, est: np.ndarray) -> tuple[metrics.SegmentErrors, dict[str, Any]]:
     seg = metrics.segment_errors(gt, est)
@@ -70,7 +43,6 @@ def evaluate_run(
     sequences: list[str] | None = None,
     out: str | Path | None = None,
     step: str | int = "best",
-    fit_pairs: int | None = None,
     classical: bool = True,
     progress: bool = True,
 ) -> dict[str, Any]:
@@ -85,7 +57,6 @@ def evaluate_run(
       sequences: default: the run's test sequences.
       out: output folder (default ``RUN_DIR/eval``).
       step: ``"best"``, ``"latest"`` or a step number.
-      fit_pairs: for runs that store no principal directions (see :func:`ranking_directions`).
       classical: also run the classical VO baseline.
       progress: progress bars.
 
@@ -103,11 +74,10 @@ def evaluate_run(
     names = list(sequences or c.data.test_sequences)
     opened = {name: kitti.open_sequence(root, name) for name in names}  # checked before any work
     cache.prepare(root, cache_path, names, spec=run.window, workers=c.data.prepare_workers, progress=progress)
-    directions, ranking_note = ranking_directions(run, fit_pairs=fit_pairs, progress=progress)
+    meta = run.meta
+    directions = [(meta.ranking_mean[h], meta.ranking_direction[h]) for h in range(len(DOF_NAMES))]
 
-    results: dict[str, Any] = {"checkpoint": {"run": str(run_dir), "step": run.step}, "kitti": {}, "ate": {}, "rpe": {}}
-    if directions is not None:
-        results["ranking"] = {}
+    results: dict[str, Any] = {"checkpoint": {"run": str(run_dir), "step": run.step}, "kitti": {}, "ate": {}, "rpe": {}, "ranking": {}}
     methods: dict[str, dict[str, Any]] = {m: {"kitti": {}, "ate": {}} for m in (("classical", "constant_mean") if classical else ("constant_mean",))}
     segments: dict[str, list] = {"vocal": [], **{m: [] for m in methods}}
     for name in progress_bar(names, desc="eval", unit="seq", enabled=progress):
@@ -123,10 +93,9 @@ def evaluate_run(
             target["kitti"][name], target["ate"][name] = scores["kitti"], scores["ate"]
         results["rpe"][name] = metrics.relative_pose_error(seq.poses, trajectory.poses)
         rows = trajectory.rows
-        if directions is not None:
-            results["ranking"][name] = {
-                dof: metrics.rank_correlations(rows["features"][h], rows["labels"][:, h], *directions[h]) for h, dof in enumerate(DOF_NAMES)
-            }
+        results["ranking"][name] = {
+            dof: metrics.rank_correlations(rows["features"][h], rows["labels"][:, h], *directions[h]) for h, dof in enumerate(DOF_NAMES)
+        }
         _figures(out / "figures", name, seq.poses, estimates, trajectory)
     results["kitti"]["all"] = metrics.drift_summary(segments["vocal"])
     for method in methods:
@@ -141,7 +110,7 @@ def evaluate_run(
     notes = [f"Checkpoint: step {run.step} of {run_dir} ({'lowest validation loss' if step == 'best' else step}).", f"Sequences from {root}."]
     if set(c.data.val_sequences) & set(names):
         notes.append(f"The checkpoint was selected on validation sequences {', '.join(c.data.val_sequences)}, which are also test sequences here.")
-    notes.append(f"Feature-ranking principal directions: {ranking_note}.")
+    notes.append(f"Feature-ranking principal directions: fitted on {meta.ranking_pairs} training pairs when the checkpoint was saved (stored in it).")
     report.write(out, results, notes=notes)
     return results
 
@@ -156,8 +125,8 @@ def world_groups(c: ml_collections.ConfigDict, own_root: Path, root: Path, names
       ``{"families": {seq: family}, "train_families": [...], "in_family": {method: summary},
       "out_of_family": {...}}`` with :func:`vocal_jax.metrics.drift_summary` summaries.
     """
-    test = {n: (synthetic.read_world(root, n) or {}).get("family") for n in names}
-    train = sorted({(synthetic.read_world(own_root, n) or {}).get("family") for n in c.data.train_sequences} - {None})
+    test = {n: (dataset.read_world(root, n) or {}).get("family") for n in names}
+    train = sorted({(dataset.read_world(own_root, n) or {}).get("family") for n in c.data.train_sequences} - {None})
     if not train or None in test.values():
         return None
     groups: dict[str, Any] = {"families": test, "train_families": train}
@@ -171,7 +140,7 @@ def world_groups(c: ml_collections.ConfigDict, own_root: Path, root: Path, names
 
 def _baselines(run: LoadedRun, seq: kitti.KittiSequence, trajectory: Trajectory, methods: dict, *, classical: bool) -> dict[str, np.ndarray]:
     """VOCAL's poses beside the constant-mean-motion and (optionally) classical-VO baselines."""
-    estimates = {"vocal": trajectory.poses, "constant_mean": baselines.constant_motion(run.label_mean, len(seq) - 1)}
+    estimates = {"vocal": trajectory.poses, "constant_mean": baselines.constant_motion(run.meta.label_mean, len(seq) - 1)}
     if classical:
         frames = (kitti.read_image(p) for p in seq.images)
         estimates["classical"], info = baselines.classical_vo(frames, seq.intrinsics, seq.poses)

@@ -60,6 +60,26 @@ class FlowWindow:
         if self.crop <= 0 or self.size <= 0:
             raise ValueError(f"crop and size must be positive; got crop={self.crop}, size={self.size}")
 
+    def check_frames(self, size: tuple[int, int], where: str, *, hint: str | None = None) -> None:
+        """Refuse frames of ``size`` (width, height) that the centre window does not fit in.
+
+        Args:
+          size: (width, height) of the frames.
+          where: what holds them, for the message (a file, a footage source or a setting).
+          hint: what to do about it (default: choose a smaller crop or the resize mode).
+
+        Raises:
+          WindowError: naming ``where``, the frame size and the window.
+        """
+        width, height = size
+        if self.mode != "resize" and (self.crop > width or self.crop > height):
+            hint = hint or f"data.crop / --crop: choose a crop of at most {min(width, height)}, or the resize mode"
+            raise WindowError(f"{where}: frames are {width}×{height}, smaller than the {self.crop}×{self.crop} flow window ({hint})")
+
+
+class WindowError(ValueError):
+    """Frames smaller than the flow window they must be cut from."""
+
 
 def farneback(prev: np.ndarray, nxt: np.ndarray, params: FarnebackParams = FarnebackParams()) -> np.ndarray:
     """Dense Farneback flow from frame ``prev`` to frame ``nxt``.

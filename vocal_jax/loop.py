@@ -7,7 +7,6 @@ function of :mod:`vocal_jax.train`; the run folder is :mod:`vocal_jax.workdir`.
 
 from __future__ import annotations
 
-import json
 import math
 from collections.abc import Callable
 from functools import partial
@@ -23,18 +22,18 @@ import orbax.checkpoint as ocp
 from jax.sharding import Mesh
 
 from vocal_jax import DOF_NAMES, lowering, metrics
-from vocal_jax.config import ConfigError, parse_size, to_json, validate
-from vocal_jax.data import cache, pipeline
-from vocal_jax.data.worlds import parse_worlds
+from vocal_jax.config import ConfigError, check_devices, flow_window, parse_size, synthetic_worlds, to_json, validate
+from vocal_jax.data import cache, kitti, pipeline
 from vocal_jax.flow import FlowWindow
 from vocal_jax.inference import Predict, make_predict, predict_rows, to_metric
 from vocal_jax.parallel import global_batch, make_mesh, sync_processes
 from vocal_jax.progress import bar as progress_bar
 from vocal_jax.state import build_model, create_train_state
+from vocal_jax.synth.dataset import RenderOptions, ensure_rendered
 from vocal_jax.train import head_losses, make_train_step
-from vocal_jax.workdir import (
-    BEST_METRIC, MetricsLog, RunLock, abstract_like, check_run_dir, finish, make_manager, prepare_run_dir, restore_latest_intact, save,
-)
+from vocal_jax.workers import WorkerPool
+from vocal_jax.checkpoints import BEST_METRIC, Meta, abstract_like, finish, make_manager, restore_latest_intact, save
+from vocal_jax.workdir import MetricsLog, RunLock, check_run_dir, prepare_run_dir
 
 
 class NonFiniteError(FloatingPointError):
@@ -154,7 +153,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | Path, *
       NonFiniteError: a non-finite loss or gradient (naming the step and the head).
     """
     mesh = make_mesh()
-    validate(config, device_count=mesh.size)
+    validate(config)
+    check_devices(config, device_count=mesh.size)
     workdir = Path(workdir)
     if jax.process_index() != 0:
         return _train(config, workdir, mesh, restart=restart, progress=progress)
@@ -167,6 +167,27 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | Path, *
             raise ConfigError(f"{key} {value!r}: is a file, not a folder")
     with RunLock(workdir):
         return _train(config, workdir, mesh, restart=restart, progress=progress)
+
+
+def render_options(config: ml_collections.ConfigDict) -> RenderOptions | None:
+    """How ``data.synthetic`` draws the config's sequences, or None for real data."""
+    synth = config.data.synthetic
+    if not synth.enabled:
+        return None
+    return RenderOptions(synth.frames, parse_size(synth.size), synth.seed, synthetic_worlds(config), str(synth.drives))
+
+
+def prepare_data(
+    root: Path, cache_dir: Path, names: tuple[str, ...], *, synthetic: RenderOptions | None, spec: FlowWindow, workers: int, progress: bool
+) -> None:
+    """Render the synthetic sequences that are missing or drawn otherwise (when asked), then
+    bring their flow cache up to date, on one pool of worker processes."""
+    if synthetic is not None:
+        spec.check_frames(synthetic.size, "data.synthetic.size")  # before an hour of rendering
+    with WorkerPool(workers) as pool:
+        if synthetic is not None:
+            ensure_rendered(root, names, synthetic, workers=pool, progress=progress)
+        cache.prepare(root, cache_dir, names, spec=spec, workers=pool, progress=progress)
 
 
 def _check_batch(cache_dir: Path, names: tuple[str, ...], fraction: float, batch_size: int) -> None:
@@ -186,16 +207,9 @@ def _train(config: ml_collections.ConfigDict, workdir: Path, mesh: Mesh, *, rest
     root, cache_dir = Path(config.data.root).expanduser(), Path(config.data.cache).expanduser()
     train_names, val_names = tuple(config.data.train_sequences), tuple(config.data.val_sequences)
     fraction = float(config.data.train_fraction)
-    spec = FlowWindow(config.data.flow_mode, config.data.crop, config.model.input_size)
-    synth = config.data.synthetic
+    spec = flow_window(config)
     all_names = tuple(dict.fromkeys(train_names + val_names + tuple(config.data.test_sequences)))
-    synthetic = None
-    if synth.enabled:
-        try:  # before any rendering: a misspelt family fails now
-            worlds = parse_worlds(tuple(synth.worlds), all_names)
-        except ValueError as e:
-            raise ConfigError(f"data.synthetic.worlds: {e}") from None
-        synthetic = cache.SynthOptions(synth.frames, parse_size(synth.size), synth.seed, worlds, str(synth.drives))
+    synthetic = render_options(config)
     steps, batch_size, log_every = config.train.steps, config.train.batch_size, config.train.log_every
     checkpoint_every, eval_every = config.train.checkpoint_every, config.train.eval_every
     temperature, weight, sigma = config.loss.temperature, config.loss.weight, config.loss.augment_sigma
@@ -205,7 +219,7 @@ def _train(config: ml_collections.ConfigDict, workdir: Path, mesh: Mesh, *, rest
     config_json = to_json(config)
 
     if primary:
-        cache.ensure_data(root, cache_dir, all_names, synthetic=synthetic, spec=spec, workers=config.data.prepare_workers, progress=progress)
+        prepare_data(root, cache_dir, all_names, synthetic=synthetic, spec=spec, workers=config.data.prepare_workers, progress=progress)
         _check_batch(cache_dir, train_names, fraction, batch_size)
         resume = prepare_run_dir(workdir, config_json, restart=restart)
     sync_processes("data")
@@ -226,7 +240,7 @@ def _train(config: ml_collections.ConfigDict, workdir: Path, mesh: Mesh, *, rest
         start, state, loader_state, _ = restored
         iterator.set_state(loader_state)
     log = MetricsLog(workdir, enabled=primary, start=start)
-    meta = {"label_mean": label_mean.tolist(), "label_std": label_std.tolist(), "config": json.loads(config_json), "dof": list(DOF_NAMES)}
+    frame_size = kitti.read_image(kitti.list_images(root / "sequences" / kitti.split_skip(train_names[0])[0] / "image_0")[0]).shape[::-1]
     step_fn = make_train_step(mesh, model, tx, kernels=kernels, temperature=temperature, weight=weight, sigma=sigma)
     predict = make_predict(mesh, model, kernels=kernels)
     fit_idx = pipeline.spread_indices(pipeline.sequence_length(cache_dir, train_names), fit_pairs)
@@ -259,9 +273,9 @@ def _train(config: ml_collections.ConfigDict, workdir: Path, mesh: Mesh, *, rest
                         temperature=temperature, weight=weight, sigma=sigma, seed=seed,
                     )
                     pending.last.update(log.validation(done, scores))
-                ranking_meta = {"mean": ranking[0].tolist(), "direction": ranking[1].tolist(), "pairs": int(len(fit_idx))}
-                save(manager, done, state, loader=iterator.get_state(), meta={**meta, "step": done, "ranking": ranking_meta},
-                     metrics={BEST_METRIC: scores["val_loss"]} if scores else None)
+                meta = Meta(step=done, label_mean=label_mean, label_std=label_std, ranking_mean=ranking[0], ranking_direction=ranking[1],
+                            ranking_pairs=len(fit_idx), frame_size=frame_size)
+                save(manager, done, state, loader=iterator.get_state(), meta=meta, metrics={BEST_METRIC: scores["val_loss"]} if scores else None)
                 log.plot()
         pending.settle()
         failed = False

@@ -4,7 +4,7 @@ The one prediction path of the project: flow windows → fixed-size batches on a
 the six heads → metres and radians (the training split's label statistics) → relative poses
 chained from the identity. ``vocal-jax eval`` takes its flows from the cache and scores the
 result (:mod:`vocal_jax.evaluate`); ``vocal-jax predict`` streams them from a KITTI sequence
-(no poses needed), an image folder or a video (:mod:`vocal_jax.data.frames`) and writes, per
+(no poses needed), an image folder or a video (:mod:`vocal_jax.data.footage`) and writes, per
 sequence, into ``OUT``:
 
 - ``NN.txt``: KITTI poses, 12 numbers a line (row-major top 3×4 of T_w←c), the first the
@@ -36,8 +36,8 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from vocal_jax import DOF_NAMES, geometry, lowering, plots
-from vocal_jax.config import parse_size
-from vocal_jax.data import frames as footage_lib
+from vocal_jax.config import flow_window
+from vocal_jax.data import footage as footage_lib
 from vocal_jax.data import kitti
 from vocal_jax.data.pipeline import Batch
 from vocal_jax.flow import FlowWindow
@@ -45,7 +45,7 @@ from vocal_jax.inference import Predict, make_predict, predict_rows, to_metric
 from vocal_jax.parallel import make_mesh
 from vocal_jax.progress import bar as progress_bar
 from vocal_jax.state import abstract_train_state, build_model
-from vocal_jax.workdir import choose_step, make_manager, restore
+from vocal_jax.checkpoints import Meta, choose_step, make_manager, restore
 
 KITTI_TEST_SEQUENCES = tuple(f"{i:02d}" for i in range(11, 22))
 """The sequences the KITTI odometry server scores (no public ground truth)."""
@@ -57,31 +57,28 @@ class LoadedRun:
 
     Attributes:
       config: the run's resolved config (``RUN/config.json``).
-      step: the restored checkpoint's step.
+      meta: the restored checkpoint's record (step, label statistics, the ranking's principal
+        directions, the training frame size: :class:`vocal_jax.checkpoints.Meta`).
       variables: stacked ``{"params", "batch_stats"}``.
-      label_mean: (6,) the training split's label mean (docs/conventions.md §5).
-      label_std: (6,) its standard deviation.
-      ranking: ``(mean (6, D), direction (6, D))`` of the features' first principal
-        components, fitted on training pairs when the checkpoint was saved, or None (runs
-        saved before they were stored).
       predict: the jitted prediction program.
       mesh: the device mesh it runs on.
     """
 
     config: ml_collections.ConfigDict
-    step: int
+    meta: Meta
     variables: dict[str, Any]
-    label_mean: np.ndarray
-    label_std: np.ndarray
-    ranking: tuple[np.ndarray, np.ndarray] | None
     predict: Predict
     mesh: Any
 
     @property
+    def step(self) -> int:
+        """The restored checkpoint's step."""
+        return self.meta.step
+
+    @property
     def window(self) -> FlowWindow:
         """The flow window the model was trained on."""
-        c = self.config
-        return FlowWindow(c.data.flow_mode, c.data.crop, c.model.input_size)
+        return flow_window(self.config)
 
     @property
     def batch_size(self) -> int:
@@ -107,17 +104,8 @@ def load_run(run_dir: str | Path, *, step: str | int = "best") -> LoadedRun:
     model, _, tx = build_model(config, kernels)
     abstract = abstract_train_state(model, tx, input_size=config.model.input_size, mesh=mesh)
     state, _, meta = restore(manager, chosen, abstract)
-    ranking = meta.get("ranking")
-    return LoadedRun(
-        config=config,
-        step=chosen,
-        variables={"params": state.params, "batch_stats": state.batch_stats},
-        label_mean=np.asarray(meta["label_mean"]),
-        label_std=np.asarray(meta["label_std"]),
-        ranking=(np.asarray(ranking["mean"]), np.asarray(ranking["direction"])) if ranking else None,
-        predict=make_predict(mesh, model, kernels=kernels),
-        mesh=mesh,
-    )
+    variables = {"params": state.params, "batch_stats": state.batch_stats}
+    return LoadedRun(config=config, meta=meta, variables=variables, predict=make_predict(mesh, model, kernels=kernels), mesh=mesh)
 
 
 def flow_batches(flows: Iterable[np.ndarray], batch_size: int) -> Iterator[tuple[Batch, int]]:
@@ -160,7 +148,7 @@ def predict_trajectory(run: LoadedRun, batches: Iterable[tuple[Batch, int]], *, 
     rows = predict_rows(run.predict, run.variables, run.mesh, batches, keep_features=keep_features)
     if "predictions" not in rows:
         raise footage_lib.FootageError("no frame pairs to predict")
-    motion = to_metric(rows["predictions"], run.label_mean, run.label_std)
+    motion = to_metric(rows["predictions"], run.meta.label_mean, run.meta.label_std)
     return Trajectory(motion=motion, poses=geometry.chain(geometry.se3_from_6dof(motion)), rows=rows)
 
 
@@ -216,30 +204,12 @@ def write_submission(out: Path, names: list[str]) -> Path:
 # The command.
 
 
-def training_frame_size(config: ml_collections.ConfigDict) -> tuple[int, int] | None:
-    """(width, height) of the frames the run was trained on, where it can be known."""
-    if config.data.synthetic.enabled:
-        return parse_size(str(config.data.synthetic.size))
-    for name in config.data.train_sequences:
-        try:
-            images = kitti.list_images(Path(config.data.root).expanduser() / "sequences" / name / "image_0")
-            return footage_lib.image_size(images[0])
-        except (kitti.KittiFormatError, footage_lib.FootageError):
-            continue
-    return None
-
-
 def check_frames(run: LoadedRun, footage: footage_lib.Footage, resize: tuple[int, int] | None) -> str | None:
     """Refuse frames the window cannot be cut from; a one-line note when their size is not the training size."""
     width, height = resize or footage.size
-    window = run.window
-    if window.mode != "resize" and (width < window.crop or height < window.crop):
-        raise footage_lib.FootageError(
-            f"{footage.source}: frames of {width}×{height} are smaller than the model's {window.crop}×{window.crop} flow window"
-            " (use --resize WxH to bring them to the training size)"
-        )
-    trained = training_frame_size(run.config)
-    if trained and trained != (width, height) and resize is None:
+    trained = run.meta.frame_size
+    run.window.check_frames((width, height), str(footage.source), hint=f"the model's; --resize {trained[0]}x{trained[1]} brings them to the training size")
+    if trained != (width, height) and resize is None:
         return (
             f"{footage.source}: frames are {width}×{height}, the model was trained on {trained[0]}×{trained[1]} "
             f"(flow is in source pixels; --resize {trained[0]}x{trained[1]} brings them to the training size)"

@@ -1,25 +1,15 @@
-"""The run folder: its config, orbax checkpoints, metric log and training curves.
+"""The run folder: who writes it, what it belongs to, and where commands may write.
 
-``RUN_DIR/config.json``: the resolved config (a run folder belongs to one config);
-``RUN_DIR/metrics.jsonl``: one JSON object per logged step (training) or validation;
-``RUN_DIR/curves.png``: the training curves, redrawn at every checkpoint;
-``RUN_DIR/checkpoints/<step>/``: orbax checkpoints, each holding
-
-- ``state``: parameters, batch statistics, optimizer state, step, PRNG key (a pytree);
-- ``loader``: the grain iterator state (JSON), so a resumed run reads the very next batch;
-- ``meta``: label statistics, the config, the step (JSON).
-
-Saves are asynchronous and atomic (orbax writes to a temporary folder and renames it when
-complete), so a crash never leaves a half checkpoint that looks finished. The last N and the
-best by validation loss are kept.
+``RUN_DIR/config.json``: the resolved config (a run folder belongs to one config: another is
+refused, naming the changed keys, unless ``--restart``); ``RUN_DIR/metrics.jsonl``: one JSON
+object per logged step (training) or validation; ``RUN_DIR/curves.png``: the training curves,
+redrawn at every checkpoint; ``RUN_DIR/checkpoints/``: :mod:`vocal_jax.checkpoints`'.
 
 ``RUN_DIR/.lock`` is held (``flock``, with the holder's pid in it) by the one ``vocal-jax
 train`` that writes the folder; the OS drops it when that process ends, however it ends.
-Evaluation only reads and takes no lock. A checkpoint that cannot be restored (deleted or
-truncated files) is a :class:`RunDirError` naming the step; a resume falls back to the newest
-step that restores and moves the damaged later ones to ``RUN_DIR/checkpoints-damaged/``.
-Output folders are checked (:func:`check_output_dir`) before any work: never over input data,
-never a file, always writable.
+Evaluation only reads and takes no lock. Output folders are checked
+(:func:`check_output_dir`) before any work: never over input data, never a file, always
+writable.
 """
 
 from __future__ import annotations
@@ -29,22 +19,17 @@ import fcntl
 import json
 import os
 import shutil
-import sys
 import tempfile
-from collections.abc import Callable, Iterable
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
-import jax
 import numpy as np
-import orbax.checkpoint as ocp
 
 from vocal_jax import DOF_NAMES
-from vocal_jax.config import base_config, to_json
+from vocal_jax.checkpoints import DAMAGED_DIR
 
-BEST_METRIC = "val_loss"
 LOCK_FILE = ".lock"
-DAMAGED_DIR = "checkpoints-damaged"
 RUN_FILES = ("checkpoints", DAMAGED_DIR, "metrics.jsonl", "curves.png", "config.json", "eval")
 
 
@@ -123,10 +108,7 @@ def _refuse_other_config(workdir: Path, config_json: str) -> None:
     except (OSError, ValueError) as e:
         raise RunDirError(f"{config_path}: unreadable ({_reason(e)}); use --restart to discard that run, or another --out folder") from None
     new = _flatten(json.loads(config_json))
-    # A key the schema gained since that run, at its default, changes nothing the run did.
-    defaults = _flatten(json.loads(to_json(base_config())))
-    added = {k for k in new.keys() - old.keys() if k in defaults and new[k] == defaults[k]}
-    changed = sorted(k for k in old.keys() | new.keys() if old.get(k) != new.get(k) and k not in added)
+    changed = sorted(k for k in old.keys() | new.keys() if old.get(k) != new.get(k))
     if changed:
         detail = "; ".join(f"{k}: {old.get(k)!r} → {new.get(k)!r}" for k in changed[:8])
         raise RunDirError(
@@ -233,167 +215,6 @@ def prepare_run_dir(workdir: str | Path, config_json: str, *, restart: bool) -> 
     tmp.write_text(config_json)
     tmp.replace(config_path)
     return (workdir / "checkpoints").is_dir() and any(p.name.isdigit() for p in (workdir / "checkpoints").iterdir())
-
-
-def make_manager(workdir: str | Path, *, keep: int, read_only: bool = False) -> ocp.CheckpointManager:
-    """An orbax manager for ``workdir/checkpoints`` keeping the last ``keep`` and the best."""
-    policy = ocp.checkpoint_managers.AnyPreservationPolicy(
-        [
-            ocp.checkpoint_managers.LatestN(n=keep),
-            ocp.checkpoint_managers.BestN(
-                get_metric_fn=lambda m: m[BEST_METRIC], reverse=True, n=1, keep_checkpoints_without_metrics=False
-            ),
-        ]
-    )
-    options = ocp.CheckpointManagerOptions(
-        preservation_policy=None if read_only else policy,
-        best_fn=lambda m: m[BEST_METRIC],
-        best_mode="min",
-        enable_async_checkpointing=not read_only,
-        read_only=read_only,
-        create=not read_only,
-    )
-    return ocp.CheckpointManager(Path(workdir).absolute() / "checkpoints", options=options)
-
-
-def _committed_steps(directory: Path) -> list[int]:
-    """Steps whose checkpoint folder has its final name (orbax renames it on commit)."""
-    return sorted(int(p.name) for p in Path(directory).iterdir() if p.name.isdigit()) if Path(directory).is_dir() else []
-
-
-def _save_failed(manager: ocp.CheckpointManager, step: int | str, e: BaseException) -> RunDirError:
-    with contextlib.suppress(Exception):
-        manager.wait_until_finished()  # an earlier save may still be committing: count it
-    good = [s for s in _committed_steps(manager.directory) if s != step]
-    last = f"step {good[-1]}" if good else "none"
-    return RunDirError(
-        f"{manager.directory}: cannot write checkpoint step {step} ({_reason(e)}); training stopped, the last good checkpoint is {last}"
-    )
-
-
-def save(manager: ocp.CheckpointManager, step: int, state: Any, *, loader: dict, meta: dict, metrics: dict | None = None) -> None:
-    """Start an asynchronous save of step ``step`` (returns once the arrays are copied).
-
-    Raises:
-      RunDirError: the checkpoint folder cannot be written (naming the last good step).
-    """
-    try:
-        manager.save(
-            step,
-            args=ocp.args.Composite(state=ocp.args.StandardSave(state), loader=ocp.args.JsonSave(loader), meta=ocp.args.JsonSave(meta)),
-            metrics=metrics,
-            force=True,
-        )
-    except Exception as e:  # orbax surfaces OS errors as OSError, ValueError or its own types
-        raise _save_failed(manager, step, e) from e
-
-
-def finish(manager: ocp.CheckpointManager, *, quiet: bool = False) -> None:
-    """Wait for the last asynchronous save and close the manager; ``quiet`` swallows errors
-    (set while another error is on its way up, which this one must not hide).
-
-    Raises:
-      RunDirError: the last save failed (naming the last good step), unless ``quiet``.
-    """
-    try:
-        manager.wait_until_finished()
-    except Exception as e:
-        if not quiet:
-            raise _save_failed(manager, manager.latest_step() or "?", e) from e
-    finally:
-        try:
-            manager.close()
-        except Exception:
-            if not quiet:
-                raise
-
-
-def restore(manager: ocp.CheckpointManager, step: int, abstract_state: Any) -> tuple[Any, dict, dict]:
-    """Restore step ``step``: ``(state, loader_state, meta)``; ``abstract_state`` gives shapes and shardings.
-
-    Raises:
-      RunDirError: the step cannot be restored (a deleted or truncated file, another model),
-        naming the step, the reason, and the steps there are.
-    """
-    try:
-        out = manager.restore(
-            step,
-            args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract_state), loader=ocp.args.JsonRestore(), meta=ocp.args.JsonRestore()),
-        )
-    except Exception as e:  # tensorstore, pytree and JSON errors all mean the same: unusable
-        raise RunDirError(
-            f"{Path(manager.directory) / str(step)}: checkpoint step {step} cannot be restored ({_reason(e)}); "
-            f"steps here: {sorted(manager.all_steps())}"
-        ) from e
-    return out["state"], out["loader"], out["meta"]
-
-
-def _warn(message: str) -> None:
-    print(f"vocal-jax: warning: {message}", file=sys.stderr, flush=True)
-
-
-def restore_latest_intact(
-    manager: ocp.CheckpointManager, abstract_state: Any, *, set_aside: bool = True, warn: Callable[[str], None] = _warn,
-) -> tuple[int, Any, dict, dict] | None:
-    """Restore the newest step that restores: ``(step, state, loader_state, meta)``, or None
-    when there are no checkpoints.
-
-    Each newer step that fails is reported through ``warn`` (one line: the step and why) and,
-    with ``set_aside``, moved to ``RUN_DIR/checkpoints-damaged/`` (kept for a post-mortem, and
-    out of the way: the resumed run saves that step again).
-
-    Raises:
-      RunDirError: no step restores (naming each one's reason).
-    """
-    failures: list[tuple[int, RunDirError]] = []
-    for step in sorted(manager.all_steps(), reverse=True):
-        try:
-            state, loader, meta = restore(manager, step, abstract_state)
-        except RunDirError as e:
-            failures.append((step, e))
-            continue
-        for bad, error in failures:
-            where = f"; moved to {_set_aside(Path(manager.directory), bad)}" if set_aside else ""
-            warn(f"checkpoint step {bad} cannot be restored ({_reason(error.__cause__ or error)}){where}; resuming from step {step}")
-        if failures and set_aside:
-            manager.reload()
-        return step, state, loader, meta
-    if failures:
-        detail = "; ".join(f"step {s}: {_reason(e.__cause__ or e)}" for s, e in failures)
-        raise RunDirError(f"{manager.directory}: no checkpoint can be restored ({detail}); use --restart to start over")
-    return None
-
-
-def _set_aside(directory: Path, step: int) -> Path:
-    target = directory.parent / DAMAGED_DIR / str(step)
-    n = 1
-    while target.exists():
-        n += 1
-        target = directory.parent / DAMAGED_DIR / f"{step}-{n}"
-    target.parent.mkdir(parents=True, exist_ok=True)
-    (directory / str(step)).rename(target)
-    return target
-
-
-def choose_step(manager: ocp.CheckpointManager, which: str | int = "best") -> int:
-    """``"best"`` (lowest validation loss; the latest if none was validated), ``"latest"``, or a step."""
-    steps = manager.all_steps()
-    if not steps:
-        raise RunDirError(f"{manager.directory}: no checkpoints")
-    if which == "latest":
-        return max(steps)
-    if which == "best":
-        best = manager.best_step()
-        return max(steps) if best is None else best
-    step = int(which)
-    if step not in steps:
-        raise RunDirError(f"{manager.directory}: no checkpoint of step {step} (have {sorted(steps)})")
-    return step
-
-
-def abstract_like(tree: Any) -> Any:
-    """Shapes, dtypes and shardings of a pytree of arrays (the restore target)."""
-    return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=x.sharding), tree)
 
 
 def _json_value(v: Any) -> Any:

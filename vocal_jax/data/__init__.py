@@ -1,1 +1,1 @@
-"""Data: KITTI-layout I/O, synthetic sequences, the flow cache and the input pipeline."""
+"""The data path: KITTI-layout I/O, the flow cache, the input pipeline, and footage without ground truth."""

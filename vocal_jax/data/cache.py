@@ -14,43 +14,35 @@ SIGKILL) leaves nothing that reads as valid; the next run keeps the finished chu
 key and computes the rest. A changed Farneback parameter, window, or source file (size or
 mtime of any image, the poses or the calibration) changes the key and forces a recompute.
 
-Flow workers are separate processes that exit when their parent dies (even by kill -9) and
-ignore Ctrl-C, which the parent turns into stopping them all (:func:`_run_jobs`).
+The flow is computed on :mod:`vocal_jax.workers` processes, which exit with their parent.
 """
 
 from __future__ import annotations
 
-import concurrent.futures as cf
+import contextlib
 import dataclasses
 import hashlib
 import json
-import multiprocessing
 import os
 import shutil
 import sys
-import signal
-import threading
-import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Sequence
 from functools import partial
 from pathlib import Path
-from typing import Any
 
-import cv2
 import numpy as np
 
 from vocal_jax import geometry
 from vocal_jax.data import kitti
 from vocal_jax.flow import FarnebackParams, FlowWindow, pair_flow
 from vocal_jax.progress import bar as progress_bar
+from vocal_jax.workers import WorkerPool
 
 CACHE_VERSION = 2  # 2: the manifest records the arrays' byte sizes
 FLOW_DTYPE = np.float16
 # Pairs per work item: large enough to amortise process hand-off, small enough that an
 # interrupted run loses little and progress moves smoothly.
 CHUNK_PAIRS = 32
-# How often a flow worker checks that its parent is alive (seconds).
-PARENT_POLL_S = 0.5
 
 
 class CacheError(RuntimeError):
@@ -113,20 +105,6 @@ def is_current(cache_dir: Path, manifest: dict) -> bool:
     return {k: v for k, v in stored.items() if k != "files"} == manifest and _damaged(folder, stored) is None
 
 
-def check_window(spec: FlowWindow, size: tuple[int, int], where: str) -> None:
-    """Refuse a centre window larger than the frames (``size``: width, height) before any work.
-
-    Raises:
-      CacheError: naming ``where`` (a frame or a setting), the frame size and the window.
-    """
-    width, height = size
-    if spec.mode != "resize" and (spec.crop > width or spec.crop > height):
-        raise CacheError(
-            f"{where}: frames are {width}×{height}, smaller than the {spec.crop}×{spec.crop} flow window "
-            f"(data.crop / --crop); choose a crop of at most {min(width, height)}, or the resize mode"
-        )
-
-
 def _chunks(n_pairs: int, chunk: int) -> list[tuple[int, int]]:
     return [(s, min(s + chunk, n_pairs)) for s in range(0, n_pairs, chunk)]
 
@@ -147,30 +125,6 @@ def _compute_chunk(images: Sequence[str], spec: FlowWindow, params: FarnebackPar
     return len(flows)
 
 
-def one_thread() -> None:
-    # Each worker is one process on one core; OpenCV's own pool would oversubscribe them.
-    cv2.setNumThreads(1)
-
-
-def init_flow_worker(parent: int) -> None:
-    """Pool worker set-up: one OpenCV thread, Ctrl-C left to the parent, exit with the parent.
-
-    A worker whose parent died (kill -9 leaves no one to stop it) would otherwise go on
-    computing as an orphan; a daemon thread polls the parent pid and ends the process.
-    """
-    one_thread()
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent stops the pool; no traceback per worker
-    if os.getppid() != parent:
-        os._exit(1)
-
-    def watch() -> None:
-        while os.getppid() == parent:
-            time.sleep(PARENT_POLL_S)
-        os._exit(1)
-
-    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
-
-
 def prepare(
     data_root: str | os.PathLike,
     cache_dir: str | os.PathLike,
@@ -178,7 +132,7 @@ def prepare(
     *,
     spec: FlowWindow = FlowWindow(),
     params: FarnebackParams = FarnebackParams(),
-    workers: int = 1,
+    workers: int | WorkerPool = 1,
     chunk: int = CHUNK_PAIRS,
     progress: bool = True,
 ) -> dict[str, str]:
@@ -195,7 +149,7 @@ def prepare(
       sequences: names such as ``["00", "02"]``.
       spec: the network window (crop / resize) (docs/conventions.md §3).
       params: the Farneback settings.
-      workers: worker processes (1 computes in this process).
+      workers: worker processes (1 computes in this process), or a pool to share.
       chunk: pairs per work item.
       progress: show a progress bar.
 
@@ -205,7 +159,7 @@ def prepare(
     data_root, cache_dir = Path(data_root), Path(cache_dir)
     opened = [kitti.open_sequence(data_root, name) for name in sequences]
     for seq in opened:
-        check_window(spec, kitti.read_image(seq.images[0]).shape[::-1], str(seq.images[0]))
+        spec.check_frames(kitti.read_image(seq.images[0]).shape[::-1], str(seq.images[0]))
     manifests = [build_manifest(seq, spec, params) for seq in opened]
     status = {seq.name: "cached" for seq, m in zip(opened, manifests) if is_current(cache_dir, m)}
     todo = [(seq, m) for seq, m in zip(opened, manifests) if seq.name not in status]
@@ -230,8 +184,10 @@ def prepare(
     total = sum(len(seq) - 1 for seq, _ in todo)
     done_already = total - sum(len(images) - 1 for _, images, _ in jobs)
     with progress_bar(total=total, initial=done_already, unit="pair", desc="flow", enabled=progress and bool(total)) as bar:
-        for pairs in _run_jobs(jobs, spec, params, workers):
-            bar.update(pairs)
+        calls = [partial(_compute_chunk, images, spec, params, out) for _, images, out in jobs]
+        with contextlib.nullcontext(workers) if isinstance(workers, WorkerPool) else WorkerPool(workers) as pool:
+            for pairs in pool.unordered(calls):
+                bar.update(pairs)
     for seq, manifest in todo:
         _assemble(seq, manifest, cache_dir / seq.name, chunk)
         status[seq.name] = "computed"
@@ -258,48 +214,6 @@ def _say_why_stale(seq_cache: Path, manifest: dict) -> None:
             f"computing the {_window_text(manifest['window'])} this run needs",
             file=sys.stderr,
         )
-
-
-def _run_jobs(jobs: list, spec: FlowWindow, params: FarnebackParams, workers: int) -> Iterator[int]:
-    if not jobs:
-        return
-    if workers <= 1:
-        threads = cv2.getNumThreads()
-        one_thread()
-        try:
-            for _, images, out in jobs:
-                yield _compute_chunk(images, spec, params, out)
-        finally:
-            cv2.setNumThreads(threads)
-        return
-    yield from _on_workers(workers, [partial(_compute_chunk, images, spec, params, out) for _, images, out in jobs])
-
-
-def _on_workers(workers: int, calls: list[Callable[[], Any]]) -> Iterator[Any]:
-    """Run ``calls`` on up to ``workers`` worker processes; their results, as each finishes.
-
-    Any failure, Ctrl-C, SIGTERM or the consumer stopping ends every worker now.
-    """
-    # spawn, not fork: the parent may already hold JAX's threads, which fork would corrupt.
-    ctx = multiprocessing.get_context("spawn")
-    pool = cf.ProcessPoolExecutor(max_workers=min(workers, len(calls)), mp_context=ctx, initializer=init_flow_worker, initargs=(os.getpid(),))
-    try:
-        for fut in cf.as_completed([pool.submit(call) for call in calls]):
-            yield fut.result()
-    except BaseException:
-        _stop(pool)
-        raise
-    pool.shutdown()
-
-
-def _stop(pool: cf.ProcessPoolExecutor) -> None:
-    """Stop a pool now: drop queued chunks and end the running ones (their output is atomic)."""
-    processes = list((getattr(pool, "_processes", None) or {}).values())
-    pool.shutdown(wait=False, cancel_futures=True)
-    for proc in processes:
-        proc.terminate()
-    for proc in processes:
-        proc.join(timeout=5)
 
 
 def _assemble(seq: kitti.KittiSequence, manifest: dict, seq_cache: Path, chunk: int) -> None:
@@ -363,60 +277,3 @@ def load_sequence(cache_dir: str | os.PathLike, name: str) -> tuple[np.ndarray, 
     if flows.shape != (manifest["pairs"], size, size, 2) or labels.shape != (manifest["pairs"], 6):
         raise CacheError(f"{folder}: flows {flows.shape} / labels {labels.shape} disagree with the manifest ({manifest['pairs']} pairs of {size}×{size})")
     return flows, labels
-
-
-@dataclasses.dataclass(frozen=True)
-class SynthOptions:
-    """How to render the synthetic dataset on first use."""
-
-    frames: int
-    size: tuple[int, int]
-    seed: int
-    worlds: dict[str, str] = dataclasses.field(default_factory=dict)  # sequence → world family (default street)
-    drives: str = "random"  # the motion prior (data/paths.DRIVES)
-
-
-def ensure_data(
-    root: Path, cache_dir: Path, sequences: Sequence[str], *, synthetic: SynthOptions | None, spec: FlowWindow, workers: int, progress: bool
-) -> None:
-    """Render missing synthetic sequences (when asked), then bring the flow cache up to date."""
-    if synthetic is not None:
-        check_window(spec, synthetic.size, "data.synthetic.size")  # before an hour of rendering
-        bases = list(dict.fromkeys(kitti.split_skip(n)[0] for n in sequences))  # NN@K is drawn from NN
-        missing = [n for n in bases if not _complete_sequence(root, n, synthetic.frames, synthetic.worlds.get(n, "street"), synthetic.drives)]
-        if missing:
-            # Missing, incomplete (a killed render, another frame count) or of another family:
-            # the project's own synthetic data, so re-rendering it in place is intended.
-            _render(root, missing, synthetic, workers=workers, progress=progress)
-    prepare(root, cache_dir, sequences, spec=spec, workers=workers, progress=progress)
-
-
-def _render(root: Path, names: list[str], synthetic: SynthOptions, *, workers: int, progress: bool) -> None:
-    """Render sequences, one process per sequence on up to ``workers`` cores (each sequence is
-    seeded on its own, so the frames are the same however many workers draw them)."""
-    from vocal_jax.data.synthetic import synthesize
-
-    options = dict(frames=synthetic.frames, seed=synthetic.seed, size=synthetic.size, overwrite=True, worlds=synthetic.worlds, drives=synthetic.drives)
-    if workers <= 1 or len(names) == 1:
-        synthesize(root, names, progress=progress, **options)
-        return
-    calls = [partial(synthesize, root, [name], progress=False, **options) for name in names]
-    for _ in progress_bar(_on_workers(workers, calls), total=len(calls), desc="synth", unit="seq", enabled=progress):
-        pass
-
-
-def _complete_sequence(root: Path, name: str, frames: int, family: str, drives: str) -> bool:
-    """All frames are there, of the family and drives asked (rendered before they existed:
-    street and random)."""
-    try:
-        if len(kitti.open_sequence(root, name)) != frames:
-            return False
-    except kitti.KittiFormatError:
-        return False
-    try:
-        made = json.loads((root / "sequences" / name / "world.json").read_text())
-    except FileNotFoundError:
-        made = {}
-    except (OSError, ValueError):
-        return False
-    return made.get("complete", True) and made.get("family", "street") == family and made.get("drives", "random") == drives

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 
-from vocal_jax.data.camera import CameraEffects
+from vocal_jax.synth.camera import CameraEffects
 
 Range = tuple[float, float]
 

@@ -1,6 +1,6 @@
 """A z-buffered rasteriser of textured planar polygons and a sky at infinity.
 
-The synthetic sequences (:mod:`vocal_jax.data.synthetic`) are pictures of a fixed world of
+The synthetic sequences (:mod:`vocal_jax.synth.dataset`) are pictures of a fixed world of
 planar convex polygons (a triangle repeats its last vertex, so every polygon has four) and a
 sky box at infinity. Each polygon carries a texture map, a fixed affine function from world
 points to texture metres, so a point of the world looks the same from every viewpoint: the

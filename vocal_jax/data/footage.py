@@ -11,11 +11,10 @@ the video's own (``CAP_PROP_POS_MSEC``), or frame index ÷ ``fps``.
 
 from __future__ import annotations
 
-import collections
-import concurrent.futures as cf
+import contextlib
 import dataclasses
-import multiprocessing
 import os
+from functools import partial
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
@@ -23,8 +22,8 @@ import cv2
 import numpy as np
 
 from vocal_jax.data import kitti
-from vocal_jax.data.cache import init_flow_worker, one_thread
 from vocal_jax.flow import FarnebackParams, FlowWindow, pair_flow
+from vocal_jax.workers import WorkerPool
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 DEFAULT_FPS = 10.0
@@ -172,7 +171,7 @@ def stream_flows(
     *,
     spec: FlowWindow,
     params: FarnebackParams = FarnebackParams(),
-    workers: int = 1,
+    workers: int | WorkerPool = 1,
     resize: tuple[int, int] | None = None,
     times: list[float] | None = None,
 ) -> Iterator[np.ndarray]:
@@ -182,7 +181,7 @@ def stream_flows(
       footage: an opened source.
       spec: the window the model was trained on.
       params: the Farneback settings.
-      workers: flow processes (≤ 1: in this process). At most ``PAIRS_PER_WORKER · workers``
+      workers: flow processes (≤ 1: in this process), or a pool to share. At most ``PAIRS_PER_WORKER · workers``
         pairs are in flight, so memory is bounded whatever the length.
       resize: (width, height) to resize every frame to before the flow, or None.
       times: if given, each frame's timestamp (or None) is appended to it as it is read.
@@ -202,28 +201,6 @@ def stream_flows(
                 yield prev, frame
             prev = frame
 
-    if workers <= 1:
-        threads = cv2.getNumThreads()
-        one_thread()
-        try:
-            for prev, nxt in pairs():
-                yield pair_flow(prev, nxt, spec, params)
-        finally:
-            cv2.setNumThreads(threads)
-        return
-    # spawn, not fork: the parent holds JAX's threads, which fork would corrupt. The workers
-    # exit with this process, even when it is killed (init_flow_worker).
-    ctx = multiprocessing.get_context("spawn")
-    with cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=init_flow_worker, initargs=(os.getpid(),)) as pool:
-        pending: collections.deque[cf.Future] = collections.deque()
-        try:
-            for prev, nxt in pairs():
-                pending.append(pool.submit(pair_flow, prev, nxt, spec, params))
-                if len(pending) >= PAIRS_PER_WORKER * workers:
-                    yield pending.popleft().result()
-            while pending:
-                yield pending.popleft().result()
-        except BaseException:
-            for fut in pending:
-                fut.cancel()
-            raise
+    calls = (partial(pair_flow, prev, nxt, spec, params) for prev, nxt in pairs())
+    with contextlib.nullcontext(workers) if isinstance(workers, WorkerPool) else WorkerPool(workers) as pool:
+        yield from pool.ordered(calls, in_flight=PAIRS_PER_WORKER * pool.workers)

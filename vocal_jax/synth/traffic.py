@@ -1,13 +1,13 @@
 """Other vehicles: cars that move on their own through a synthetic world.
 
 Flow-based odometry reads the camera's motion from how the whole image moves; a car that moves
-by itself breaks that. A family's :class:`vocal_jax.data.worlds.Traffic` puts a car ahead in
+by itself breaks that. A family's :class:`vocal_jax.synth.worlds.Traffic` puts a car ahead in
 the camera's lane, whose distance ahead varies smoothly with the distance driven (so it stops
 when the camera stops), and oncoming cars in the lane to the left, each at its own constant
-speed. Cars follow the road's stations (:class:`vocal_jax.data.road.Road`), and their texture
+speed. Cars follow the road's stations (:class:`vocal_jax.synth.road.Road`), and their texture
 is fixed to their body, so their image motion is exactly the one their own motion and the
 camera's induce. :func:`layer` builds the moving world of one instant, drawn over the static
-world by depth (:class:`vocal_jax.data.synthetic.Frames`). The labels stay the camera's
+world by depth (:class:`vocal_jax.synth.dataset.Frames`). The labels stay the camera's
 motion: what the model must learn to ignore.
 """
 
@@ -17,10 +17,10 @@ import dataclasses
 
 import numpy as np
 
-from vocal_jax.data import scene
-from vocal_jax.data.render import World, make_world
-from vocal_jax.data.road import Road
-from vocal_jax.data.worlds import CAR, Family
+from vocal_jax.synth import scene
+from vocal_jax.synth.render import World, make_world
+from vocal_jax.synth.road import Road
+from vocal_jax.synth.worlds import CAR, Family
 
 LANE_OFFSET = 3.2
 """Lateral distance (m) from the camera's lane centre to the oncoming lane's, to the left."""
@@ -58,9 +58,9 @@ def plan(r: Road, family: Family, *, seed: int) -> list[Vehicle]:
     Returns:
       The vehicles (none for a family without traffic).
 
-    >>> from vocal_jax.data.paths import car_path
-    >>> from vocal_jax.data.road import road
-    >>> from vocal_jax.data.worlds import family
+    >>> from vocal_jax.synth.paths import car_path
+    >>> from vocal_jax.synth.road import road
+    >>> from vocal_jax.synth.worlds import family
     >>> plan(road(car_path(10, seed=0)), family("street"), seed=0)
     []
     """

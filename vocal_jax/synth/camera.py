@@ -17,7 +17,6 @@ import math
 
 import cv2
 import numpy as np
-import scipy.signal
 
 from vocal_jax import geometry
 
@@ -75,7 +74,12 @@ def gains(effects: CameraEffects, frames: int, rng: np.random.Generator) -> np.n
     stationary σ = exposure / sqrt(1 − ρ²), ρ = exp(−0.1 s / τ)); kept within :data:`GAIN_RANGE`."""
     steps = rng.normal(scale=effects.exposure, size=frames) if effects.exposure else np.zeros(frames)
     steps[0] = 0.0
-    return np.clip(np.exp(scipy.signal.lfilter([1.0], [1.0, -AUTO_EXPOSURE_RHO], steps)), *GAIN_RANGE)
+    log_gain = np.empty(frames)
+    level = 0.0
+    for i, step in enumerate(steps):  # a few hundred frames: no filter library needed (its import costs seconds)
+        level = step + AUTO_EXPOSURE_RHO * level
+        log_gain[i] = level
+    return np.clip(np.exp(log_gain), *GAIN_RANGE)
 
 
 def vignetting(effects: CameraEffects, size: tuple[int, int]) -> np.ndarray:

@@ -1,7 +1,7 @@
 """The scene around a camera path: layout, textures, light and the clearance guarantee.
 
-:func:`build_world` lays a world of one family (:mod:`vocal_jax.data.worlds`) out around a
-*whole* path (:mod:`vocal_jax.data.road`), so that no path, however long or looped, runs
+:func:`build_world` lays a world of one family (:mod:`vocal_jax.synth.worlds`) out around a
+*whole* path (:mod:`vocal_jax.synth.road`), so that no path, however long or looped, runs
 through geometry: a ground height field ``CAMERA_HEIGHT`` below the camera, blocks beside the
 path (buildings, fences, hedges, openings), objects along it (parked cars, poles, kiosks,
 trees), and a textured sky box at infinity. A polygon within ``CLEARANCE`` of any point of the
@@ -23,9 +23,9 @@ import numpy as np
 import scipy.fft
 from scipy.spatial import cKDTree
 
-from vocal_jax.data.render import SKY_FACES, Material, World, make_world, mip_pyramid
-from vocal_jax.data.road import CAMERA_HEIGHT, STATION_STEP, road
-from vocal_jax.data.worlds import FAMILIES, Family
+from vocal_jax.synth.render import SKY_FACES, Material, World, make_world, mip_pyramid
+from vocal_jax.synth.road import CAMERA_HEIGHT, STATION_STEP, road
+from vocal_jax.synth.worlds import FAMILIES, Family
 
 CLEARANCE = 3.0
 """No facade or object comes closer than this (m) to any point of the path."""
@@ -337,14 +337,14 @@ def build_world(poses: np.ndarray, *, seed: int, family: Family = FAMILIES["stre
     Args:
       poses: (n, 4, 4) world-from-camera poses of the path the world is built around.
       seed: the random seed of the layout, the textures and the light.
-      family: what the world is made of (:data:`vocal_jax.data.worlds.FAMILIES`).
+      family: what the world is made of (:data:`vocal_jax.synth.worlds.FAMILIES`).
       clearance: facades and objects keep at least this distance (m) from every point of the
         path (the path densified to ``road.PATH_STEP``); the ground keeps ``GROUND_CLEARANCE``.
 
     Returns:
-      The world, ready for :func:`vocal_jax.data.render.render`.
+      The world, ready for :func:`vocal_jax.synth.render.render`.
 
-    >>> from vocal_jax.data.paths import car_path
+    >>> from vocal_jax.synth.paths import car_path
     >>> w = build_world(car_path(20, seed=0), seed=0)
     >>> bool(len(w.vertices) > 0 and (w.material == GROUND).any())
     True

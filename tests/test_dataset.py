@@ -1,4 +1,4 @@
-"""Tests of vocal_jax.data.synthetic: KITTI-layout output, determinism, and the physics of the
+"""Tests of vocal_jax.synth.dataset: KITTI-layout output, determinism, and the physics of the
 rendered frames (dense flow against depth and pose). The geometric pose method on a rendered
 drive: tests/test_baselines.py."""
 
@@ -11,9 +11,10 @@ import numpy as np
 import pytest
 
 from vocal_jax import geometry
-from vocal_jax.data import kitti, scene, synthetic
-from vocal_jax.data.paths import car_path
-from vocal_jax.data.render import render
+from vocal_jax.data import kitti
+from vocal_jax.synth import scene, dataset
+from vocal_jax.synth.paths import car_path
+from vocal_jax.synth.render import render
 from vocal_jax.flow import farneback
 
 SMALL = (320, 96)
@@ -24,9 +25,9 @@ def _files(root: Path) -> dict[str, bytes]:
 
 
 def test_same_seed_same_bytes_other_seed_other_frames(tmp_path: Path) -> None:
-    synthetic.synthesize(tmp_path / "a", ["00", "01"], frames=3, seed=5, size=SMALL, depth=True, progress=False)
-    synthetic.synthesize(tmp_path / "b", ["00", "01"], frames=3, seed=5, size=SMALL, depth=True, progress=False)
-    synthetic.synthesize(tmp_path / "c", ["00"], frames=3, seed=6, size=SMALL, progress=False)
+    dataset.synthesize(tmp_path / "a", ["00", "01"], frames=3, seed=5, size=SMALL, depth=True, progress=False)
+    dataset.synthesize(tmp_path / "b", ["00", "01"], frames=3, seed=5, size=SMALL, depth=True, progress=False)
+    dataset.synthesize(tmp_path / "c", ["00"], frames=3, seed=6, size=SMALL, progress=False)
     a, b, c = (_files(tmp_path / x) for x in "abc")
     assert len(a) == 2 * (3 + 3 + 3) + 2  # images, depth maps, calib, times and world.json per sequence; poses
     assert a == b
@@ -37,11 +38,11 @@ def test_same_seed_same_bytes_other_seed_other_frames(tmp_path: Path) -> None:
 
 
 def test_layout_reads_back_as_kitti(tmp_path: Path) -> None:
-    synthetic.synthesize(tmp_path, ["04"], frames=4, seed=1, size=SMALL, depth=True, progress=False)
+    dataset.synthesize(tmp_path, ["04"], frames=4, seed=1, size=SMALL, depth=True, progress=False)
     seq = kitti.open_sequence(tmp_path, "04")
     assert len(seq.images) == 4
-    np.testing.assert_allclose(seq.intrinsics, synthetic.kitti_intrinsics(SMALL), rtol=1e-9)
-    np.testing.assert_allclose(seq.poses, car_path(4, seed=synthetic.sequence_seed(1, "04")), atol=1e-8)
+    np.testing.assert_allclose(seq.intrinsics, dataset.kitti_intrinsics(SMALL), rtol=1e-9)
+    np.testing.assert_allclose(seq.poses, car_path(4, seed=dataset.sequence_seed(1, "04")), atol=1e-8)
     np.testing.assert_allclose(seq.times, [0.0, 0.1, 0.2, 0.3], atol=1e-9)
     image = kitti.read_image(seq.images[2])
     assert image.shape == (SMALL[1], SMALL[0]) and image.dtype == np.uint8 and image.std() > 10
@@ -51,29 +52,29 @@ def test_layout_reads_back_as_kitti(tmp_path: Path) -> None:
 
 
 def test_full_size_intrinsics_are_kitti() -> None:
-    np.testing.assert_allclose(synthetic.kitti_intrinsics((1241, 376)), [[718.856, 0, 607.1928], [0, 718.856, 185.2157], [0, 0, 1]])
+    np.testing.assert_allclose(dataset.kitti_intrinsics((1241, 376)), [[718.856, 0, 607.1928], [0, 718.856, 185.2157], [0, 0, 1]])
 
 
 def test_replay_writes_one_sequence_with_the_input_poses(tmp_path: Path) -> None:
     rel = np.tile([0.01, 0.0, 0.8, 0.0, 0.02, 0.001], (5, 1))
     poses = geometry.chain(geometry.se3_from_6dof(rel))
-    synthetic.synthesize(tmp_path, ["07", "08"], frames=None, seed=0, poses=poses, size=SMALL, progress=False)
+    dataset.synthesize(tmp_path, ["07", "08"], frames=None, seed=0, poses=poses, size=SMALL, progress=False)
     assert sorted(p.name for p in (tmp_path / "sequences").iterdir()) == ["07"]
     np.testing.assert_allclose(kitti.read_poses(tmp_path / "poses" / "07.txt"), poses, rtol=1e-8, atol=1e-9)
     # A shorter rerun keeps only the first frames and removes the stale ones.
-    synthetic.synthesize(tmp_path, ["07"], frames=3, seed=0, poses=poses, size=SMALL, progress=False, overwrite=True)
+    dataset.synthesize(tmp_path, ["07"], frames=3, seed=0, poses=poses, size=SMALL, progress=False, overwrite=True)
     assert len(kitti.open_sequence(tmp_path, "07").images) == 3
 
 
 def test_bad_input_messages(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="sequence names"):
-        synthetic.synthesize(tmp_path, ["../x"], frames=2, seed=0, size=SMALL, progress=False)
+        dataset.synthesize(tmp_path, ["../x"], frames=2, seed=0, size=SMALL, progress=False)
     with pytest.raises(ValueError, match="frames"):
-        synthetic.synthesize(tmp_path, ["00"], frames=0, seed=0, size=SMALL, progress=False)
+        dataset.synthesize(tmp_path, ["00"], frames=0, seed=0, size=SMALL, progress=False)
     with pytest.raises(ValueError, match=r"\(n, 4, 4\)"):
-        synthetic.synthesize(tmp_path, ["00"], frames=None, seed=0, poses=np.eye(4), size=SMALL, progress=False)
+        dataset.synthesize(tmp_path, ["00"], frames=None, seed=0, poses=np.eye(4), size=SMALL, progress=False)
     with pytest.raises(ValueError, match="image size"):
-        synthetic.kitti_intrinsics((0, 10))
+        dataset.kitti_intrinsics((0, 10))
 
 
 # --------------------------------------------------------------------------- physics
@@ -102,7 +103,7 @@ def _flow_errors(seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
     rel = np.tile([0.0, 0.0, 0.6, 0.001, 0.01, -0.001], (40, 1))
     poses = geometry.chain(geometry.se3_from_6dof(rel))
     world = scene.build_world(poses, seed=seed)
-    k, size = synthetic.kitti_intrinsics(), synthetic.KITTI_SIZE
+    k, size = dataset.kitti_intrinsics(), dataset.KITTI_SIZE
     (img0, d0), (img1, d1) = render(world, poses[20], k, size), render(world, poses[21], k, size)
     flow = farneback(img0, img1)
     truth, z_next = _true_flow(d0, geometry.relative_motions(poses[20:22])[0], k)

@@ -4,32 +4,36 @@
 grey), ``calib.txt`` (KITTI-like intrinsics), ``times.txt`` (10 Hz), ``world.json`` (the
 family, seed and camera it was made with) and ``ROOT/poses/NN.txt``: the layout that
 :mod:`vocal_jax.data.kitti` reads. Each sequence follows a seeded car-like drive
-(:func:`vocal_jax.data.paths.car_path`) or replays a given trajectory exactly, through a world
-of its family built around its whole path (:func:`vocal_jax.data.scene.build_world`), with
-the family's traffic (:mod:`vocal_jax.data.traffic`) and camera
-(:mod:`vocal_jax.data.camera`), drawn by :func:`vocal_jax.data.render.render`. Every file is
+(:func:`vocal_jax.synth.paths.car_path`) or replays a given trajectory exactly, through a world
+of its family built around its whole path (:func:`vocal_jax.synth.scene.build_world`), with
+the family's traffic (:mod:`vocal_jax.synth.traffic`) and camera
+(:mod:`vocal_jax.synth.camera`), drawn by :func:`vocal_jax.synth.render.render`. Every file is
 written to a temporary name and renamed, so a killed run never leaves a truncated PNG that
 reads as valid.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import zlib
 from collections.abc import Mapping, Sequence
+from functools import partial
 from pathlib import Path
 
 import numpy as np
 
-from vocal_jax.data import camera, kitti, traffic
-from vocal_jax.data.camera import CameraEffects
-from vocal_jax.data.paths import DRIVES, car_path
-from vocal_jax.data.render import World, render
-from vocal_jax.data.road import Road, check_poses, road
-from vocal_jax.data.scene import build_world
-from vocal_jax.data.worlds import Family, family
+from vocal_jax.data import kitti
+from vocal_jax.synth import camera, traffic
+from vocal_jax.synth.camera import CameraEffects
+from vocal_jax.synth.paths import DRIVES, car_path
+from vocal_jax.synth.render import World, render
+from vocal_jax.synth.road import Road, check_poses, road
+from vocal_jax.synth.scene import build_world
+from vocal_jax.synth.worlds import Family, family
 from vocal_jax.progress import bar as progress_bar
+from vocal_jax.workers import WorkerPool
 
 # The camera effects draw from their own stream of the sequence's seed: the world and the path
 # are the same with and without them.
@@ -105,11 +109,11 @@ def synthesize(
       overwrite: replace sequences that exist already (otherwise they are refused, before
         anything is written).
       worlds: the world family of every sequence (a name of
-        :data:`vocal_jax.data.worlds.FAMILIES`), or a mapping from sequence name to family
+        :data:`vocal_jax.synth.worlds.FAMILIES`), or a mapping from sequence name to family
         (unlisted sequences: ``street``).
-      drives: the motion prior of the generated drives (:data:`vocal_jax.data.paths.DRIVES`):
+      drives: the motion prior of the generated drives (:data:`vocal_jax.synth.paths.DRIVES`):
         ``random`` or ``kitti`` (speeds as in KITTI's training sequences).
-      effects: the camera (:class:`vocal_jax.data.camera.CameraEffects`), seeded per
+      effects: the camera (:class:`vocal_jax.synth.camera.CameraEffects`), seeded per
         sequence; None: each family's own camera (``street``'s is ideal).
 
     Raises:
@@ -152,7 +156,7 @@ def synthesize(
         kitti.write_times(seq / "times.txt", len(path))
         kitti.write_poses(root / "poses" / f"{name}.txt", path)
         _remove_stale(seq, len(path))
-        made = {"family": fam.name, "drives": "replayed" if poses is not None else drives, "seed": seed, "sequence_seed": seq_seed, "camera": dataclasses.asdict(cam)}
+        made = world_record(fam.name, "replayed" if poses is not None else drives, seed=seed, sequence_seed=seq_seed, camera=cam, size=size, frames=len(path))
         # Until the last frame is written, the record says so: a killed render never vouches for a mix of old and new frames.
         _write_json(seq / "world.json", {**made, "complete": False})
         draw = Frames(world, path, k, size, family=fam, effects=cam, seed=seq_seed)
@@ -205,6 +209,77 @@ class Frames:
         if self.effects.photometric:
             image = camera.apply(image, gain=self.gain[i], falloff=self.falloff, noise=self.effects.noise, rng=self.rng)
         return image, z, moving
+
+
+def world_record(family: str, drives: str, *, seed: int, sequence_seed: int, camera: CameraEffects, size: tuple[int, int], frames: int) -> dict:
+    """What ``world.json`` records of a rendered sequence: everything its pixels depend on.
+
+    :func:`synthesize` writes it (with ``complete``) and :func:`is_rendered` compares it whole,
+    so a sequence on disk is reused only when every setting that drew it is the one asked for.
+    """
+    record = {"family": family, "drives": drives, "seed": seed, "sequence_seed": sequence_seed, "camera": dataclasses.asdict(camera), "size": list(size), "frames": frames}
+    return json.loads(json.dumps(record))  # tuples as lists, as read back
+
+
+@dataclasses.dataclass(frozen=True)
+class RenderOptions:
+    """How a config's synthetic sequences are drawn (``data.synthetic``).
+
+    Attributes:
+      frames: frames per sequence.
+      size: (width, height) in pixels.
+      seed: the run's seed (each sequence's own: :func:`sequence_seed`).
+      worlds: sequence name → world family (unlisted: ``street``).
+      drives: the motion prior (:data:`vocal_jax.synth.paths.DRIVES`).
+    """
+
+    frames: int
+    size: tuple[int, int]
+    seed: int
+    worlds: Mapping[str, str] = dataclasses.field(default_factory=dict)
+    drives: str = "random"
+
+    def record(self, name: str) -> dict:
+        """The ``world.json`` a sequence drawn with these options carries (complete)."""
+        fam = family(self.worlds.get(name, "street"))
+        return {**world_record(fam.name, self.drives, seed=self.seed, sequence_seed=sequence_seed(self.seed, name), camera=fam.camera,
+                               size=self.size, frames=self.frames), "complete": True}
+
+
+def is_rendered(root: str | Path, name: str, options: RenderOptions) -> bool:
+    """Whether ``ROOT/sequences/NN`` holds every frame of exactly the sequence ``options`` draw."""
+    try:
+        if len(kitti.open_sequence(root, name)) != options.frames:
+            return False
+    except kitti.KittiFormatError:
+        return False
+    return read_world(root, name) == options.record(name)
+
+
+def ensure_rendered(root: str | Path, names: Sequence[str], options: RenderOptions, *, workers: int | WorkerPool = 1, progress: bool = True) -> list[str]:
+    """Render the sequences of ``names`` (``NN@K``: NN) that are missing, incomplete or drawn otherwise.
+
+    These are the project's own sequences in its own cache, so re-rendering them in place is
+    intended. Each sequence is seeded on its own, so the frames are the same however many
+    workers draw them.
+
+    Returns:
+      The names rendered now.
+    """
+    root = Path(root)
+    bases = list(dict.fromkeys(kitti.split_skip(n)[0] for n in names))
+    missing = [n for n in bases if not is_rendered(root, n, options)]
+    if not missing:
+        return missing
+    kwargs = dict(frames=options.frames, seed=options.seed, size=options.size, overwrite=True, worlds=dict(options.worlds), drives=options.drives)
+    if len(missing) == 1 or (not isinstance(workers, WorkerPool) and workers <= 1):
+        synthesize(root, missing, progress=progress, **kwargs)
+        return missing
+    calls = [partial(synthesize, root, [name], progress=False, **kwargs) for name in missing]
+    with contextlib.nullcontext(workers) if isinstance(workers, WorkerPool) else WorkerPool(workers) as pool:
+        for _ in progress_bar(pool.unordered(calls), total=len(calls), desc="synth", unit="seq", enabled=progress):
+            pass
+    return missing
 
 
 def read_world(root: str | Path, name: str) -> dict | None:

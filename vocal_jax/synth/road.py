@@ -4,8 +4,8 @@ A camera path is levelled first (the world rotated so that the cameras' mean "do
 replayed trajectories whose first camera is tilted still get level ground. Stations every
 ``STATION_STEP`` m of horizontal arc length carry the path's position, tangent, right vector,
 curvature and ground height; they run on ``PATH_EXTENSION`` m straight beyond both ends of the
-path, so the end frames look down a street. The scene (:mod:`vocal_jax.data.scene`) places
-facades and objects from the stations, and the traffic (:mod:`vocal_jax.data.traffic`) drives
+path, so the end frames look down a street. The scene (:mod:`vocal_jax.synth.scene`) places
+facades and objects from the stations, and the traffic (:mod:`vocal_jax.synth.traffic`) drives
 along them.
 """
 
@@ -62,7 +62,7 @@ def road(poses: np.ndarray) -> Road:
     Args:
       poses: (n, 4, 4) world-from-camera poses (checked by :func:`check_poses`).
 
-    >>> from vocal_jax.data.paths import car_path
+    >>> from vocal_jax.synth.paths import car_path
     >>> r = road(car_path(30, seed=0))
     >>> bool(r.frame_s[0] == PATH_EXTENSION and (np.diff(r.frame_s) >= 0).all())
     True

@@ -1,0 +1,58 @@
+"""Checkpoints (vocal_jax.checkpoints): keep the last N and the best, choose a step, restore
+state, loader position and the typed meta record."""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from vocal_jax import checkpoints
+from vocal_jax.checkpoints import CheckpointError, Meta
+
+
+def _meta(step: int) -> Meta:
+    rng = np.random.default_rng(step)
+    return Meta(step=step, label_mean=np.zeros(6), label_std=np.ones(6), ranking_mean=rng.normal(size=(6, 4)),
+                ranking_direction=rng.normal(size=(6, 4)), ranking_pairs=12, frame_size=(96, 32))
+
+
+def _tree(step: int) -> dict:
+    return {"w": jnp.full((2, 3), float(step), jnp.float32), "n": jnp.asarray(step, jnp.int32)}
+
+
+def test_checkpoints_choose_and_restore(tmp_path):
+    manager = checkpoints.make_manager(tmp_path, keep=2)
+    with pytest.raises(CheckpointError, match="no checkpoints"):
+        checkpoints.choose_step(manager, "best")
+    for step, val_loss in ((2, 0.5), (4, 0.2), (6, None), (8, 0.9)):
+        checkpoints.save(manager, step, _tree(step), loader={"position": step}, meta=_meta(step),
+                     metrics=None if val_loss is None else {checkpoints.BEST_METRIC: val_loss})
+    manager.wait_until_finished()
+    # The last 2 and the best by validation loss are kept.
+    assert sorted(manager.all_steps()) == [4, 6, 8]
+    assert checkpoints.choose_step(manager, "best") == 4
+    assert checkpoints.choose_step(manager, "latest") == 8
+    assert checkpoints.choose_step(manager, "6") == checkpoints.choose_step(manager, 6) == 6
+    with pytest.raises(CheckpointError, match=r"no checkpoint of step 2 \(have \[4, 6, 8\]\)"):
+        checkpoints.choose_step(manager, 2)
+    state, loader, meta = checkpoints.restore(manager, 6, checkpoints.abstract_like(_tree(0)))
+    np.testing.assert_array_equal(state["w"], np.full((2, 3), 6.0))
+    assert int(state["n"]) == 6 and state["w"].dtype == jnp.float32
+    assert loader == {"position": 6} and meta.step == 6
+    np.testing.assert_array_equal(meta.ranking_direction, _meta(6).ranking_direction)
+    assert meta.frame_size == (96, 32) and meta.ranking_pairs == 12 and meta.label_std.tolist() == [1.0] * 6
+    manager.close()
+    # Evaluation's read-only view of the same folder.
+    reader = checkpoints.make_manager(tmp_path, keep=1, read_only=True)
+    assert checkpoints.choose_step(reader, "best") == 4 and sorted(reader.all_steps()) == [4, 6, 8]
+    reader.close()
+
+
+def test_best_without_any_validation_is_the_latest(tmp_path):
+    manager = checkpoints.make_manager(tmp_path, keep=3)
+    for step in (3, 6):
+        checkpoints.save(manager, step, _tree(step), loader={}, meta=_meta(step))
+    manager.wait_until_finished()
+    assert checkpoints.choose_step(manager, "best") == 6
+    manager.close()

@@ -1,0 +1,1 @@
+"""The simulator: KITTI-layout sequences rendered from car drives through procedural worlds."""
