@@ -7,7 +7,7 @@ import pytest
 from scipy.spatial import cKDTree
 
 from vocal_jax import geometry
-from vocal_jax.synth import scene, dataset
+from vocal_jax.synth import dataset, road, scene
 from vocal_jax.synth.paths import car_path
 from vocal_jax.synth.render import render
 
@@ -79,7 +79,7 @@ def test_level_ground_under_a_tilted_first_camera() -> None:
     k = dataset.kitti_intrinsics((320, 96))
     _, depth = render(world, poses[10], k, (320, 96))
     v = 95
-    assert depth[v, 160] == pytest.approx(scene.CAMERA_HEIGHT * k[1, 1] / (v - k[1, 2]), rel=0.02)
+    assert depth[v, 160] == pytest.approx(road.CAMERA_HEIGHT * k[1, 1] / (v - k[1, 2]), rel=0.02)
 
 
 def test_depth_varies_from_road_to_sky() -> None:

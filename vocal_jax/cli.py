@@ -8,7 +8,7 @@
     vocal-jax eval    RUN_DIR [--data ROOT] [--sequences …] [--out DIR] [--step best|latest|N]
     vocal-jax eval    --results DIR --gt-poses DIR [--sequences …] [--out DIR]
     vocal-jax predict RUN_DIR --out DIR (--data ROOT [--sequences 11 …] | --images DIR | --video FILE) [--step …]
-    vocal-jax sweep   [--config …] [--set …] (--fractions 0.2 0.4 … 1.0 | --worlds 1 2 4) [--out DIR]
+    vocal-jax sweep   [--config …] [--set …] (--fractions 0.2 0.4 … 1.0 | --variety 1 2 4) [--out DIR]
 
 Every subcommand has one handler (``set_defaults(handler=…)``); the config options and the
 load → override → resolve sequence are written once (:func:`load_experiment`). Wrong usage is
@@ -186,30 +186,48 @@ def _eval(args: argparse.Namespace) -> None:
     print(f"report: {out / 'report.md'}  figures: {out / 'figures'}  metrics: {out / 'metrics.json'}")
 
 
+def sweep_points(train_sequences: Sequence[str], *, fractions: Sequence[float] | None = None, variety: Sequence[int] | None = None) -> list[tuple[float, str, tuple[str, ...]]]:
+    """The runs of a sweep, one per value: ``(value, run folder name, its extra --set overrides)``.
+
+    Give one of:
+      fractions: the data-scale study: nested fractions of the training pairs (``fraction_<f>``).
+      variety: the variety study: counts k; run k trains on the first k of
+        ``train_sequences`` (the config's, each its own world), thinned to the pairs of the
+        smallest k, so that the runs differ in variety, not in quantity (``variety_<k>``).
+
+    Values are sorted and a repeated value is one run (two would share a run folder).
+
+    Raises:
+      ValueError: both or neither given, or a count outside 1 … the number of training sequences.
+    """
+    if (fractions is None) == (variety is None):
+        raise ValueError("give --fractions (the data-scale study) or --variety (the variety study), not both")
+    if fractions is not None:
+        return [(f, f"fraction_{f:g}", (f"data.train_fraction={f}",)) for f in sorted(set(fractions))]
+    names = list(train_sequences)
+    counts = sorted(set(variety))
+    if counts[0] < 1 or counts[-1] > len(names):
+        raise ValueError(f"--variety counts must be between 1 and the config's {len(names)} training sequences; got {counts}")
+    return [(k, f"variety_{k}", (f"data.train_sequences={','.join(names[:k])}", f"data.train_fraction={counts[0] / k}")) for k in counts]
+
+
 def _sweep(args: argparse.Namespace) -> None:
     from vocal_jax import report
     from vocal_jax.evaluate import evaluate_run
     from vocal_jax.loop import train_and_evaluate
 
-    if (args.fractions is None) == (args.worlds is None):
-        args.parser.error("give --fractions (the data-scale study) or --worlds (the variety study), not both")
-    if args.fractions is not None:
-        points = [(f, f"fraction_{f:g}", (f"data.train_fraction={f}",)) for f in sorted(args.fractions)]
-    else:
-        # The first k training sequences (each its own world), thinned to the pairs of the
-        # smallest k: the runs differ in variety, not in quantity.
-        names = list(load_experiment(args.config, args.overrides).data.train_sequences)
-        counts = sorted(set(args.worlds))
-        if counts[0] < 1 or counts[-1] > len(names):
-            args.parser.error(f"--worlds counts must be between 1 and the config's {len(names)} training sequences; got {counts}")
-        points = [(k, f"worlds_{k}", (f"data.train_sequences={','.join(names[:k])}", f"data.train_fraction={counts[0] / k}")) for k in counts]
+    train_sequences = load_experiment(args.config, args.overrides).data.train_sequences
+    try:
+        points = sweep_points(train_sequences, fractions=args.fractions, variety=args.variety)
+    except ValueError as e:
+        args.parser.error(str(e))
     rows = []
     for value, folder, extra in points:
         config = load_experiment(args.config, args.overrides, *extra)
         run_dir = args.out / folder
         train_and_evaluate(config, run_dir, progress=not args.no_progress)
         rows.append((value, evaluate_run(run_dir, classical=False, progress=not args.no_progress)))
-    report.write_sweep(args.out, rows, axis="fraction" if args.fractions is not None else "worlds")
+    report.write_sweep(args.out, rows, axis="fraction" if args.fractions is not None else "variety")
     print(f"sweep: {args.out / 'sweep.md'}  figure: {args.out / 'sweep.png'}")
 
 
@@ -234,8 +252,8 @@ def _predict(args: argparse.Namespace) -> None:
         footages = [footage.video_footage(args.video, every=args.every, fps=args.fps)]
     check_output_dir(args.out, inputs=[args.data] if args.data else [])  # never over a data root's poses/ or sequences/
     run = load_run(args.run_dir, step=args.step)
-    for footage in footages:
-        done = predict_footage(run, footage, args.out, workers=args.workers, resize=args.resize, progress=not args.no_progress)
+    for source in footages:
+        done = predict_footage(run, source, args.out, workers=args.workers, resize=args.resize, progress=not args.no_progress)
         print(f"{done['name']}: {done['frames']} poses, {done['length_m']:.1f} m → {args.out / (done['name'] + '.txt')} (.tum, _motion.csv, _trajectory.png)")
     if args.submission:
         names = [f.name for f in footages if f.name in KITTI_TEST_SEQUENCES]
@@ -320,8 +338,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = command("sweep", _sweep, "the data-scale study (nested fractions of the training pairs) or the variety study (distinct worlds)", parents=[configured])
     p.add_argument("--fractions", nargs="+", type=float, default=None, help="e.g. 0.2 0.4 0.6 0.8 1.0")
-    p.add_argument("--worlds", nargs="+", type=int, default=None,
-                   help="numbers k of training sequences (distinct worlds), each run on the first k with the pairs of the smallest k, e.g. 1 2 4")
+    p.add_argument("--variety", nargs="+", type=int, default=None, metavar="K",
+                   help="counts k of distinct training worlds: run k trains on the first k training sequences (each its own world) at the pairs of the smallest k, e.g. 1 2 4")
     p.add_argument("--out", type=Path, default=Path("runs/sweep"), help="sweep folder (default runs/sweep)")
     return parser
 
@@ -330,7 +348,7 @@ def build_parser() -> argparse.ArgumentParser:
 # Running a command.
 
 
-def _enable_compilation_cache() -> None:
+def enable_compilation_cache() -> None:
     """Keep compiled programs on disk, so a resumed or repeated run does not compile again.
 
     ``JAX_COMPILATION_CACHE_DIR`` (JAX's own setting) wins; the default is the user cache.
@@ -388,7 +406,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if not args.verbose:
             _quiet_libraries()
         if args.command in ("train", "eval", "sweep", "predict"):
-            _enable_compilation_cache()
+            enable_compilation_cache()
         args.handler(args)
     except SystemExit as e:  # argparse's usage errors and --help
         return e.code if isinstance(e.code, int) else EXIT_USAGE

@@ -249,10 +249,6 @@ def validate(config: ml_collections.ConfigDict) -> None:
         raise ConfigError(f"data.flow_mode must be one of {FLOW_MODES}; got {c.data.flow_mode!r}")
     if c.data.flow_mode == "crop" and c.model.input_size != c.data.crop:
         raise ConfigError(f"model.input_size ({c.model.input_size}) must equal data.crop ({c.data.crop}) when data.flow_mode is 'crop'")
-    try:
-        flow_window(c)
-    except ValueError as e:
-        raise ConfigError(f"data.flow_mode / data.crop / model.input_size: {e}") from None
     if c.model.dtype not in DTYPES:
         raise ConfigError(f"model.dtype must be one of {DTYPES}; got {c.model.dtype!r}")
     for key in ("model.width", "model.input_size", "train.steps", "train.batch_size", "train.checkpoint_every", "train.log_every", "train.eval_every", "eval.batch_size"):
@@ -276,6 +272,10 @@ def validate(config: ml_collections.ConfigDict) -> None:
         v = c[section][leaf]
         if v < low or (strict and v == low):
             raise ConfigError(f"{key} must be {'>' if strict else '≥'} {low}; got {v}")
+    try:
+        flow_window(c)
+    except ValueError as e:
+        raise ConfigError(f"data.flow_mode / data.crop / model.input_size: {e}") from None
     if not 0.0 <= c.model.bn_momentum < 1.0:
         raise ConfigError(f"model.bn_momentum must be in [0, 1); got {c.model.bn_momentum}")
     if not c.model.decoder or any(isinstance(v, bool) or not isinstance(v, int) or v <= 0 for v in c.model.decoder):

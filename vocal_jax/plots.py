@@ -15,7 +15,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from vocal_jax import DOF_NAMES  # noqa: E402
+from vocal_jax import DOF_NAMES, atomic  # noqa: E402
 from vocal_jax.metrics import DEVKIT_MIN_SEGMENTS  # noqa: E402
 
 DPI = 110
@@ -23,11 +23,11 @@ DPI = 110
 
 def _save(fig: plt.Figure, out: str | os.PathLike) -> Path:
     out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.stem}.tmp{os.getpid()}.png")
-    fig.savefig(tmp, dpi=DPI, bbox_inches="tight")
-    plt.close(fig)
-    os.replace(tmp, out)  # a viewer never sees a half-written figure
+    try:
+        with atomic.replacing(out, ".png") as tmp:  # a viewer never sees a half-written figure
+            fig.savefig(tmp, dpi=DPI, bbox_inches="tight")
+    finally:
+        plt.close(fig)
     return out
 
 

@@ -35,7 +35,7 @@ import ml_collections
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from vocal_jax import DOF_NAMES, geometry, lowering, plots
+from vocal_jax import DOF_NAMES, atomic, geometry, lowering, plots
 from vocal_jax.config import flow_window
 from vocal_jax.data import footage as footage_lib
 from vocal_jax.data import kitti
@@ -156,14 +156,6 @@ def predict_trajectory(run: LoadedRun, batches: Iterable[tuple[Batch, int]], *, 
 # Writers. Text is built in memory and written atomically (temporary name, then rename).
 
 
-def _atomic_write(path: Path, data: bytes) -> Path:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
-    return path
-
-
 def tum_text(poses: np.ndarray, times: np.ndarray) -> str:
     """TUM lines ``t tx ty tz qx qy qz qw`` of (n, 4, 4) poses at (n,) times (s)."""
     quat = Rotation.from_matrix(poses[:, :3, :3]).as_quat()  # x, y, z, w: TUM's order
@@ -184,8 +176,8 @@ def write_sequence(out: Path, name: str, trajectory: Trajectory, times: np.ndarr
     kitti.write_poses(out / f"{name}.txt", poses)
     written = [
         out / f"{name}.txt",
-        _atomic_write(out / f"{name}.tum", tum_text(poses, times).encode()),
-        _atomic_write(out / f"{name}_motion.csv", motion_csv_text(trajectory.motion).encode()),
+        atomic.write_bytes(out / f"{name}.tum", tum_text(poses, times).encode()),
+        atomic.write_bytes(out / f"{name}_motion.csv", motion_csv_text(trajectory.motion).encode()),
     ]
     written.append(plots.trajectory(None, {"VOCAL": poses}, out / f"{name}_trajectory.png", title=name))
     return written
@@ -197,7 +189,7 @@ def write_submission(out: Path, names: list[str]) -> Path:
     with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as z:
         for name in names:
             z.write(out / f"{name}.txt", arcname=f"{name}.txt")
-    return _atomic_write(out / "submission.zip", buf.getvalue())
+    return atomic.write_bytes(out / "submission.zip", buf.getvalue())
 
 
 # ---------------------------------------------------------------------------------------------

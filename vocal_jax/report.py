@@ -10,13 +10,12 @@ from __future__ import annotations
 
 import json
 import math
-import os
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from vocal_jax import DOF_NAMES
+from vocal_jax import DOF_NAMES, atomic
 from vocal_jax.metrics import DEVKIT_MIN_SEGMENTS, DEVKIT_SPEED_HALF_WIDTH
 
 METHOD_NAMES = {
@@ -62,13 +61,6 @@ def jsonable(x: Any) -> Any:
 
 def _fmt(v: Any, digits: int = 2) -> str:
     return "–" if v is None or (isinstance(v, float) and not math.isfinite(v)) else f"{v:.{digits}f}"
-
-
-def _write(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, path)
 
 
 def drift_table(rows: dict[str, dict[str, dict]], sequences: list[str]) -> str:
@@ -137,7 +129,7 @@ def world_table(by_world: dict[str, Any], method: str = "vocal") -> str:
 def write(out: str | Path, results: dict[str, Any], *, notes: list[str], method: str = "vocal") -> Path:
     """Write ``OUT/metrics.json`` and ``OUT/report.md``; returns the report's path."""
     out = Path(out)
-    _write(out / "metrics.json", json.dumps(jsonable(results), indent=2, allow_nan=False))
+    atomic.write_text(out / "metrics.json", json.dumps(jsonable(results), indent=2, allow_nan=False))
     sequences = [s for s in results["kitti"] if s != "all"]
     rows = {method: results["kitti"]}
     for name, res in results.get("baselines", {}).items():
@@ -166,13 +158,13 @@ def write(out: str | Path, results: dict[str, Any], *, notes: list[str], method:
         text += f"- {CLASSICAL_NOTE}\n"
     speed_png = ", drift_vs_speed.png" if (out / "figures" / "drift_vs_speed.png").is_file() else ""
     text += f"\nFigures: `figures/` (trajectory_NN.png, latent_NN.png, predictions_NN.png, drift_vs_length.png{speed_png}).\n"
-    _write(out / "report.md", text)
+    atomic.write_text(out / "report.md", text)
     return out / "report.md"
 
 
 SWEEP_AXES = {
     "fraction": ("Data-scale study (paper Fig. 6)", "fraction of training pairs"),
-    "worlds": ("Variety study: distinct training worlds, equal training pairs", "distinct training worlds"),
+    "variety": ("Variety study: distinct training worlds, equal training pairs", "distinct training worlds (the first k drives)"),
 }
 
 
@@ -182,7 +174,8 @@ def write_sweep(out: str | Path, rows: list[tuple[float, dict[str, Any]]], *, ax
     Args:
       out: the sweep folder.
       rows: (value on the axis, the run's eval metrics) per run.
-      axis: ``"fraction"`` (the data-scale study) or ``"worlds"`` (the variety study).
+      axis: ``"fraction"`` (the data-scale study) or ``"variety"`` (the variety study: the
+        number of distinct training worlds); also the key of each row in ``sweep.json``.
     """
     from vocal_jax.plots import sweep as sweep_figure
 
@@ -197,7 +190,7 @@ def write_sweep(out: str | Path, rows: list[tuple[float, dict[str, Any]]], *, ax
             if group in res.get("by_world", {}):
                 row[f"{group}_t_rel"] = res["by_world"][group]["vocal"]["t_rel"]
         table.append(row)
-    _write(out / "sweep.json", json.dumps(jsonable(table), indent=2, allow_nan=False))
+    atomic.write_text(out / "sweep.json", json.dumps(jsonable(table), indent=2, allow_nan=False))
     groups = [g for g in ("in_family", "out_of_family") if any(f"{g}_t_rel" in r for r in table)]
     text = f"# {title}\n\nr_s: mean over the test sequences of the PC-1 Spearman correlation.\n\n"
     text += f"| {axis} | " + " | ".join(f"r_s {d}" for d in DOF_NAMES) + " | t_rel % | r_rel deg/100 m |"
@@ -205,6 +198,6 @@ def write_sweep(out: str | Path, rows: list[tuple[float, dict[str, Any]]], *, ax
     for r in table:
         text += f"| {r[axis]:g} | " + " | ".join(_fmt(r["spearman"][d], 3) for d in DOF_NAMES) + f" | {_fmt(r['t_rel'])} | {_fmt(r['r_rel'])} |"
         text += "".join(f" {_fmt(r.get(f'{g}_t_rel'))} |" for g in groups) + "\n"
-    _write(out / "sweep.md", text)
+    atomic.write_text(out / "sweep.md", text)
     sweep_figure(table, out / "sweep.png", axis=axis, label=label)
     return out / "sweep.md"

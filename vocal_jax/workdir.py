@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from vocal_jax import DOF_NAMES
+from vocal_jax import DOF_NAMES, atomic
 from vocal_jax.checkpoints import DAMAGED_DIR
 
 LOCK_FILE = ".lock"
@@ -211,9 +211,7 @@ def prepare_run_dir(workdir: str | Path, config_json: str, *, restart: bool) -> 
                 target.unlink()
     _refuse_other_config(workdir, config_json)
     workdir.mkdir(parents=True, exist_ok=True)
-    tmp = config_path.with_name(f".config.json.tmp{os.getpid()}")
-    tmp.write_text(config_json)
-    tmp.replace(config_path)
+    atomic.write_text(config_path, config_json)
     return (workdir / "checkpoints").is_dir() and any(p.name.isdigit() for p in (workdir / "checkpoints").iterdir())
 
 
@@ -235,9 +233,7 @@ class MetricsLog:
         if enabled and self.path.exists():
             lines = [line for line in self.path.read_text().splitlines() if line.strip()]
             kept = [line for line in lines if json.loads(line).get("step", 0) <= start]
-            tmp = self.path.with_suffix(".tmp")
-            tmp.write_text("".join(line + "\n" for line in kept))
-            tmp.replace(self.path)
+            atomic.write_text(self.path, "".join(line + "\n" for line in kept))
 
     def _write(self, record: dict[str, Any]) -> dict[str, Any]:
         if self.enabled:

@@ -22,6 +22,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from vocal_jax import atomic
+
 # KITTI writes poses with 7 significant digits, so RᵀR deviates from I by up to ~1e-6;
 # 1e-4 accepts every real file while catching scrambled or hand-edited rotations.
 ORTHONORMAL_TOL = 1e-4
@@ -141,7 +143,7 @@ def write_poses(path: str | os.PathLike, poses: np.ndarray) -> None:
     if poses.ndim != 3 or poses.shape[1:] != (4, 4):
         raise ValueError(f"poses must have shape (n, 4, 4); got {poses.shape}")
     lines = [" ".join(f"{v:.9e}" for v in p[:3, :].reshape(-1)) for p in poses]
-    _write_text(Path(path), "\n".join(lines) + "\n")
+    atomic.write_text(Path(path), "\n".join(lines) + "\n")
 
 
 def read_calib(path: str | os.PathLike) -> dict[str, np.ndarray]:
@@ -178,7 +180,7 @@ def write_calib(path: str | os.PathLike, intrinsics: np.ndarray, *, baseline: fl
     right[0, 3] = -k[0, 0] * baseline
     mats = {"P0": left, "P1": right, "P2": left, "P3": right, "Tr": np.eye(4)[:3]}
     text = "".join(f"{name}: " + " ".join(f"{v:.12e}" for v in m.reshape(-1)) + "\n" for name, m in mats.items())
-    _write_text(Path(path), text)
+    atomic.write_text(Path(path), text)
 
 
 def read_times(path: str | os.PathLike) -> np.ndarray:
@@ -197,7 +199,7 @@ def read_times(path: str | os.PathLike) -> np.ndarray:
 
 def write_times(path: str | os.PathLike, n: int, *, hz: float = 10.0) -> None:
     """Write ``times.txt`` for n frames at a constant rate."""
-    _write_text(Path(path), "".join(f"{i / hz:.6e}\n" for i in range(n)))
+    atomic.write_text(Path(path), "".join(f"{i / hz:.6e}\n" for i in range(n)))
 
 
 def list_images(folder: str | os.PathLike) -> tuple[Path, ...]:
@@ -247,7 +249,7 @@ def write_image(path: str | os.PathLike, image: np.ndarray) -> None:
     ok, buf = cv2.imencode(".png", image)
     if not ok:
         raise ValueError(f"{path}: PNG encoding failed for an array of shape {image.shape}, dtype {image.dtype}")
-    _write_bytes(path, buf.tobytes())
+    atomic.write_bytes(path, buf.tobytes())
 
 
 def split_skip(name: str) -> tuple[str, int]:
@@ -323,13 +325,3 @@ def list_sequences(root: str | os.PathLike) -> list[str]:
     return sorted(p.name for p in folder.iterdir() if p.is_dir())
 
 
-def _write_bytes(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    with open(tmp, "wb") as f:
-        f.write(data)
-    os.replace(tmp, path)
-
-
-def _write_text(path: Path, text: str) -> None:
-    _write_bytes(path, text.encode("utf-8"))

@@ -24,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
+from vocal_jax import atomic
 from vocal_jax.data import kitti
 from vocal_jax.synth import camera, traffic
 from vocal_jax.synth.camera import CameraEffects
@@ -158,14 +159,14 @@ def synthesize(
         _remove_stale(seq, len(path))
         made = world_record(fam.name, "replayed" if poses is not None else drives, seed=seed, sequence_seed=seq_seed, camera=cam, size=size, frames=len(path))
         # Until the last frame is written, the record says so: a killed render never vouches for a mix of old and new frames.
-        _write_json(seq / "world.json", {**made, "complete": False})
+        atomic.write_text(seq / "world.json", json.dumps({**made, "complete": False}, indent=1) + "\n")
         draw = Frames(world, path, k, size, family=fam, effects=cam, seed=seq_seed)
         for i in progress_bar(range(len(path)), desc=f"synth {name}", unit="frame", enabled=progress):
             image, z, _ = draw(i)
             kitti.write_image(seq / "image_0" / f"{i:06d}.png", image)
             if depth:
-                _save_npy(seq / "depth" / f"{i:06d}.npy", z)
-        _write_json(seq / "world.json", {**made, "complete": True})
+                atomic.save_npy(seq / "depth" / f"{i:06d}.npy", z)
+        atomic.write_text(seq / "world.json", json.dumps({**made, "complete": True}, indent=1) + "\n")
 
 
 class Frames:
@@ -292,12 +293,6 @@ def read_world(root: str | Path, name: str) -> dict | None:
         return None
 
 
-def _write_json(path: Path, data: dict) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(data, indent=1) + "\n")
-    tmp.replace(path)
-
-
 def _exists(root: Path, name: str) -> bool:
     """Whether sequence ``name`` has anything under ``root`` (frames, calibration or poses)."""
     seq = root / "sequences" / name
@@ -311,12 +306,3 @@ def _remove_stale(seq: Path, n: int) -> None:
             for p in folder.iterdir():
                 if p.suffix == ext and p.stem.isdigit() and int(p.stem) >= n:
                     p.unlink()
-
-
-def _save_npy(path: Path, array: np.ndarray) -> None:
-    """np.save through a temporary file and a rename, so a crash never leaves a partial file."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "wb") as f:
-        np.save(f, array)
-    tmp.replace(path)

@@ -24,7 +24,7 @@ import scipy.fft
 from scipy.spatial import cKDTree
 
 from vocal_jax.synth.render import SKY_FACES, Material, World, make_world, mip_pyramid
-from vocal_jax.synth.road import CAMERA_HEIGHT, STATION_STEP, road
+from vocal_jax.synth.road import STATION_STEP, road
 from vocal_jax.synth.worlds import FAMILIES, Family
 
 CLEARANCE = 3.0
