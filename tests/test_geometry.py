@@ -16,6 +16,11 @@ def _random_6dof(rng, n, *, pitch_range=np.pi / 2):
     return v
 
 
+def _wrapped(a: np.ndarray) -> np.ndarray:
+    """Angles wrapped into (−π, π]."""
+    return np.pi - np.mod(np.pi - np.asarray(a, np.float64), 2.0 * np.pi)
+
+
 def test_rotation_matches_scipy_extrinsic_xyz():
     rng = np.random.default_rng(0)
     angles = _random_6dof(rng, 200)[:, 3:]
@@ -39,7 +44,7 @@ def test_round_trip_6dof_and_matrix():
     t = geometry.se3_from_6dof(v)
     back = geometry.sixdof_from_se3(t)
     np.testing.assert_allclose(back[:, :3], v[:, :3], atol=1e-12)
-    np.testing.assert_allclose(geometry.wrap_angle(back[:, 3:] - v[:, 3:]), 0.0, atol=1e-9)
+    np.testing.assert_allclose(_wrapped(back[:, 3:] - v[:, 3:]), 0.0, atol=1e-9)
     np.testing.assert_allclose(geometry.se3_from_6dof(back), t, atol=1e-12)
 
 
@@ -56,7 +61,7 @@ def test_gimbal_lock_reproduces_the_matrix(pitch):
 def test_round_trip_near_pi(angle):
     v = np.array([0.0, 0.0, 1.0, angle, 0.2, angle])
     back = geometry.sixdof_from_se3(geometry.se3_from_6dof(v))
-    np.testing.assert_allclose(geometry.wrap_angle(back[3:] - v[3:]), 0.0, atol=1e-9)
+    np.testing.assert_allclose(_wrapped(back[3:] - v[3:]), 0.0, atol=1e-9)
 
 
 def test_relative_6dof_and_chain_invert_each_other():

@@ -72,14 +72,3 @@ def test_noisy_views_are_seeded(setup):
     clean = inference.predict_rows(predict, variables, mesh, batches)
     np.testing.assert_array_equal(a["predictions"], clean["predictions"])  # the clean rows are unchanged
     assert "view_predictions" not in clean
-
-
-def test_to_metric_by_hand():
-    rng = np.random.default_rng(1)
-    p = rng.normal(size=(6, 5)).astype(np.float32)
-    mean, std = rng.normal(size=6), rng.uniform(0.1, 2.0, size=6)
-    got = inference.to_metric(p, mean, std)
-    assert got.shape == (5, 6) and got.dtype == np.float64
-    for i in range(5):
-        for h in range(6):
-            assert got[i, h] == pytest.approx(float(p[h, i]) * std[h] + mean[h], rel=1e-12, abs=1e-15)

@@ -152,19 +152,20 @@ def test_bad_input_messages(tmp_path: Path) -> None:
     kitti.write_poses(gt_path, straight(20))
     kitti.write_poses(est_path, straight(19))
     with pytest.raises(ValueError) as info:
-        metrics.evaluate_pose_files(gt_path, est_path)
+        metrics.read_pose_pair(gt_path, est_path)
     assert str(gt_path) in str(info.value) and str(est_path) in str(info.value)
     assert "20" in str(info.value) and "19" in str(info.value)
 
 
-def test_evaluate_pose_files_reads_13_column_ground_truth(tmp_path: Path) -> None:
+def test_pose_pair_reads_13_column_ground_truth(tmp_path: Path) -> None:
     gt = straight(301)
     est = gt.copy()
     est[:, :3, 3] *= 0.95
     lines = [" ".join([f"{0.1 * i:.6f}"] + [f"{v:.9e}" for v in p[:3].reshape(-1)]) for i, p in enumerate(gt)]
     (tmp_path / "gt13.txt").write_text("\n".join(lines) + "\n")
     kitti.write_poses(tmp_path / "est.txt", est)
-    assert metrics.evaluate_pose_files(tmp_path / "gt13.txt", tmp_path / "est.txt") == metrics.kitti_drift(gt, est)
+    gt_read, est_read = metrics.read_pose_pair(tmp_path / "gt13.txt", tmp_path / "est.txt")
+    assert metrics.kitti_drift(gt_read, est_read) == metrics.kitti_drift(gt, est)
 
 
 def curved(n: int) -> np.ndarray:

@@ -22,7 +22,7 @@ def _indices(ds, n):
 
 
 def test_batches_are_fixed_shape_numpy(cache_dir):
-    ds = pipeline.train_dataset(cache_dir, ["00", "01"], batch_size=4, seed=0)
+    ds = pipeline.train_dataset(pipeline.PairReader(str(cache_dir), ("00", "01")), batch_size=4, seed=0)
     b = ds[0]
     assert b["flow"].shape == (4, 16, 16, 2) and b["flow"].dtype == np.float32
     assert b["label"].shape == (4, 6) and b["label"].dtype == np.float32
@@ -35,9 +35,9 @@ def test_batches_are_fixed_shape_numpy(cache_dir):
 
 
 def test_seeded_and_reshuffled_per_epoch(cache_dir):
-    a = pipeline.train_dataset(cache_dir, ["00", "01"], batch_size=4, seed=3)
-    b = pipeline.train_dataset(cache_dir, ["00", "01"], batch_size=4, seed=3)
-    c = pipeline.train_dataset(cache_dir, ["00", "01"], batch_size=4, seed=4)
+    a = pipeline.train_dataset(pipeline.PairReader(str(cache_dir), ("00", "01")), batch_size=4, seed=3)
+    b = pipeline.train_dataset(pipeline.PairReader(str(cache_dir), ("00", "01")), batch_size=4, seed=3)
+    c = pipeline.train_dataset(pipeline.PairReader(str(cache_dir), ("00", "01")), batch_size=4, seed=4)
     assert _indices(a, 10) == _indices(b, 10) != _indices(c, 10)
     epoch0 = sum(_indices(a, 5), [])
     epoch1 = sum(_indices(a, 10)[5:], [])
@@ -46,39 +46,39 @@ def test_seeded_and_reshuffled_per_epoch(cache_dir):
 
 
 def test_finite_epochs_drop_the_remainder(cache_dir):
-    ds = pipeline.train_dataset(cache_dir, ["00", "01"], batch_size=6, seed=0, num_epochs=1)
+    ds = pipeline.train_dataset(pipeline.PairReader(str(cache_dir), ("00", "01")), batch_size=6, seed=0, num_epochs=1)
     assert len(ds) == N_PAIRS // 6
     assert all(len(ds[k]["index"]) == 6 for k in range(len(ds)))
 
 
 def test_process_shards_are_disjoint_and_cover_the_global_batch(cache_dir):
-    whole = pipeline.train_dataset(cache_dir, ["00", "01"], batch_size=4, seed=1)
-    shards = [pipeline.train_dataset(cache_dir, ["00", "01"], batch_size=4, seed=1, process_index=p, process_count=2) for p in range(2)]
+    whole = pipeline.train_dataset(pipeline.PairReader(str(cache_dir), ("00", "01")), batch_size=4, seed=1)
+    shards = [pipeline.train_dataset(pipeline.PairReader(str(cache_dir), ("00", "01")), batch_size=4, seed=1, process_index=p, process_count=2) for p in range(2)]
     for k in range(10):
         parts = [s[k]["index"].tolist() for s in shards]
         assert len(parts[0]) == len(parts[1]) == 2
         assert not set(parts[0]) & set(parts[1])
         assert parts[0] + parts[1] == whole[k]["index"].tolist()
     with pytest.raises(ValueError, match="not divisible by the 3 processes"):
-        pipeline.train_dataset(cache_dir, ["00", "01"], batch_size=4, seed=1, process_count=3)
+        pipeline.train_dataset(pipeline.PairReader(str(cache_dir), ("00", "01")), batch_size=4, seed=1, process_count=3)
 
 
 def test_nested_fractions(cache_dir):
     subsets = [set(pipeline.nested_subset(1000, f).tolist()) for f in (0.2, 0.4, 0.6, 0.8, 1.0)]
     assert [len(s) for s in subsets] == [200, 400, 600, 800, 1000]
     assert all(a < b for a, b in zip(subsets, subsets[1:]))
-    ds = pipeline.train_dataset(cache_dir, ["00", "01"], batch_size=2, seed=0, fraction=0.5)
+    ds = pipeline.train_dataset(pipeline.PairReader(str(cache_dir), ("00", "01")), batch_size=2, seed=0, fraction=0.5)
     seen = set(sum(_indices(ds, 10), []))
     assert seen == set(pipeline.nested_subset(N_PAIRS, 0.5).tolist())
     with pytest.raises(ValueError, match=r"train_fraction must be in \(0, 1\]"):
         pipeline.nested_subset(10, 0.0)
     with pytest.raises(ValueError, match="cannot fill one batch"):
-        pipeline.train_dataset(cache_dir, ["00", "01"], batch_size=16, seed=0, fraction=0.5)
+        pipeline.train_dataset(pipeline.PairReader(str(cache_dir), ("00", "01")), batch_size=16, seed=0, fraction=0.5)
 
 
 @pytest.mark.parametrize("workers", [0, 2])
 def test_iterator_state_round_trip(cache_dir, workers):
-    ds = pipeline.train_dataset(cache_dir, ["00", "01"], batch_size=4, seed=2)
+    ds = pipeline.train_dataset(pipeline.PairReader(str(cache_dir), ("00", "01")), batch_size=4, seed=2)
     it = pipeline.train_iterator(ds, workers=workers)
     first = [next(it)["index"].tolist() for _ in range(3)]
     state = it.get_state()
@@ -107,9 +107,9 @@ def test_mirrored_rows_carry_the_mirrored_flow_and_label(cache_dir):
     from vocal_jax.flow import mirror_flow
     from vocal_jax.geometry import mirror_6dof
 
-    plain = pipeline.train_dataset(cache_dir, ["00", "01"], batch_size=4, seed=1)
-    mirrored = pipeline.train_dataset(cache_dir, ["00", "01"], batch_size=4, seed=1, mirror=0.5)
-    again = pipeline.train_dataset(cache_dir, ["00", "01"], batch_size=4, seed=1, mirror=0.5)
+    plain = pipeline.train_dataset(pipeline.PairReader(str(cache_dir), ("00", "01")), batch_size=4, seed=1)
+    mirrored = pipeline.train_dataset(pipeline.PairReader(str(cache_dir), ("00", "01")), batch_size=4, seed=1, mirror=0.5)
+    again = pipeline.train_dataset(pipeline.PairReader(str(cache_dir), ("00", "01")), batch_size=4, seed=1, mirror=0.5)
     drawn = []
     for k in range(20):
         a, b = plain[k], mirrored[k]
@@ -123,10 +123,34 @@ def test_mirrored_rows_carry_the_mirrored_flow_and_label(cache_dir):
         drawn.append(m)
     share = np.concatenate(drawn).mean()
     assert 0.3 < share < 0.7, share
-    halves = [pipeline.train_dataset(cache_dir, ["00", "01"], batch_size=4, seed=1, mirror=0.5, process_index=p, process_count=2) for p in (0, 1)]
+    halves = [pipeline.train_dataset(pipeline.PairReader(str(cache_dir), ("00", "01")), batch_size=4, seed=1, mirror=0.5, process_index=p, process_count=2) for p in (0, 1)]
     for k in range(5):
         np.testing.assert_array_equal(np.concatenate([h[k]["mirrored"] for h in halves]), mirrored[k]["mirrored"])
         np.testing.assert_array_equal(np.concatenate([h[k]["flow"] for h in halves]), mirrored[k]["flow"])
     assert "mirrored" not in plain[0]
     with pytest.raises(ValueError, match="probability"):
-        pipeline.train_dataset(cache_dir, ["00", "01"], batch_size=4, seed=1, mirror=1.5)
+        pipeline.train_dataset(pipeline.PairReader(str(cache_dir), ("00", "01")), batch_size=4, seed=1, mirror=1.5)
+
+
+def test_label_scale_by_hand():
+    rng = np.random.default_rng(1)
+    p = rng.normal(size=(6, 5)).astype(np.float32)
+    mean, std = rng.normal(size=6), rng.uniform(0.1, 2.0, size=6)
+    scale = pipeline.LabelScale(mean, std)
+    got = scale.to_metric(p)
+    assert got.shape == (5, 6) and got.dtype == np.float64
+    for i in range(5):
+        for h in range(6):
+            assert got[i, h] == pytest.approx(float(p[h, i]) * std[h] + mean[h], rel=1e-12, abs=1e-15)
+    back = scale.standardize(got)
+    assert back.dtype == np.float32
+    np.testing.assert_allclose(back, p.T, rtol=1e-6, atol=1e-6)
+
+
+def test_label_scale_fits_the_nested_subset_with_a_floor(cache_dir):
+    reader = pipeline.PairReader(str(cache_dir), ("00", "01"))
+    scale = pipeline.LabelScale.fit(reader, 0.5)
+    chosen = reader.labels[pipeline.nested_subset(len(reader), 0.5)]
+    np.testing.assert_allclose(scale.mean, chosen.mean(axis=0))
+    np.testing.assert_allclose(scale.std, np.maximum(chosen.std(axis=0), pipeline.LABEL_STD_FLOOR))
+    assert scale.std.min() >= pipeline.LABEL_STD_FLOOR

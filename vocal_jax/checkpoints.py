@@ -29,6 +29,8 @@ import jax
 import numpy as np
 import orbax.checkpoint as ocp
 
+from vocal_jax.data.pipeline import LabelScale
+
 BEST_METRIC = "val_loss"
 DAMAGED_DIR = "checkpoints-damaged"
 
@@ -66,6 +68,11 @@ class Meta:
     ranking_direction: np.ndarray
     ranking_pairs: int
     frame_size: tuple[int, int]
+
+    @property
+    def labels(self) -> LabelScale:
+        """The label standardisation the heads were trained with."""
+        return LabelScale(self.label_mean, self.label_std)
 
     def to_json(self) -> dict[str, Any]:
         """The record as JSON values (arrays as nested lists)."""

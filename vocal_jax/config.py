@@ -31,6 +31,7 @@ from typing import Any
 import ml_collections
 
 from vocal_jax import paper
+from vocal_jax.data.kitti import KittiFormatError, split_skip
 from vocal_jax.flow import FLOW_MODES, FlowWindow
 from vocal_jax.synth.worlds import parse_worlds
 
@@ -236,8 +237,11 @@ def validate(config: ml_collections.ConfigDict) -> None:
     _check_types(c, base_config())
     names = list(c.data.train_sequences) + list(c.data.test_sequences) + list(c.data.val_sequences)
     for name in names:
-        base, sep, skip = name.partition("@") if isinstance(name, str) else ("", "", "")
-        if not (base.isdigit() and (not sep or (skip.isdigit() and int(skip) >= 1))):
+        try:
+            base = split_skip(name)[0] if isinstance(name, str) else ""
+        except KittiFormatError:
+            base = ""
+        if not base.isdigit():
             raise ConfigError(f"data: sequence names are digit strings like '00', or '00@2' for every second frame (docs/conventions.md §11); got {name!r}")
     if not c.data.train_sequences:
         raise ConfigError("data.train_sequences is empty")

@@ -193,12 +193,6 @@ def mirror_6dof(v: np.ndarray) -> np.ndarray:
     return np.asarray(v, dtype=np.float64) * MIRROR_SIGNS
 
 
-def wrap_angle(a: np.ndarray) -> np.ndarray:
-    """Angles wrapped into (−π, π]."""
-    a = np.asarray(a, dtype=np.float64)
-    return np.pi - np.mod(np.pi - a, 2.0 * np.pi)
-
-
 def rotation_angle(r: np.ndarray) -> np.ndarray:
     """Geodesic angle (radians) of (..., 3, 3) rotations, stable near 0 and π."""
     r = np.asarray(r, dtype=np.float64)

@@ -1,7 +1,8 @@
 """Inference with the stacked model: features and predictions for many pairs, on all devices.
 
 Used by the periodic validation in :mod:`vocal_jax.loop` and by ``vocal-jax eval``.
-Predictions come out standardised (the units the heads were trained in); :func:`to_metric`
+Predictions come out standardised (the units the heads were trained in);
+:meth:`vocal_jax.data.pipeline.LabelScale.to_metric`
 maps them back with the training split's label statistics before any pose is made.
 """
 
@@ -83,8 +84,3 @@ def predict_rows(
             out["labels"].append(batch["label"][:valid])
     result = {k: np.concatenate(v, axis=0 if k == "labels" else 1) for k, v in out.items() if v}
     return result
-
-
-def to_metric(predictions: np.ndarray, mean: np.ndarray, std: np.ndarray) -> np.ndarray:
-    """(6, n) standardised head outputs → (n, 6) metres and radians."""
-    return (np.asarray(predictions, np.float64).T * np.asarray(std)) + np.asarray(mean)

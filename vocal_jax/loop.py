@@ -25,7 +25,7 @@ from vocal_jax import DOF_NAMES, lowering, metrics
 from vocal_jax.config import ConfigError, check_devices, flow_window, parse_size, synthetic_worlds, to_json, validate
 from vocal_jax.data import cache, kitti, pipeline
 from vocal_jax.flow import FlowWindow
-from vocal_jax.inference import Predict, make_predict, predict_rows, to_metric
+from vocal_jax.inference import Predict, make_predict, predict_rows
 from vocal_jax.parallel import global_batch, make_mesh, sync_processes
 from vocal_jax.progress import bar as progress_bar
 from vocal_jax.state import build_model, create_train_state
@@ -59,8 +59,7 @@ def validate_model(
     *,
     ranking: tuple[np.ndarray, np.ndarray],
     val: Callable[[], Any],
-    label_mean: np.ndarray,
-    label_std: np.ndarray,
+    labels: pipeline.LabelScale,
     temperature: float,
     weight: float,
     sigma: float,
@@ -74,22 +73,22 @@ def validate_model(
     bar a model must clear.
     """
     rows = predict_rows(predict, variables, mesh, val(), noise=(seed, sigma))
-    labels = rows["labels"]
-    std_labels = (labels - label_mean) / label_std
+    truth = rows["labels"]
+    std_labels = labels.standardize(truth)
     losses = head_losses(
         np.concatenate([rows["features"], rows["view_features"]], axis=1),
         np.concatenate([rows["predictions"], rows["view_predictions"]], axis=1),
-        np.concatenate([std_labels, std_labels]).astype(np.float32),
+        np.concatenate([std_labels, std_labels]),
         temperature=temperature,
         weight=weight,
     )
-    error = np.abs(to_metric(rows["predictions"], label_mean, label_std) - labels)
+    error = np.abs(labels.to_metric(rows["predictions"]) - truth)
     out = {"val_loss": float(jnp.sum(losses["loss"]))}
     for h, name in enumerate(DOF_NAMES):
         out[f"val/loss/{name}"] = float(losses["loss"][h])
         out[f"val/mae/{name}"] = float(error[:, h].mean())
-        out[f"val/mae_mean/{name}"] = float(np.abs(labels[:, h] - label_mean[h]).mean())
-        out[f"val/spearman/{name}"] = metrics.rank_correlations(rows["features"][h], labels[:, h], ranking[0][h], ranking[1][h])["spearman"]
+        out[f"val/mae_mean/{name}"] = float(np.abs(truth[:, h] - labels.mean[h]).mean())
+        out[f"val/spearman/{name}"] = metrics.rank_correlations(rows["features"][h], truth[:, h], ranking[0][h], ranking[1][h])["spearman"]
     return out
 
 
@@ -190,9 +189,9 @@ def prepare_data(
         cache.prepare(root, cache_dir, names, spec=spec, workers=pool, progress=progress)
 
 
-def _check_batch(cache_dir: Path, names: tuple[str, ...], fraction: float, batch_size: int) -> None:
+def _check_batch(reader: pipeline.PairReader, fraction: float, batch_size: int) -> None:
     """Refuse a global batch that the training pairs cannot fill (before the run folder is claimed)."""
-    pairs = math.ceil(fraction * pipeline.sequence_length(cache_dir, names))
+    names, pairs = reader.sequences, math.ceil(fraction * len(reader))
     if pairs < batch_size:
         raise ConfigError(
             f"train.batch_size = {batch_size} is larger than the {pairs} training pairs of sequences {', '.join(names)} "
@@ -220,14 +219,16 @@ def _train(config: ml_collections.ConfigDict, workdir: Path, mesh: Mesh, *, rest
 
     if primary:
         prepare_data(root, cache_dir, all_names, synthetic=synthetic, spec=spec, workers=config.data.prepare_workers, progress=progress)
-        _check_batch(cache_dir, train_names, fraction, batch_size)
+        train_reader = pipeline.PairReader(str(cache_dir), train_names)
+        _check_batch(train_reader, fraction, batch_size)
         resume = prepare_run_dir(workdir, config_json, restart=restart)
     sync_processes("data")
     if not primary:
         resume = (workdir / "checkpoints").is_dir()
-    label_mean, label_std = pipeline.label_statistics(cache_dir, train_names, fraction)
+        train_reader = pipeline.PairReader(str(cache_dir), train_names)
+    labels = pipeline.LabelScale.fit(train_reader, fraction)
     dataset = pipeline.train_dataset(
-        cache_dir, train_names, batch_size=batch_size, seed=seed, fraction=fraction,
+        train_reader, batch_size=batch_size, seed=seed, fraction=fraction,
         process_index=jax.process_index(), process_count=jax.process_count(), mirror=float(config.data.mirror),
     )
     state = create_train_state(jax.random.PRNGKey(seed), model, tx, input_size=spec.size, mesh=mesh)
@@ -243,41 +244,41 @@ def _train(config: ml_collections.ConfigDict, workdir: Path, mesh: Mesh, *, rest
     frame_size = kitti.read_image(kitti.list_images(root / "sequences" / kitti.split_skip(train_names[0])[0] / "image_0")[0]).shape[::-1]
     step_fn = make_train_step(mesh, model, tx, kernels=kernels, temperature=temperature, weight=weight, sigma=sigma)
     predict = make_predict(mesh, model, kernels=kernels)
-    fit_idx = pipeline.spread_indices(pipeline.sequence_length(cache_dir, train_names), fit_pairs)
-    fit = partial(pipeline.fixed_batches, cache_dir, train_names, fit_idx, batch_size=eval_batch)
+    fit_idx = pipeline.spread_indices(len(train_reader), fit_pairs)
+    fit = partial(pipeline.fixed_batches, train_reader, fit_idx, batch_size=eval_batch)
     val = None
     if val_names:
-        val_idx = pipeline.spread_indices(pipeline.sequence_length(cache_dir, val_names), val_pairs)
-        val = partial(pipeline.fixed_batches, cache_dir, val_names, val_idx, batch_size=eval_batch)
+        val_reader = pipeline.PairReader(str(cache_dir), val_names)
+        val = partial(pipeline.fixed_batches, val_reader, pipeline.spread_indices(len(val_reader), val_pairs), batch_size=eval_batch)
 
     bar = progress_bar(total=steps, initial=start, unit="step", desc="train", enabled=progress and primary)
-    pending = StepMetrics(log=log, bar=bar, manager=manager, workdir=workdir, steps=steps, log_every=log_every, batch_size=batch_size, schedule=schedule)
+    tracker = StepMetrics(log=log, bar=bar, manager=manager, workdir=workdir, steps=steps, log_every=log_every, batch_size=batch_size, schedule=schedule)
     failed = True
     try:
         for step in range(start, steps):
             batch = next(iterator)
-            flow, label = global_batch(mesh, batch["flow"], ((batch["label"] - label_mean) / label_std).astype(np.float32))
+            flow, label = global_batch(mesh, batch["flow"], labels.standardize(batch["label"]))
             state, step_metrics = step_fn(state, flow, label)
-            pending.push(step + 1, step_metrics)  # settles the previous step while this one runs
+            tracker.push(step + 1, step_metrics)  # settles the previous step while this one runs
             bar.update(1)
             done = step + 1
             evaluate_now = val is not None and (done % eval_every == 0 or done == steps)
             if evaluate_now or done % checkpoint_every == 0 or done == steps:
-                pending.settle()
+                tracker.settle()
                 scores = None
                 variables = {"params": state.params, "batch_stats": state.batch_stats}
                 ranking = fit_ranking(predict, variables, mesh, fit)
                 if evaluate_now:
                     scores = validate_model(
-                        predict, variables, mesh, ranking=ranking, val=val, label_mean=label_mean, label_std=label_std,
+                        predict, variables, mesh, ranking=ranking, val=val, labels=labels,
                         temperature=temperature, weight=weight, sigma=sigma, seed=seed,
                     )
-                    pending.last.update(log.validation(done, scores))
-                meta = Meta(step=done, label_mean=label_mean, label_std=label_std, ranking_mean=ranking[0], ranking_direction=ranking[1],
+                    tracker.last.update(log.validation(done, scores))
+                meta = Meta(step=done, label_mean=labels.mean, label_std=labels.std, ranking_mean=ranking[0], ranking_direction=ranking[1],
                             ranking_pairs=len(fit_idx), frame_size=frame_size)
                 save(manager, done, state, loader=iterator.get_state(), meta=meta, metrics={BEST_METRIC: scores["val_loss"]} if scores else None)
                 log.plot()
-        pending.settle()
+        tracker.settle()
         failed = False
     finally:
         bar.close()
@@ -287,4 +288,4 @@ def _train(config: ml_collections.ConfigDict, workdir: Path, mesh: Mesh, *, rest
             if hasattr(iterator, "close"):
                 iterator.close()
     sync_processes("done")  # leave together: a process that exits early fails the cluster's shutdown
-    return pending.last
+    return tracker.last

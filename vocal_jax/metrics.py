@@ -317,19 +317,6 @@ def read_pose_pair(gt_path: str | os.PathLike, est_path: str | os.PathLike) -> t
     return gt, est
 
 
-def evaluate_pose_files(
-    gt_path: str | os.PathLike,
-    est_path: str | os.PathLike,
-    *,
-    step: int = DEVKIT_STEP,
-    lengths: Sequence[float] = DEVKIT_LENGTHS,
-    devkit_float32: bool = True,
-) -> dict:
-    """:func:`kitti_drift` of two KITTI pose files (see :func:`read_pose_pair` for the errors)."""
-    gt, est = read_pose_pair(gt_path, est_path)
-    return kitti_drift(gt, est, step=step, lengths=lengths, devkit_float32=devkit_float32)
-
-
 def _evo_paths(gt_poses: np.ndarray, est_poses: np.ndarray):
     from evo.core.trajectory import PosePath3D
 

@@ -41,7 +41,7 @@ from vocal_jax.data import footage as footage_lib
 from vocal_jax.data import kitti
 from vocal_jax.data.pipeline import Batch
 from vocal_jax.flow import FlowWindow
-from vocal_jax.inference import Predict, make_predict, predict_rows, to_metric
+from vocal_jax.inference import Predict, make_predict, predict_rows
 from vocal_jax.parallel import make_mesh
 from vocal_jax.progress import bar as progress_bar
 from vocal_jax.state import abstract_train_state, build_model
@@ -148,7 +148,7 @@ def predict_trajectory(run: LoadedRun, batches: Iterable[tuple[Batch, int]], *, 
     rows = predict_rows(run.predict, run.variables, run.mesh, batches, keep_features=keep_features)
     if "predictions" not in rows:
         raise footage_lib.FootageError("no frame pairs to predict")
-    motion = to_metric(rows["predictions"], run.meta.label_mean, run.meta.label_std)
+    motion = run.meta.labels.to_metric(rows["predictions"])
     return Trajectory(motion=motion, poses=geometry.chain(geometry.se3_from_6dof(motion)), rows=rows)
 
 

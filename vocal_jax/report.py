@@ -137,12 +137,10 @@ def write(out: str | Path, results: dict[str, Any], *, notes: list[str], method:
     text = "# Evaluation\n\n" + "".join(f"- {n}\n" for n in notes) + "\n"
     text += "## Visual odometry (t_rel % / r_rel deg/100 m), paper Table 2 layout\n\n" + drift_table(rows, sequences)
     text += "\nSegments per sequence: " + ", ".join(f"{s}: {results['kitti'][s]['segments']}" for s in sequences) + "\n\n"
-    per_speed = {m: k["all"]["per_speed"] for m, k in rows.items() if "per_speed" in k.get("all", {})}
-    if method in per_speed:  # metrics written before per_speed existed: no table
-        text += "## Drift against speed (all sequences)\n\n"
-        text += (f"Bins of ±{DEVKIT_SPEED_HALF_WIDTH:g} m/s around each centre (they overlap: a segment counts in one or two); "
-                 f"† fewer than {DEVKIT_MIN_SEGMENTS} segments, a bin the devkit does not write; bins without segments are left out.\n\n")
-        text += speed_table(per_speed) + "\n"
+    text += "## Drift against speed (all sequences)\n\n"
+    text += (f"Bins of ±{DEVKIT_SPEED_HALF_WIDTH:g} m/s around each centre (they overlap: a segment counts in one or two); "
+             f"† fewer than {DEVKIT_MIN_SEGMENTS} segments, a bin the devkit does not write; bins without segments are left out.\n\n")
+    text += speed_table({m: k["all"]["per_speed"] for m, k in rows.items()}) + "\n"
     if "by_world" in results:
         text += world_table(results["by_world"], method)
     text += "## Absolute trajectory error (m)\n\n| Sequence | ATE after SE(3) alignment |\n|---|---|\n"
@@ -153,7 +151,7 @@ def write(out: str | Path, results: dict[str, Any], *, notes: list[str], method:
         text += "## Feature ranking (Spearman r_s, Kendall r_k), paper Table 1 layout\n\n"
         text += "Between each DoF and the first principal component of its head's features, fitted on training pairs (sign: positive training correlation).\n\n"
         text += ranking_tables(results["ranking"])
-    text += "## What was computed\n\n" + f"- {DRIFT_NOTE}\n" + (f"- {SPEED_NOTE}\n" if method in per_speed else "") + f"- {ATE_NOTE}\n"
+    text += "## What was computed\n\n" + f"- {DRIFT_NOTE}\n" + f"- {SPEED_NOTE}\n" + f"- {ATE_NOTE}\n"
     if "classical" in results.get("baselines", {}):
         text += f"- {CLASSICAL_NOTE}\n"
     speed_png = ", drift_vs_speed.png" if (out / "figures" / "drift_vs_speed.png").is_file() else ""

@@ -19,7 +19,7 @@ import dataclasses
 import functools
 import math
 import os
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator
 from typing import Any
 
 import grain
@@ -57,20 +57,6 @@ def spread_indices(n: int, k: int) -> np.ndarray:
     return np.arange(n) if k >= n else np.unique(np.linspace(0, n - 1, k).round().astype(np.int64))
 
 
-def label_statistics(cache_dir: str | os.PathLike, sequences: Sequence[str], fraction: float) -> tuple[np.ndarray, np.ndarray]:
-    """Per-DoF mean and std of the training pairs (the nested subset the loader reads).
-
-    The labels are standardised with these (docs/conventions.md §5); a DoF that never varies
-    (possible on tiny data) gets the floor :data:`LABEL_STD_FLOOR` instead of a zero std.
-
-    Returns:
-      ``(mean (6,), std (6,))`` float64.
-    """
-    labels = np.concatenate([load_sequence(cache_dir, n)[1] for n in sequences])
-    labels = labels[nested_subset(len(labels), fraction)]
-    return labels.mean(axis=0), np.maximum(labels.std(axis=0), LABEL_STD_FLOOR)
-
-
 @dataclasses.dataclass
 class PairReader:
     """Reads rows of the concatenated sequences' caches; picklable for grain's worker processes.
@@ -93,6 +79,11 @@ class PairReader:
 
     def __len__(self) -> int:
         return int(self.offsets[-1])
+
+    @property
+    def labels(self) -> np.ndarray:
+        """(n, 6) float64: the labels of every pair, in order."""
+        return np.concatenate([labels for _, labels in self._arrays])
 
     def __getstate__(self) -> dict[str, Any]:
         # Memory maps are reopened in each worker rather than pickled.
@@ -121,9 +112,44 @@ def _local_rows(batch: np.ndarray, process_index: int, process_count: int) -> np
     return batch[process_index * local : (process_index + 1) * local]
 
 
+@dataclasses.dataclass(frozen=True)
+class LabelScale:
+    """The per-DoF standardisation of the labels (docs/conventions.md §5).
+
+    The heads learn ``(label − mean) / std`` with the training split's statistics; their
+    outputs go back to metres and radians with the same numbers.
+
+    Attributes:
+      mean: (6,) the training pairs' mean label.
+      std: (6,) their standard deviation (at least :data:`LABEL_STD_FLOOR`).
+
+    >>> scale = LabelScale(np.zeros(6), np.full(6, 2.0))
+    >>> scale.to_metric(scale.standardize(np.ones((1, 6))).T).tolist()
+    [[1.0, 1.0, 1.0, 1.0, 1.0, 1.0]]
+    """
+
+    mean: np.ndarray
+    std: np.ndarray
+
+    @classmethod
+    def fit(cls, reader: PairReader, fraction: float = 1.0) -> LabelScale:
+        """The statistics of the training pairs the loader reads (the nested subset of ``fraction``);
+        a DoF that never varies (possible on tiny data) gets the floor, not a zero std."""
+        labels = reader.labels
+        labels = labels[nested_subset(len(labels), fraction)]
+        return cls(labels.mean(axis=0), np.maximum(labels.std(axis=0), LABEL_STD_FLOOR))
+
+    def standardize(self, labels: np.ndarray) -> np.ndarray:
+        """(n, 6) metres and radians → (n, 6) float32 in the units the heads learn."""
+        return ((np.asarray(labels, np.float64) - self.mean) / self.std).astype(np.float32)
+
+    def to_metric(self, predictions: np.ndarray) -> np.ndarray:
+        """(6, n) standardised head outputs → (n, 6) float64 metres and radians."""
+        return np.asarray(predictions, np.float64).T * self.std + self.mean
+
+
 def train_dataset(
-    cache_dir: str | os.PathLike,
-    sequences: Sequence[str],
+    reader: PairReader,
     *,
     batch_size: int,
     seed: int,
@@ -136,8 +162,7 @@ def train_dataset(
     """Shuffled training batches as a random-access grain ``MapDataset``.
 
     Args:
-      cache_dir: the flow cache.
-      sequences: training sequences.
+      reader: the training sequences' cache.
       batch_size: the GLOBAL batch size (divisible by ``process_count``).
       seed: shuffle seed; each epoch gets its own permutation.
       fraction: the nested data-scale subset (1.0: all pairs).
@@ -154,7 +179,6 @@ def train_dataset(
     """
     if batch_size % process_count:
         raise ValueError(f"batch size {batch_size} is not divisible by the {process_count} processes")
-    reader = PairReader(str(cache_dir), tuple(sequences))
     subset = nested_subset(len(reader), fraction)
     if len(subset) < batch_size:
         raise ValueError(f"{len(subset)} training pairs (fraction {fraction}) cannot fill one batch of {batch_size}")
@@ -205,14 +229,13 @@ def train_iterator(dataset: grain.MapDataset, *, workers: int = 0, buffer: int =
     return iter(ds)
 
 
-def fixed_batches(cache_dir: str | os.PathLike, sequences: Sequence[str], indices: np.ndarray, *, batch_size: int) -> Iterator[tuple[Batch, int]]:
-    """Given pairs (indices into the concatenated ``sequences``) in order, in fixed-shape batches.
+def fixed_batches(reader: PairReader, indices: np.ndarray, *, batch_size: int) -> Iterator[tuple[Batch, int]]:
+    """Given pairs (indices into the reader's concatenated sequences) in order, in fixed-shape batches.
 
     Yields:
       ``(batch, valid)``: ``batch_size`` rows of which the first ``valid`` are real; the last
       batch is padded by repeating its final row, so every batch has the same shape (one trace).
     """
-    reader = PairReader(str(cache_dir), tuple(sequences))
     indices = np.asarray(indices, dtype=np.int64)
     for start in range(0, len(indices), batch_size):
         idx = indices[start : start + batch_size]
@@ -220,11 +243,7 @@ def fixed_batches(cache_dir: str | os.PathLike, sequences: Sequence[str], indice
         yield reader(np.concatenate([idx, np.full(batch_size - valid, idx[-1])])), valid
 
 
-def sequence_length(cache_dir: str | os.PathLike, sequences: Sequence[str]) -> int:
-    """Number of pairs of the concatenated sequences."""
-    return len(PairReader(str(cache_dir), tuple(sequences)))
-
-
 def eval_batches(cache_dir: str | os.PathLike, name: str, *, batch_size: int) -> Iterator[tuple[Batch, int]]:
     """Every pair of one sequence in order, in fixed-shape batches (the last one padded)."""
-    yield from fixed_batches(cache_dir, (name,), np.arange(sequence_length(cache_dir, (name,))), batch_size=batch_size)
+    reader = PairReader(str(cache_dir), (name,))
+    yield from fixed_batches(reader, np.arange(len(reader)), batch_size=batch_size)
