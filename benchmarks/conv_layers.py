@@ -91,31 +91,27 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     cols = [("layer", "layer", "s"), ("count", "×", "d"), ("ynnpack", "YNNPACK", ".0f"), ("eigen", "Eigen", ".0f"), ("patches", "patches", ".0f")]
     if args.parts:
         cols += [("eigen fwd", "Eigen fwd", ".0f"), ("eigen igrad", "igrad", ".0f"), ("eigen wgrad", "wgrad", ".0f")]
-    table = harness.format_table(rows, cols)
-    return {"config": vars(args) | {"json": str(args.json) if args.json else None}, "layers": rows,
-            "head_total_ms": totals, "table": table, "machine": harness.machine_info(("jax", "jaxlib"))}
+    return {"config": {k: v for k, v in vars(args).items() if k != "json"}, "layers": rows, "head_total_ms": totals,
+            "table": harness.format_table(rows, cols)}
 
 
-def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+def report(payload: dict[str, Any]) -> str:
+    c = payload["config"]
+    return "\n".join([
+        f"{c['size']}², width {c['width']}, {c['rows']} rows, GFLOP/s from the fastest of {c['repeats']} (fwd+bwd: fwd + the gradients)",
+        payload["table"],
+        f"one head's convolutions, ms: { {k: round(v) for k, v in payload['head_total_ms'].items()} }",
+    ])
+
+
+def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
+    p = harness.parser(__doc__)
     p.add_argument("--size", type=int, default=224)
     p.add_argument("--width", type=int, default=64)
     p.add_argument("--rows", type=int, default=16, help="rows per head (2 × the batch: flows and views)")
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--parts", action="store_true", help="also forward, input and weight gradient apart (Eigen)")
-    p.add_argument("--json", type=pathlib.Path)
-    return p.parse_args(argv)
-
-
-def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
-    args = parse_args(argv)
-    payload = run(args)
-    print(f"{args.size}², width {args.width}, {args.rows} rows, GFLOP/s from the fastest of {args.repeats} (fwd+bwd: fwd + the gradients)")
-    print(payload["table"])
-    print("one head's convolutions, ms:", {k: round(v) for k, v in payload["head_total_ms"].items()})
-    if args.json:
-        harness.write_json(args.json, payload)
-    return payload
+    return harness.main(p, run, report, argv, packages=("jax", "jaxlib"))
 
 
 if __name__ == "__main__":

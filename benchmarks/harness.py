@@ -1,9 +1,10 @@
 """The shared benchmark harness: timing, peak memory, machine facts, tables and JSON.
 
 Every benchmark in ``benchmarks/`` times with :func:`time_call` (warm-up calls excluded,
-several repeats, the median reported), records :func:`machine_info` beside its figures, prints
-with :func:`format_table` and saves with :func:`write_json`. On a shared machine absolute
-times drift with the load, so benchmarks report ratios measured in one run.
+several repeats, the median reported) and runs through :func:`main`: the options of
+:func:`parser` (``--json PATH`` among them), then its measurement, then its report printed and
+its figures, with :func:`machine_info` beside them, written as JSON. On a shared machine
+absolute times drift with the load, so benchmarks report ratios measured in one run.
 
 >>> t = time_call(lambda: sum(range(1000)), repeats=3, warmup=1)
 >>> t.repeats, t.median_s > 0
@@ -12,6 +13,8 @@ times drift with the load, so benchmarks report ratios measured in one run.
 
 from __future__ import annotations
 
+import argparse
+import contextlib
 import ctypes
 import dataclasses
 import datetime
@@ -22,9 +25,11 @@ import pathlib
 import platform
 import statistics
 import subprocess
+import sys
 import threading
 import time
-from typing import Any, Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from typing import Any
 
 DEFAULT_REPEATS = 5
 DEFAULT_WARMUP = 1
@@ -102,6 +107,38 @@ def time_call(
     return Timing(statistics.median(times), min(times), max(times), repeats, warmup, peak)
 
 
+class Rounds:
+    """Seconds of single timed calls by key, one per round, with the 1-minute load average at each start.
+
+    For benchmarks that interleave what they compare call by call, so that all see the same
+    machine load, and report medians over rounds.
+
+    >>> rounds = Rounds()
+    >>> for _ in range(3):
+    ...     _ = rounds.time("sum", lambda: sum(range(1000)))
+    >>> entry = rounds.entry("sum", 1000)
+    >>> len(entry["seconds_rounds"]), entry["per_s"] > 0
+    (3, True)
+    """
+
+    def __init__(self) -> None:
+        self.seconds: dict[str, list[float]] = {}
+        self.loads: dict[str, list[float]] = {}
+
+    def time(self, key: str, fn: Callable[[], Any], *, sync: Callable[[Any], Any] = block) -> Any:
+        """Call ``fn`` once (``sync`` of its result included), record its seconds; returns its result."""
+        self.loads.setdefault(key, []).append(round(os.getloadavg()[0], 2))
+        start = time.perf_counter()
+        result = sync(fn())
+        self.seconds.setdefault(key, []).append(time.perf_counter() - start)
+        return result
+
+    def entry(self, key: str, units: int) -> dict[str, Any]:
+        """``units`` per second at the median over rounds, with every round's seconds and load."""
+        med = statistics.median(self.seconds[key])
+        return {"per_s": units / med, "seconds_median": med, "seconds_rounds": self.seconds[key], "load_1m_at_start": self.loads[key]}
+
+
 class _RssSampler:
     """Context manager: the largest rise of this process's RSS above its value at entry."""
 
@@ -165,6 +202,26 @@ def _release_free_heap() -> None:
         ctypes.CDLL("libc.so.6").malloc_trim(0)
     except (OSError, AttributeError):  # not glibc: RSS rises may then be under-counted
         pass
+
+
+@contextlib.contextmanager
+def hide_main_from_workers() -> Iterator[None]:
+    """Spawned worker processes import what the CLI's import, not what the benchmark imports.
+
+    A "spawn" child runs the parent's main script (``__main__.__file__``, or its module
+    ``__spec__``) before its first task. The ``vocal-jax`` console script imports
+    ``vocal_jax.cli`` (0.2 s); a benchmark imports JAX, flax, orbax or torch, seconds per
+    worker that the real command does not pay. The workers need nothing from the script, so
+    inside this block its main module is hidden from them.
+    """
+    main_module = sys.modules["__main__"]
+    saved = {k: main_module.__dict__[k] for k in ("__file__", "__spec__") if k in main_module.__dict__}
+    main_module.__dict__.pop("__file__", None)
+    main_module.__spec__ = None
+    try:
+        yield
+    finally:
+        main_module.__dict__.update(saved)
 
 
 def machine_info(packages: Sequence[str] = ("jax", "jaxlib", "numpy")) -> dict[str, Any]:
@@ -249,3 +306,40 @@ def write_json(path: str | os.PathLike[str], payload: dict[str, Any]) -> pathlib
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(payload, indent=2, sort_keys=False, default=str) + "\n")
     return path
+
+
+def parser(doc: str) -> argparse.ArgumentParser:
+    """A benchmark's options: ``doc`` (its module docstring) as the help, and ``--json``.
+
+    Figures kept in the repository go to ``benchmarks/results/NAME.json``; trial runs should
+    write elsewhere (or nowhere), so the kept figures are not replaced by a quick run's.
+    """
+    p = argparse.ArgumentParser(description=doc.split("\n\n")[0], epilog=doc.split("\n\n", 1)[-1],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--json", type=pathlib.Path, help="also write the figures here as JSON (kept ones: benchmarks/results/NAME.json)")
+    return p
+
+
+def main(
+    options: argparse.ArgumentParser,
+    run: Callable[[argparse.Namespace], dict[str, Any]],
+    report: Callable[[dict[str, Any]], str],
+    argv: Sequence[str] | None = None,
+    *,
+    packages: Sequence[str] = ("jax", "jaxlib", "numpy"),
+) -> dict[str, Any]:
+    """Parse ``argv``, measure with ``run``, print ``report`` of the figures, write ``--json``.
+
+    The figures get a ``"machine"`` record (:func:`machine_info` of ``packages``) unless
+    ``run`` took its own, for example before its work loaded the machine.
+
+    Returns:
+      The figures, as written.
+    """
+    args = options.parse_args(argv)
+    payload = run(args)
+    payload.setdefault("machine", machine_info(packages))
+    print(report(payload))
+    if args.json is not None:
+        write_json(args.json, payload)
+    return payload

@@ -82,7 +82,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     loop.prepare_data(root, cache_dir, names, synthetic=loop.render_options(config), spec=config_lib.flow_window(config),
                       workers=config.data.prepare_workers, progress=True)
     batch_size = int(config.train.batch_size)
-    dataset = pipeline.train_dataset(cache_dir, names, batch_size=batch_size, seed=0)
+    dataset = pipeline.train_dataset(pipeline.PairReader(str(cache_dir), names), batch_size=batch_size, seed=0)
     step = step_rate(config, dataset, repeats=args.repeats)
     steps_per_s = 1.0 / step.median_s
     rows, loaders = [], {}
@@ -92,37 +92,28 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         loaders[str(workers)] = {"batches_per_s": rate, "ratio_to_step": rate / steps_per_s, "timing": t.as_dict()}
         rows.append({"what": f"loader, {workers} workers", "rate": rate, "x": rate / steps_per_s})
     rows.insert(0, {"what": "training step", "rate": steps_per_s, "x": 1.0})
-    payload = {
+    return {
         "config": {"config": args.config, "set": args.set, "batch_size": batch_size, "input_size": config.model.input_size,
                    "width": config.model.width, "batches": args.batches, "repeats": args.repeats, "target_ratio": TARGET},
         "step": {"steps_per_s": steps_per_s, "samples_per_s": steps_per_s * batch_size, "timing": step.as_dict()},
         "loader": loaders,
-        "machine": harness.machine_info(PACKAGES),
+        "table": harness.format_table(rows, [("what", "", "s"), ("rate", "batches/s", ".2f"), ("x", "× step", ".1f")]),
     }
-    payload["table"] = harness.format_table(rows, [("what", "", "s"), ("rate", "batches/s", ".2f"), ("x", "× step", ".1f")])
-    return payload
 
 
-def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+def report(payload: dict[str, Any]) -> str:
+    c = payload["config"]
+    return f"{c['config']}: batch {c['batch_size']}, {c['input_size']}², width {c['width']}, load {payload['machine']['load_average_1m']}\n{payload['table']}"
+
+
+def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
+    p = harness.parser(__doc__)
     p.add_argument("--config", default="synthetic", help="config NAME[:ARG] (default: the built-in default)")
     p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="config overrides")
     p.add_argument("--workers", type=int, nargs="+", default=[0, 1, 2], help="grain worker counts to time")
     p.add_argument("--batches", type=int, default=50, help="batches per timed repeat")
     p.add_argument("--repeats", type=int, default=5)
-    p.add_argument("--json", type=pathlib.Path, help="write the figures here")
-    return p.parse_args(argv)
-
-
-def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
-    args = parse_args(argv)
-    payload = run(args)
-    print(f"{payload['config']['config']}: batch {payload['config']['batch_size']}, "
-          f"{payload['config']['input_size']}², width {payload['config']['width']}, load {payload['machine']['load_average_1m']}")
-    print(payload["table"])
-    if args.json:
-        harness.write_json(args.json, payload)
-    return payload
+    return harness.main(p, run, report, argv, packages=PACKAGES)
 
 
 if __name__ == "__main__":

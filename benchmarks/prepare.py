@@ -76,12 +76,18 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "config": {"sequences": list(args.sequences), "frames": args.frames, "size": args.size, "chunk": args.chunk,
                    "window": [spec.mode, spec.crop, spec.size], "repeats": args.repeats, "data": str(args.data) if args.data else None,
                    "target_efficiency": TARGET},
-        "workers": results, "table": table, "machine": harness.machine_info(PACKAGES),
+        "workers": results, "table": table,
     }
 
 
-def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+def report(payload: dict[str, Any]) -> str:
+    c = payload["config"]
+    return (f"{len(c['sequences'])} × {c['frames']} frames at {c['size']}, window {c['window']}, chunk {c['chunk']}, "
+            f"load {payload['machine']['load_average_1m']}\n{payload['table']}")
+
+
+def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
+    p = harness.parser(__doc__)
     p.add_argument("--data", type=pathlib.Path, help="KITTI-layout root to read (default: render frames)")
     p.add_argument("--sequences", nargs="+", default=["00", "01"])
     p.add_argument("--frames", type=int, default=201, help="frames per rendered sequence")
@@ -92,20 +98,7 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p.add_argument("--crop", type=int, default=224)
     p.add_argument("--input-size", type=int, default=64)
     p.add_argument("--repeats", type=int, default=3)
-    p.add_argument("--json", type=pathlib.Path, help="write the figures here")
-    return p.parse_args(argv)
-
-
-def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
-    args = parse_args(argv)
-    payload = run(args)
-    c = payload["config"]
-    print(f"{len(c['sequences'])} × {c['frames']} frames at {c['size']}, window {c['window']}, chunk {c['chunk']}, "
-          f"load {payload['machine']['load_average_1m']}")
-    print(payload["table"])
-    if args.json:
-        harness.write_json(args.json, payload)
-    return payload
+    return harness.main(p, run, report, argv, packages=PACKAGES)
 
 
 if __name__ == "__main__":

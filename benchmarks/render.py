@@ -35,7 +35,9 @@ import argparse  # noqa: E402
 import sys  # noqa: E402
 import tempfile  # noqa: E402
 import time  # noqa: E402
+from collections.abc import Sequence  # noqa: E402
 from pathlib import Path  # noqa: E402
+from typing import Any  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run as a script from anywhere
 
@@ -44,8 +46,9 @@ import numpy as np  # noqa: E402
 
 from benchmarks import harness  # noqa: E402
 from vocal_jax import baselines, geometry  # noqa: E402
-from vocal_jax.data import kitti
-from vocal_jax.synth import scene, dataset  # noqa: E402
+from vocal_jax.config import parse_size  # noqa: E402
+from vocal_jax.data import kitti  # noqa: E402
+from vocal_jax.synth import dataset, scene  # noqa: E402
 from vocal_jax.synth.paths import car_path  # noqa: E402
 from vocal_jax.synth.render import render  # noqa: E402
 
@@ -119,41 +122,36 @@ def replay(pose_file: Path, *, frames: int, seed: int) -> dict[str, float]:
     return out
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--frames", type=int, default=60, help="frames per timing pass (default 60)")
-    parser.add_argument("--repeats", type=int, default=5, help="timing passes after a warm-up (default 5)")
-    parser.add_argument("--drive", type=int, default=300, help="frames of the drive the timed frames are spread over (default 300)")
-    parser.add_argument("--size", default="1241x376", help="WIDTHxHEIGHT (default 1241x376)")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--cpu", type=int, default=0, help="pin to this CPU (default 0); -1 leaves the affinity alone")
-    parser.add_argument("--poses", type=Path, help="KITTI pose file to replay for the rotation-recovery figure")
-    parser.add_argument("--pose-frames", type=int, default=200, help="poses of --poses replayed (default 200)")
-    parser.add_argument("--json", type=Path, help="also write the figures here")
-    args = parser.parse_args(argv)
-    try:
-        size = tuple(int(v) for v in args.size.lower().split("x"))
-        if len(size) != 2 or min(size) <= 0:
-            raise ValueError
-    except ValueError:
-        parser.error(f"--size must look like 1241x376; got {args.size!r}")
+def run(args: argparse.Namespace) -> dict[str, Any]:
     if args.cpu >= 0:
         os.sched_setaffinity(0, {args.cpu})
     cv2.setNumThreads(1)
-
-    results: dict[str, object] = {"size": list(size), "cpus": sorted(os.sched_getaffinity(0)), "opencv_threads": cv2.getNumThreads()}
-    results["speed"] = speed(frames=args.frames, repeats=args.repeats, size=size, seed=args.seed, drive=args.drive)
+    results: dict[str, Any] = {"size": list(args.size), "cpus": sorted(os.sched_getaffinity(0)), "opencv_threads": cv2.getNumThreads()}
+    results["speed"] = speed(frames=args.frames, repeats=args.repeats, size=args.size, seed=args.seed, drive=args.drive)
     if args.poses is not None:
         results["replay"] = {"pose_file": str(args.poses), **replay(args.poses, frames=args.pose_frames, seed=args.seed)}
-    results["machine"] = harness.machine_info(("numpy", "scipy", "opencv-python-headless"))
+    return results
 
-    print(f"render benchmark at {size[0]}x{size[1]}, CPUs {results['cpus']}, OpenCV threads {results['opencv_threads']}")
+
+def report(results: dict[str, Any]) -> str:
     rows = [{"figure": f"{section}: {key}", "value": value} for section in ("speed", "replay") for key, value in results.get(section, {}).items() if key != "pose_file"]
-    print(harness.format_table(rows, [("figure", "figure", "s"), ("value", "value", ".4g")]))
-    if args.json is not None:
-        harness.write_json(args.json, results)
-    return 0
+    size = results["size"]
+    return (f"render benchmark at {size[0]}x{size[1]}, CPUs {results['cpus']}, OpenCV threads {results['opencv_threads']}\n"
+            + harness.format_table(rows, [("figure", "figure", "s"), ("value", "value", ".4g")]))
+
+
+def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
+    p = harness.parser(__doc__)
+    p.add_argument("--frames", type=int, default=60, help="frames per timing pass (default 60)")
+    p.add_argument("--repeats", type=int, default=5, help="timing passes after a warm-up (default 5)")
+    p.add_argument("--drive", type=int, default=300, help="frames of the drive the timed frames are spread over (default 300)")
+    p.add_argument("--size", type=parse_size, default=(1241, 376), help="WIDTHxHEIGHT (default 1241x376)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--cpu", type=int, default=0, help="pin to this CPU (default 0); -1 leaves the affinity alone")
+    p.add_argument("--poses", type=Path, help="KITTI pose file to replay for the rotation-recovery figure")
+    p.add_argument("--pose-frames", type=int, default=200, help="poses of --poses replayed (default 200)")
+    return harness.main(p, run, report, argv, packages=("numpy", "scipy", "opencv-python-headless"))
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    main()

@@ -33,7 +33,8 @@ import os
 import pathlib
 import sys
 import time
-from typing import Any, Callable, Sequence
+from collections.abc import Callable, Sequence
+from typing import Any
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))  # run as a script from anywhere
 
@@ -115,6 +116,12 @@ def _inputs(n: int, dim: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     return features, labels
 
 
+def _timings(fwd: harness.Timing, fwd_bwd: harness.Timing) -> dict[str, Any]:
+    """The row's timing columns: medians, fastest repeats, repeats, peak RSS of forward+backward."""
+    return {"fwd_s": fwd.median_s, "fwd_bwd_s": fwd_bwd.median_s, "fwd_min_s": fwd.min_s, "fwd_bwd_min_s": fwd_bwd.min_s,
+            "repeats": fwd_bwd.repeats, "peak_rss_bytes": fwd_bwd.peak_rss_bytes}
+
+
 def _jax_case(
     fn: Callable[..., jax.Array], args: tuple[jax.Array, ...], *, gpu: bool, **timing: Any
 ) -> dict[str, Any]:
@@ -126,15 +133,8 @@ def _jax_case(
     loss, grad = fwd_bwd(*args)
     memory = harness.xla_memory(fwd_bwd.lower(*args).compile())
     return {
-        "fwd_s": t_fwd.median_s,
-        "fwd_bwd_s": t_all.median_s,
-        "fwd_min_s": t_fwd.min_s,
-        "fwd_bwd_min_s": t_all.min_s,
-        "repeats": t_all.repeats,
-        "peak_rss_bytes": t_all.peak_rss_bytes,
-        "xla_temp_bytes": memory["temp_bytes"],
-        "loss": float(jnp.sum(loss)),
-        "grad_finite": bool(jnp.all(jnp.isfinite(grad))),
+        **_timings(t_fwd, t_all), "xla_temp_bytes": memory["temp_bytes"],
+        "loss": float(jnp.sum(loss)), "grad_finite": bool(jnp.all(jnp.isfinite(grad))),
     }
 
 
@@ -160,16 +160,7 @@ def _torch_case(features: np.ndarray, labels: np.ndarray, *, gpu: bool, **timing
     if gpu:
         torch.cuda.reset_peak_memory_stats()
     t_all = harness.time_call(forward_backward, sync=sync, track_memory=not gpu, **timing)
-    row = {
-        "fwd_s": t_fwd.median_s,
-        "fwd_bwd_s": t_all.median_s,
-        "fwd_min_s": t_fwd.min_s,
-        "fwd_bwd_min_s": t_all.min_s,
-        "repeats": t_all.repeats,
-        "peak_rss_bytes": t_all.peak_rss_bytes,
-        "loss": float(forward_backward().detach()),
-        "grad_finite": bool(torch.isfinite(f.grad).all()),
-    }
+    row = {**_timings(t_fwd, t_all), "loss": float(forward_backward().detach()), "grad_finite": bool(torch.isfinite(f.grad).all())}
     if gpu:
         row["device_peak_bytes"] = int(torch.cuda.max_memory_allocated())
     return row
@@ -288,16 +279,9 @@ def _summary(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
 
 
 TABLE_COLUMNS: list[harness.Column] = [
-    ("impl", "impl", "s"),
-    ("n", "n", "d"),
-    ("fwd_ms", "fwd ms", ".2f"),
-    ("fwd_bwd_ms", "fwd+bwd ms", ".2f"),
-    ("fwd_bwd_min_ms", "(min)", ".2f"),
-    ("vs_ours_fwd_bwd", "× ours", ".1f"),
-    ("repeats", "reps", "d"),
-    ("peak_rss_mib", "peak RSS MiB", ".1f"),
-    ("xla_temp_mib", "XLA temp MiB", ".1f"),
-    ("loss_rel_diff", "Δloss rel", ".1e"),
+    ("impl", "impl", "s"), ("n", "n", "d"), ("fwd_ms", "fwd ms", ".2f"), ("fwd_bwd_ms", "fwd+bwd ms", ".2f"),
+    ("fwd_bwd_min_ms", "(min)", ".2f"), ("vs_ours_fwd_bwd", "× ours", ".1f"), ("repeats", "reps", "d"),
+    ("peak_rss_mib", "peak RSS MiB", ".1f"), ("xla_temp_mib", "XLA temp MiB", ".1f"), ("loss_rel_diff", "Δloss rel", ".1e"),
     ("grad_finite", "grad finite", "s"),
 ]
 
@@ -315,27 +299,23 @@ def _display(row: dict[str, Any]) -> dict[str, Any]:
     }
 
 
+def report(results: dict[str, Any]) -> str:
+    lines = ["", harness.format_table([_display(r) for r in results["rows"]], TABLE_COLUMNS)]
+    return "\n".join(lines + [f"{key}: {value:.3g}" for key, value in results["summary"].items()])
+
+
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--sizes", type=int, nargs="+", default=list(DEFAULT_SIZES))
-    parser.add_argument("--dim", type=int, default=DEFAULT_DIM)
-    parser.add_argument("--repeats", type=int, default=harness.DEFAULT_REPEATS)
-    parser.add_argument("--device", choices=("cpu", "gpu"), default="cpu")
-    parser.add_argument("--ref-max-n", type=int, default=DEFAULT_REF_MAX_N)
-    parser.add_argument("--vmap-max-n", type=int, default=DEFAULT_VMAP_MAX_N)
-    parser.add_argument("--ref-budget-s", type=float, default=DEFAULT_REF_BUDGET_S)
-    parser.add_argument("--no-torch", action="store_true", help="skip the PyTorch loop")
-    parser.add_argument("--pairs", type=int, default=DEFAULT_PAIRS, help="alternated ours/torch calls at n = 512")
-    parser.add_argument("--json", type=pathlib.Path, default=None, help="write the results here")
-    args = parser.parse_args(argv)
-    results = run(args)
-    print()
-    print(harness.format_table([_display(r) for r in results["rows"]], TABLE_COLUMNS))
-    for key, value in results["summary"].items():
-        print(f"{key}: {value:.3g}")
-    if args.json is not None:
-        harness.write_json(args.json, results)
-    return results
+    p = harness.parser(__doc__)
+    p.add_argument("--sizes", type=int, nargs="+", default=list(DEFAULT_SIZES))
+    p.add_argument("--dim", type=int, default=DEFAULT_DIM)
+    p.add_argument("--repeats", type=int, default=harness.DEFAULT_REPEATS)
+    p.add_argument("--device", choices=("cpu", "gpu"), default="cpu")
+    p.add_argument("--ref-max-n", type=int, default=DEFAULT_REF_MAX_N)
+    p.add_argument("--vmap-max-n", type=int, default=DEFAULT_VMAP_MAX_N)
+    p.add_argument("--ref-budget-s", type=float, default=DEFAULT_REF_BUDGET_S)
+    p.add_argument("--no-torch", action="store_true", help="skip the PyTorch loop")
+    p.add_argument("--pairs", type=int, default=DEFAULT_PAIRS, help="alternated ours/torch calls at n = 512")
+    return harness.main(p, run, report, argv)
 
 
 if __name__ == "__main__":

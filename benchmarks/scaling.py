@@ -73,12 +73,17 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     return {
         "config": {"size": args.size, "width": args.width, "batches": args.batches, "heads": args.heads,
                    "heads_batch": args.heads_batch, "repeats": args.repeats, "feature_dim": dim},
-        "by_batch": by_batch, "by_heads": by_heads, "tables": tables, "machine": harness.machine_info(PACKAGES),
+        "by_batch": by_batch, "by_heads": by_heads, "tables": tables,
     }
 
 
-def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+def report(payload: dict[str, Any]) -> str:
+    c = payload["config"]
+    return f"{c['size']}², width {c['width']}, load {payload['machine']['load_average_1m']}\n" + "\n\n".join(payload["tables"])
+
+
+def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
+    p = harness.parser(__doc__)
     p.add_argument("--size", type=int, default=64)
     p.add_argument("--width", type=int, default=64)
     p.add_argument("--batches", type=int, nargs="+", default=[4, 8, 16, 32, 64])
@@ -86,18 +91,7 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p.add_argument("--heads-batch", type=int, default=16, help="batch of the heads sweep")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--device", choices=("cpu", "gpu"), default="cpu", help="informational: JAX's default device is used")
-    p.add_argument("--json", type=pathlib.Path, help="write the figures here")
-    return p.parse_args(argv)
-
-
-def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
-    args = parse_args(argv)
-    payload = run(args)
-    print(f"{args.size}², width {args.width}, load {payload['machine']['load_average_1m']}")
-    print("\n\n".join(payload["tables"]))
-    if args.json:
-        harness.write_json(args.json, payload)
-    return payload
+    return harness.main(p, run, report, argv, packages=PACKAGES)
 
 
 if __name__ == "__main__":

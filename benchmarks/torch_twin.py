@@ -2,7 +2,9 @@
 
 Benchmark-only code (``vocal_jax`` never imports it): the same work as
 :func:`vocal_jax.train.make_train_step`, written the way a PyTorch user would write it, so
-``benchmarks/train_step.py --torch`` can time the two side by side.
+``benchmarks/train_step.py --torch`` can time the two side by side; and, for
+``benchmarks/predict.py``, the heads in eval mode behind the JAX prediction program's
+signature (:class:`TwinPredict`).
 
 Per step, for each of the six independent heads: the batch and its noisy view (2B rows) go
 through a ResNet-18 encoder (basic blocks [2, 2, 2, 2], 7×7/2 stem, 3×3/2 max-pool, batch
@@ -28,7 +30,9 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
+from typing import Any
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -224,3 +228,23 @@ def make_torch_step(
         return {"loss": total.detach(), "finite": torch.tensor(finite)}
 
     return step
+
+
+class TwinPredict:
+    """The heads in eval mode as a drop-in for :func:`vocal_jax.inference.make_predict`'s program.
+
+    Called as ``(variables, flow (B, S, S, 2)) → (features (H, B, D), predictions (H, B))``
+    (``variables`` unused: the twin holds its own weights), so a loaded run with this as its
+    ``predict`` runs the library's whole prediction pipeline on the twin.
+    """
+
+    def __init__(self, twin: TorchTwin, *, bf16: bool = False) -> None:
+        self.twin = twin.eval().to(memory_format=torch.channels_last)
+        self.bf16 = bf16
+
+    def __call__(self, variables: Any, flow: Any) -> tuple[np.ndarray, np.ndarray]:
+        # np.array copies: torch refuses to wrap XLA's read-only buffer without a warning.
+        x = torch.from_numpy(np.array(flow)).permute(0, 3, 1, 2).contiguous(memory_format=torch.channels_last)
+        with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.bf16):
+            features, predictions = self.twin(x)
+        return features.float().numpy(), predictions.float().numpy()

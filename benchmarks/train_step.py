@@ -26,7 +26,6 @@ step with an XLA option, ``--profile N`` prints the N costliest XLA operations o
 from __future__ import annotations
 
 import argparse
-import contextlib
 import gzip
 import json
 import os
@@ -34,7 +33,7 @@ import pathlib
 import sys
 import tempfile
 from collections import Counter
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))  # run as a script from anywhere
@@ -291,8 +290,8 @@ def report(payload: dict[str, Any]) -> str:
     return text
 
 
-def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
+    p = harness.parser(__doc__)
     p.add_argument("--size", type=int, default=64, help="input side S (64 or 224)")
     p.add_argument("--batch", type=int, default=16, help="flows per step (each with its noisy view)")
     p.add_argument("--width", type=int, default=64, help="ResNet width (64 in the paper)")
@@ -311,17 +310,7 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p.add_argument("--head-strategy", choices=("vmap", "unroll"), default=None, help="how the heads run (default: the backend's)")
     p.add_argument("--xla-option", action="append", default=[], metavar="KEY=VALUE", help="XLA compile option for the JAX step")
     p.add_argument("--profile", type=int, default=0, metavar="N", help="print the N costliest XLA ops of a JAX step")
-    p.add_argument("--json", type=pathlib.Path, help="write the figures here")
-    return p.parse_args(argv)
-
-
-def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
-    args = parse_args(argv)
-    payload = run(args)
-    print(report(payload))
-    if args.json:
-        harness.write_json(args.json, payload)
-    return payload
+    return harness.main(p, run, report, argv)
 
 
 if __name__ == "__main__":

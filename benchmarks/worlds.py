@@ -21,7 +21,9 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run as a script from anywhere
 
@@ -40,14 +42,8 @@ TILE_WIDTH = 620
 """Gallery tiles are scaled to this width."""
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--size", type=parse_size, default=(1241, 376))
-    ap.add_argument("--frames", type=int, default=20, help="frames timed per family")
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--gallery", type=Path, default=None)
-    ap.add_argument("--json", type=Path, default=None)
-    args = ap.parse_args()
+def run(args: argparse.Namespace) -> dict[str, Any]:
+    """Draw every family's drive, time its frames, and write the gallery if asked."""
     cv2.setNumThreads(1)
     k = dataset.kitti_intrinsics(args.size)
     rows, figures = [], {}
@@ -79,14 +75,27 @@ def main() -> None:
             "moving_share": float(np.mean([s[2].mean() for s in shots])),
             "ms_per_frame": 1e3 * float(np.median(times)),
         }
-        print(f"{name:12s} {figures[name]['ms_per_frame']:6.1f} ms/frame  {figures[name]['polygons']} polygons  {len(draw.vehicles)} vehicles")
     for fig in figures.values():
         fig["vs_street"] = fig["ms_per_frame"] / figures["street"]["ms_per_frame"]
     if args.gallery:
         args.gallery.parent.mkdir(parents=True, exist_ok=True)
         cv2.imwrite(str(args.gallery), np.concatenate(rows, axis=0), [cv2.IMWRITE_JPEG_QUALITY, 85])
-    if args.json:
-        harness.write_json(args.json, {"size": list(args.size), "frames": args.frames, "families": figures})
+    return {"size": list(args.size), "frames": args.frames, "families": figures}
+
+
+def report(payload: dict[str, Any]) -> str:
+    rows = [{"family": name, **fig} for name, fig in payload["families"].items()]
+    return harness.format_table(rows, [("family", "family", "s"), ("ms_per_frame", "ms/frame", ".1f"), ("vs_street", "× street", ".2f"),
+                                       ("polygons", "polygons", "d"), ("vehicles", "vehicles", "d"), ("moving_share", "moving pixels", ".1%")])
+
+
+def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
+    p = harness.parser(__doc__)
+    p.add_argument("--size", type=parse_size, default=(1241, 376))
+    p.add_argument("--frames", type=int, default=20, help="frames timed per family")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--gallery", type=Path, default=None, help="write the gallery (JPEG) here")
+    return harness.main(p, run, report, argv, packages=("numpy", "opencv-python-headless"))
 
 
 if __name__ == "__main__":

@@ -22,9 +22,9 @@ ours with at least 3 (a difference counts as relative difference 1). Exit status
 
 Example::
 
-    python benchmarks/devkit_check.py perturb --gt-poses GT --seqs 04 --out RUN --scale 1.02
+    python tools/devkit_check.py perturb --gt-poses GT --seqs 04 --out RUN --scale 1.02
     ./evaluate_odometry GT RUN 4          # the devkit, built by hand outside the repository
-    python benchmarks/devkit_check.py compare --gt-poses GT --results RUN --seqs 04
+    python tools/devkit_check.py compare --gt-poses GT --results RUN --seqs 04
 """
 
 from __future__ import annotations
