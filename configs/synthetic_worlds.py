@@ -13,7 +13,7 @@ Run::
     vocal-jax eval runs/worlds            # report.md: "Drift by world family"
 
     # the variety study: 1, 2, 3 or 6 distinct training worlds at the pairs of one drive
-    vocal-jax sweep --config synthetic_worlds --worlds 1 2 3 6 --out runs/worlds_sweep
+    vocal-jax sweep --config synthetic_worlds --variety 1 2 3 6 --out runs/variety_sweep
 
 Expected on our 2-core CPU: rendering and flow of the 13 drives about 20 minutes on first use,
 training about 16 minutes, eval about 3 minutes; t_rel about 5 % and r_rel about 2.5 deg/100 m

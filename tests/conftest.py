@@ -1,9 +1,12 @@
-"""Shared fixtures: a tiny KITTI-layout dataset of translated noise textures."""
+"""Shared fixtures: a tiny KITTI-layout dataset of translated noise textures, the tiny training
+config, one trained run shared by the session, and the one-line error check."""
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import tempfile
+from collections.abc import Iterator
 from pathlib import Path
 
 # One persistent XLA compilation cache for this test session and the processes it starts
@@ -100,3 +103,77 @@ def logged_losses(run: Path) -> dict[int, list]:
         if "loss/x" in r:
             out[r["step"]] = [r["loss"]] + [r[f"loss/{n}"] for n in ("x", "y", "z", "roll", "pitch", "yaw")]
     return out
+
+
+def one_line_error(capsys: pytest.CaptureFixture[str], *fragments: str) -> str:
+    """The command's stderr: exactly one ``vocal-jax: error:`` line holding every fragment."""
+    err = capsys.readouterr().err
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert "Traceback" not in err, err
+    assert len(lines) == 1 and lines[0].startswith("vocal-jax: error: "), err
+    for fragment in fragments:
+        assert fragment in lines[0], (fragment, lines[0])
+    return lines[0]
+
+
+# ---------------------------------------------------------------------------------------------
+# One trained run for the whole session.
+
+RUN_SETS = ("train.steps=12", "train.checkpoint_every=4", "train.eval_every=100")
+"""The 12-step schedule of the tiny runs (tests/test_loop.py's too: one compiled step for all)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainedRun:
+    """A tiny run trained once per session, for the tests that need *a* trained run.
+
+    Attributes:
+      root: rendered KITTI-layout data: 00 and 01 (street, 24 frames each) train; 02 (parking,
+        100 frames, about 120 m: long enough for KITTI's 100 m drift segments) validates and tests.
+      cache: its flow cache (every sequence computed).
+      run: the run folder (:data:`TINY_SETS` and :data:`RUN_SETS`: checkpoints 8 and 12 kept; no
+        validation, so the best step is the latest).
+      sets: the ``--set`` overrides it was trained with, paths included.
+    """
+
+    root: Path
+    cache: Path
+    run: Path
+    sets: tuple[str, ...]
+
+
+def tree_state(folder: Path) -> dict[str, tuple[int, int]]:
+    """Every path under ``folder`` with its size and modification time (ns)."""
+    return {str(p.relative_to(folder)): (p.lstat().st_size, p.lstat().st_mtime_ns) for p in sorted(folder.rglob("*"))}
+
+
+@pytest.fixture(scope="session")
+def session_trained_run(tmp_path_factory: pytest.TempPathFactory) -> TrainedRun:
+    """The session's :class:`TrainedRun`, trained on first use. Read it, never write into it:
+    tests take :func:`trained_run`, which checks that; a module fixture that needs to change
+    the run copies it."""
+    from vocal_jax import config as config_lib
+    from vocal_jax.loop import train_and_evaluate
+    from vocal_jax.synth import dataset
+
+    base = tmp_path_factory.mktemp("trained")
+    root, cache = base / "data", base / "cache"
+    dataset.synthesize(root, ["00", "01"], frames=24, seed=5, size=(320, 120), progress=False)
+    dataset.synthesize(root, ["02"], frames=100, seed=5, size=(320, 120), progress=False, worlds="parking")
+    sets = (f"data.root={root}", f"data.cache={cache}", *TINY_SETS, *RUN_SETS)
+    cfg = config_lib.load_config("synthetic:runlocal")
+    config_lib.apply_overrides(cfg, list(sets))
+    train_and_evaluate(cfg, base / "run", progress=False)
+    return TrainedRun(root=root, cache=cache, run=base / "run", sets=sets)
+
+
+@pytest.fixture
+def trained_run(session_trained_run: TrainedRun) -> Iterator[TrainedRun]:
+    """:func:`session_trained_run`, checked unchanged after the test (its data, cache and run
+    folder: tests write their outputs elsewhere, so none depends on another's writes)."""
+    base = session_trained_run.run.parent
+    before = tree_state(base)
+    yield session_trained_run
+    after = tree_state(base)
+    changed = sorted(k for k in before.keys() | after.keys() if before.get(k) != after.get(k))
+    assert not changed, f"the test wrote into the shared trained run: {changed[:10]}"

@@ -11,7 +11,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from vocal_jax import geometry
+from tests.conftest import one_line_error
+from vocal_jax import cli, geometry
 from vocal_jax.data import cache, kitti
 from vocal_jax.flow import FlowWindow, pair_flow
 
@@ -156,3 +157,26 @@ def test_a_frame_skip_is_the_same_drive_k_times_as_fast(toy_root, tmp_path):
         kitti.open_sequence(toy_root, "00@x")
     with pytest.raises(kitti.KittiFormatError, match="hold no pair 20 frames apart"):
         kitti.open_sequence(toy_root, "00@20")
+
+
+def test_a_truncated_flow_file_is_named_and_computed_again(toy_root, tmp_path):
+    """Fault: a truncated flows.npy was reported `cached` and training died in numpy (mmap length
+    is greater than file size). Now the manifest records the arrays' sizes: loading says
+    CacheError naming the file, and prepare computes the damaged sequence again."""
+    out = tmp_path / "cache"
+    cache.prepare(toy_root, out, ["00", "01"], spec=SMALL, progress=False)
+    good = np.array(cache.load_sequence(out, "00")[0])
+    flows = out / "00" / "flows.npy"
+    flows.write_bytes(flows.read_bytes()[:-1000])
+    with pytest.raises(cache.CacheError, match=r"00/flows\.npy has \d+ bytes, the manifest records \d+"):
+        cache.load_sequence(out, "00")
+    assert cache.prepare(toy_root, out, ["00", "01"], spec=SMALL, progress=False) == {"00": "computed", "01": "cached"}
+    np.testing.assert_array_equal(cache.load_sequence(out, "00")[0], good)
+
+
+def test_a_window_larger_than_the_frames_is_refused_before_any_flow(toy_root, tmp_path, capsys):
+    """Fault: the default 224 crop on 240×120 frames failed at flow time with a traceback. Now
+    prepare checks the window against the first frame before any flow, naming both sizes."""
+    assert cli.main(["prepare", "--data", str(toy_root), "--cache", str(tmp_path / "c"), "--workers", "1"]) == 2
+    one_line_error(capsys, "000000.png: frames are 240×120", "224×224 flow window")
+    assert not (tmp_path / "c").exists()

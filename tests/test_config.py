@@ -7,6 +7,8 @@ from pathlib import Path
 import ml_collections
 import pytest
 
+from tests.conftest import one_line_error
+from vocal_jax import cli
 from vocal_jax import config as config_lib
 
 
@@ -132,3 +134,46 @@ def test_to_json_is_stable_and_round_trips():
     back = ml_collections.ConfigDict(__import__("json").loads(text))
     assert back.data.train_sequences == ["00", "01"] and back.train.steps == cfg.train.steps
     assert config_lib.parse_size("1241x376") == (1241, 376)
+
+
+@pytest.mark.parametrize(
+    "override, message",
+    [
+        ("train.steps=True", "train.steps expects int, got 'True'"),
+        ("seed=False", "seed expects int, got 'False'"),
+        ("train.learning_rate=1e400", "train.learning_rate expects a finite number"),
+        ("loss.temperature=0.0", "loss.temperature must be > 0"),
+        ("loss.temperature=-1.0", "loss.temperature must be > 0"),
+        ("loss.weight=-2", "loss.weight must be ≥ 0"),
+        ("data.val_sequences=1.5", "write --set data.val_sequences=00,02 or --set 'data.val_sequences=[\"00\", \"02\"]'"),
+    ],
+)
+def test_nonsense_values_are_refused_in_one_line_naming_the_key(override, message, tmp_path, capsys):
+    """Fault: bools for ints (bool is an int in Python), an infinite learning rate and a zero or
+    negative temperature were accepted (a zero one ended in a JAX traceback). Now each is one
+    line naming the key (and what to write)."""
+    assert cli.main(["train", "--set", override, "--out", str(tmp_path / "run")]) == 2
+    one_line_error(capsys, message)
+
+
+def test_a_number_for_a_sequence_list_is_its_name():
+    """`data.val_sequences=10` said `expects a sequence of str, got (10,)`; digits are now the name."""
+    cfg = config_lib.load_config("synthetic")
+    config_lib.apply_overrides(cfg, ["data.val_sequences=10", "data.train_sequences=10,11"])
+    assert cfg.data.val_sequences == ("10",) and cfg.data.train_sequences == ("10", "11")
+
+
+def test_built_in_config_names_win_over_same_named_files_and_folders(tmp_path, monkeypatch):
+    """Fault: after `synth --out synthetic`, a plain `train` said `synthetic: config file not found`
+    (a folder `kitti` broke kitti:runlocal; a file `synthetic` gave an AttributeError). Now a
+    built-in name wins unless the argument ends in .py or holds a path separator."""
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "synthetic" / "sequences").mkdir(parents=True)
+    (tmp_path / "kitti").mkdir()
+    assert config_lib.load_config(None).data.synthetic.enabled
+    assert config_lib.load_config("kitti:runlocal").data.root == ""
+    (tmp_path / "other").mkdir()
+    monkeypatch.chdir(tmp_path / "other")
+    Path("synthetic").write_text("from vocal_jax.configs.kitti import get_config\n")
+    assert config_lib.load_config("synthetic").data.synthetic.enabled, "the built-in, not the file"
+    assert not config_lib.load_config("./synthetic").data.synthetic.enabled, "./ names the file"

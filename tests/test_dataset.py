@@ -4,15 +4,18 @@ drive: tests/test_baselines.py."""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 
-from vocal_jax import geometry
+from tests.conftest import one_line_error
+from vocal_jax import cli, geometry
 from vocal_jax.data import kitti
 from vocal_jax.synth import scene, dataset
+from vocal_jax.synth.dataset import RenderOptions, ensure_rendered
 from vocal_jax.synth.paths import car_path
 from vocal_jax.synth.render import render
 from vocal_jax.flow import farneback
@@ -147,3 +150,32 @@ def test_farneback_flow_agrees_with_depth_and_pose(seed: int) -> None:
     assert np.median(epe) < 0.25
     assert np.median(epe[~sky]) < 0.4
     assert np.median(epe / np.maximum(magnitude, 0.1)) < 0.05
+
+
+def test_synth_refuses_to_replace_a_sequence_but_the_cache_redraws_an_incomplete_or_changed_one(tmp_path, capsys):
+    """Fault: `synth --out ROOT` silently replaced an existing sequence (30 frames became 10). Now
+    it is refused unless --overwrite; the project's own cache (ensure_rendered) still re-renders an
+    incomplete synthetic sequence, or one of another world family than asked."""
+    root = tmp_path / "root"
+    synth = ["synth", "--out", str(root), "--size", "96x32", "--no-progress"]
+    assert cli.main([*synth, "--frames", "3"]) == 0
+    capsys.readouterr()
+    assert cli.main([*synth, "--frames", "2"]) == 2
+    one_line_error(capsys, "sequence 00 exists already", "--overwrite")
+    assert len(kitti.open_sequence(root, "00")) == 3
+    assert cli.main([*synth, "--frames", "2", "--overwrite"]) == 0
+    assert len(kitti.open_sequence(root, "00")) == 2
+    options = RenderOptions(frames=3, size=(96, 32), seed=0)
+    ensure_rendered(root, ["00"], options, progress=False)
+    assert len(kitti.open_sequence(root, "00")) == 3
+    # A render killed before its last frame leaves its record marked incomplete: drawn again.
+    record = root / "sequences" / "00" / "world.json"
+    made = json.loads(record.read_text())
+    assert made["complete"] is True
+    record.write_text(json.dumps({**made, "complete": False}))
+    ensure_rendered(root, ["00"], options, progress=False)
+    assert json.loads(record.read_text())["complete"] is True
+    # A sequence of another world family than the config asks is drawn again, in that family.
+    parking = RenderOptions(frames=3, size=(96, 32), seed=0, worlds={"00": "parking"})
+    ensure_rendered(root, ["00"], parking, progress=False)
+    assert json.loads(record.read_text())["family"] == "parking"

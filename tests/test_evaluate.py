@@ -1,4 +1,5 @@
-"""`vocal-jax eval` on a real (tiny) trained run, the results-folder mode, and the sweep."""
+"""`vocal-jax eval` on a real (tiny) trained run (the session's, tests/conftest.py), the
+results-folder mode, and one end-to-end sweep."""
 
 from __future__ import annotations
 
@@ -8,61 +9,43 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from tests.conftest import TrainedRun, one_line_error
 from vocal_jax import DOF_NAMES, baselines, cli, geometry, metrics
-from vocal_jax import config as config_lib
 from vocal_jax.data import kitti
-from vocal_jax.synth import dataset
 from vocal_jax.evaluate import evaluate_run, score_results
-from vocal_jax.loop import train_and_evaluate
-
-SETS = [
-    "data.synthetic.enabled=False", "data.train_sequences=00,01", "data.val_sequences=02", "data.test_sequences=02",
-    "data.crop=112", "model.width=4", "model.decoder=(8, 4)", "train.steps=12", "train.checkpoint_every=6", "train.eval_every=6",
-]
-
-
-def _config(root: Path, cache: Path, *extra: str):
-    cfg = config_lib.load_config("synthetic:runlocal")
-    config_lib.apply_overrides(cfg, [f"data.root={root}", f"data.cache={cache}", *SETS, *extra])
-    return cfg
-
-
-@pytest.fixture(scope="module")
-def trained(tmp_path_factory):
-    base = tmp_path_factory.mktemp("eval")
-    root = base / "data"
-    # 02, the test sequence, is of a world family the run never trains on.
-    dataset.synthesize(root, ["00", "01", "02"], frames=150, seed=5, size=(320, 120), progress=False, worlds={"02": "parking"})
-    run = base / "run"
-    train_and_evaluate(_config(root, base / "cache"), run, progress=False)
-    return root, run
 
 
 def _png_ok(path: Path) -> bool:
     return path.is_file() and path.stat().st_size > 1000 and path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
-def test_evaluate_run_writes_everything(trained):
-    root, run = trained
-    res = evaluate_run(run, progress=False)
-    out = run / "eval"
+def test_evaluate_run_writes_everything(trained_run: TrainedRun, tmp_path: Path) -> None:
+    """Every output of `eval` on a run: the chained poses, the scores of VOCAL and of both
+    baselines (checked against the metrics recomputed here), the report, the figures, and
+    drift grouped by world family."""
+    root = trained_run.root
+    out = tmp_path / "eval"
+    res = evaluate_run(trained_run.run, out=out, progress=False)
     gt = kitti.open_sequence(root, "02").poses
     est = kitti.read_poses(out / "poses" / "02.txt")
     assert est.shape == gt.shape
     np.testing.assert_allclose(est[0], np.eye(4), atol=1e-12)
     saved = json.loads((out / "metrics.json").read_text())
-    assert saved["checkpoint"]["step"] in (6, 12)
+    assert saved["checkpoint"]["step"] == 12  # no validation: the best is the latest
     assert set(saved["kitti"]) == {"02", "all"} and saved["kitti"]["02"]["segments"] == metrics.kitti_drift(gt, est)["segments"] > 0
     assert saved["kitti"]["02"]["t_rel"] == pytest.approx(metrics.kitti_drift(gt, est)["t_rel"], rel=1e-6)
     assert set(saved["ranking"]["02"]) == set(DOF_NAMES) and set(saved["ranking"]["02"]["z"]) == {"spearman", "kendall"}
     assert set(saved["ate"]["02"]) >= {"se3", "sim3"}
     assert set(saved["baselines"]) == {"classical", "constant_mean"}
-    # The constant-mean row chains the training mean, as a hand-built product does.
+    assert saved["baselines"]["classical"]["info"]["02"]["pairs"] == len(gt) - 1
+    # The constant-mean row chains the training mean: its poses are the hand-built products
+    # mean, mean·mean, …, and its drift is theirs.
     mean = np.mean(np.concatenate([geometry.relative_6dof(kitti.open_sequence(root, n).poses) for n in ("00", "01")]), axis=0)
-    manual = np.eye(4)
+    step = geometry.se3_from_6dof(mean)
+    manual = [np.eye(4)]
     for _ in range(len(gt) - 1):
-        manual = manual @ geometry.se3_from_6dof(mean)
-    const = metrics.kitti_drift(gt, geometry.chain(np.broadcast_to(geometry.se3_from_6dof(mean), (len(gt) - 1, 4, 4)).copy()))
+        manual.append(manual[-1] @ step)
+    const = metrics.kitti_drift(gt, np.stack(manual))
     assert saved["baselines"]["constant_mean"]["kitti"]["02"]["t_rel"] == pytest.approx(const["t_rel"], rel=1e-6)
     text = (out / "report.md").read_text()
     for needle in ("| VOCAL (this run) |", "| Classical VO (essential matrix, GT scale) |", "| Constant mean motion |", "x r_s", "pitch r_k", "Sim(3)", "ground truth"):
@@ -79,12 +62,12 @@ def test_evaluate_run_writes_everything(trained):
     assert "## Drift by world family" in text and "Trained on street. 02: parking." in text
 
 
-def test_eval_cli_with_a_chosen_step(trained, capsys):
-    _, run = trained
-    assert cli.main(["eval", str(run), "--step", "6", "--no-classical", "--no-progress", "--out", str(run / "eval6")]) == 0
+def test_eval_cli_with_a_chosen_step(trained_run: TrainedRun, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    run = trained_run.run
+    assert cli.main(["eval", str(run), "--step", "8", "--no-classical", "--no-progress", "--out", str(tmp_path / "eval8")]) == 0
     assert "report:" in capsys.readouterr().out
-    assert json.loads((run / "eval6" / "metrics.json").read_text())["checkpoint"]["step"] == 6
-    assert cli.main(["eval", str(run), "--step", "3", "--no-progress"]) == 2
+    assert json.loads((tmp_path / "eval8" / "metrics.json").read_text())["checkpoint"]["step"] == 8
+    assert cli.main(["eval", str(run), "--step", "3", "--no-progress", "--out", str(tmp_path / "eval3")]) == 2
     assert "no checkpoint of step 3" in capsys.readouterr().err
 
 
@@ -123,35 +106,35 @@ def test_score_results_needs_matching_files(tmp_path):
         score_results(tmp_path / "r", tmp_path / "g")
 
 
-@pytest.mark.slow
-def test_sweep_writes_table_and_figure(trained, tmp_path, capsys):
-    root, _ = trained
-    argv = ["sweep", "--config", "synthetic:runlocal", "--fractions", "0.5", "1.0", "--out", str(tmp_path / "sweep"), "--no-progress"]
-    for s in [f"data.root={root}", f"data.cache={tmp_path / 'cache'}", *SETS]:
-        argv += ["--set", s]
-    assert cli.main(argv) == 0
-    rows = json.loads((tmp_path / "sweep" / "sweep.json").read_text())
-    assert [r["fraction"] for r in rows] == [0.5, 1.0]
-    assert set(rows[0]["spearman"]) == set(DOF_NAMES)
-    assert "| 0.5 |" in (tmp_path / "sweep" / "sweep.md").read_text()
-    assert _png_ok(tmp_path / "sweep" / "sweep.png")
+def test_a_missing_results_or_ground_truth_folder_is_named(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """Fault: a missing --results/--gt-poses said "no NN.txt with a matching ground-truth file".
+    Now it says which folder does not exist."""
+    (tmp_path / "gt").mkdir()
+    assert cli.main(["eval", "--results", str(tmp_path / "nowhere"), "--gt-poses", str(tmp_path / "gt")]) == 2
+    one_line_error(capsys, "nowhere: --results folder not found")
+    assert cli.main(["eval", "--results", str(tmp_path / "gt"), "--gt-poses", str(tmp_path / "none")]) == 2
+    one_line_error(capsys, "none: --gt-poses folder not found")
 
 
 @pytest.mark.slow
-def test_worlds_sweep_varies_the_worlds_at_equal_pairs(trained, tmp_path):
-    root, _ = trained
-    argv = ["sweep", "--config", "synthetic:runlocal", "--worlds", "1", "2", "--out", str(tmp_path / "sweep"), "--no-progress"]
-    for s in [f"data.root={root}", f"data.cache={tmp_path / 'cache'}", *SETS]:
+def test_a_variety_sweep_trains_evaluates_and_tabulates_its_runs(trained_run: TrainedRun, tmp_path: Path) -> None:
+    """The sweep end to end, on one point (the points themselves: tests/test_cli.py): its
+    overrides reach the run's config and win over the --set ones (train_fraction 0.5 given,
+    1.0 trained), the run is evaluated, and the table, JSON and figure hold its row."""
+    argv = ["sweep", "--config", "synthetic:runlocal", "--variety", "1", "--out", str(tmp_path / "sweep"), "--no-progress"]
+    sets = [s.replace(str(trained_run.cache), str(tmp_path / "cache")) for s in trained_run.sets]
+    for s in [*sets, "data.train_fraction=0.5"]:
         argv += ["--set", s]
     assert cli.main(argv) == 0
-    runs = {k: json.loads((tmp_path / "sweep" / f"worlds_{k}" / "config.json").read_text())["data"] for k in (1, 2)}
-    assert runs[1]["train_sequences"] == ["00"] and runs[1]["train_fraction"] == 1.0
-    assert runs[2]["train_sequences"] == ["00", "01"] and runs[2]["train_fraction"] == 0.5  # the pairs of one sequence
+    data = json.loads((tmp_path / "sweep" / "variety_1" / "config.json").read_text())["data"]
+    assert data["train_sequences"] == ["00"] and data["train_fraction"] == 1.0
     rows = json.loads((tmp_path / "sweep" / "sweep.json").read_text())
-    assert [r["worlds"] for r in rows] == [1, 2] and all("out_of_family_t_rel" in r for r in rows)  # 02 is a parking world
+    assert [r["variety"] for r in rows] == [1] and set(rows[0]["spearman"]) == set(DOF_NAMES)
+    assert "out_of_family_t_rel" in rows[0]  # 02 is a parking world
     text = (tmp_path / "sweep" / "sweep.md").read_text()
-    assert text.startswith("# Variety study") and "out-of-family t_rel %" in text
-    assert cli.main([*argv[:4], "7", *argv[6:]]) == 2  # more worlds than training sequences
+    assert text.startswith("# Variety study") and "| variety |" in text and "\n| 1 |" in text and "out-of-family t_rel %" in text
+    assert _png_ok(tmp_path / "sweep" / "sweep.png")
+    assert cli.main([*argv[:4], "3", *argv[5:]]) == 2  # more worlds than training sequences
 
 
 def _ate_by_kabsch(gt: np.ndarray, est: np.ndarray) -> float:
@@ -164,7 +147,7 @@ def _ate_by_kabsch(gt: np.ndarray, est: np.ndarray) -> float:
     return float(np.sqrt(np.mean(np.sum((a - rot.apply(b)) ** 2, axis=1))))
 
 
-def test_a_model_that_predicts_the_labels_gives_back_the_ground_truth(trained, tmp_path, monkeypatch):
+def test_a_model_that_predicts_the_labels_gives_back_the_ground_truth(trained_run: TrainedRun, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """A stand-in predict program answers every flow with its pair's true label, standardised
     as the heads were trained ((label − mean) / std): evaluation must map it back to metres and
     radians, chain it, and write the chained labels (1e-9), i.e. the ground truth, with zero drift and ATE."""
@@ -173,7 +156,7 @@ def test_a_model_that_predicts_the_labels_gives_back_the_ground_truth(trained, t
     from vocal_jax import evaluate
     from vocal_jax.data import cache
 
-    root, run_dir = trained
+    root, run_dir = trained_run.root, trained_run.run
     config = json.loads((run_dir / "config.json").read_text())
     names = list(dict.fromkeys(config["data"]["train_sequences"] + config["data"]["test_sequences"]))
     real_load = evaluate.load_run
@@ -203,7 +186,7 @@ def test_a_model_that_predicts_the_labels_gives_back_the_ground_truth(trained, t
     est = kitti.read_poses(out / "poses" / "02.txt")
     np.testing.assert_allclose(est, geometry.chain(geometry.se3_from_6dof(geometry.relative_6dof(gt))), rtol=1e-9, atol=1e-9)
     # The ground truth itself to 1e-7 m: its file keeps 10 digits, so its rotations are orthonormal
-    # to ~1e-10 only, and chaining its 149 relative motions drifts from it by up to 6e-8 m.
+    # to ~1e-10 only, and chaining its relative motions drifts from it (up to 6e-8 m over 149).
     np.testing.assert_allclose(est, gt, rtol=0, atol=1e-7)
     drift = saved["kitti"]["02"]
     assert drift["segments"] > 0 and drift["t_rel"] < 1e-4 and drift["r_rel"] < 1e-4

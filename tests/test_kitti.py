@@ -5,7 +5,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from vocal_jax import geometry
+from tests.conftest import one_line_error
+from vocal_jax import cli, geometry
 from vocal_jax.data import kitti
 
 K = np.array([[718.856, 0, 607.1928], [0, 718.856, 185.2157], [0, 0, 1.0]])
@@ -148,3 +149,22 @@ def test_atomic_writes_leave_no_temp_files(tmp_path):
     kitti.write_poses(tmp_path / "p.txt", _poses(3))
     kitti.write_image(tmp_path / "a.png", np.zeros((4, 4), np.uint8))
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a.png", "p.txt"]
+
+
+@pytest.mark.timeout(120)  # the fault was a spin of minutes; the refusal is at read time
+def test_an_overflowing_pose_value_is_refused_naming_its_file_and_line(tmp_path, capsys):
+    """Fault: a translation of 1e308 made `eval --results` spin for minutes in the ATE alignment.
+    Now read_poses refuses |value| > 1e12 naming the file and line, before any scoring."""
+    gt, results = tmp_path / "gt", tmp_path / "results"
+    poses = np.tile(np.eye(4), (20, 1, 1))
+    poses[:, 2, 3] = np.arange(20.0)
+    kitti.write_poses(gt / "09.txt", poses)
+    lines = (gt / "09.txt").read_text().splitlines()
+    lines[2] = " ".join(["1", "0", "0", "1e308", "0", "1", "0", "0", "0", "0", "1", "0"])
+    (results / "09.txt").parent.mkdir()
+    (results / "09.txt").write_text("\n".join(lines) + "\n")
+    with pytest.raises(kitti.KittiFormatError, match=r"09\.txt:3: value 1e\+308 is out of range"):
+        kitti.read_poses(results / "09.txt")
+    assert cli.main(["eval", "--results", str(results), "--gt-poses", str(gt)]) == 2
+    one_line_error(capsys, "results/09.txt:3: value 1e+308 is out of range")
+    assert not (results / "eval").exists(), "refused before anything was scored or written"

@@ -1,4 +1,5 @@
-"""The training run (vocal_jax.loop.train_and_evaluate): exact resume, NaN stop, the logged loss."""
+"""The training run (vocal_jax.loop.train_and_evaluate): exact resume, NaN stop, the logged loss,
+damaged and unwritable checkpoints, and what is refused before any data work."""
 
 from __future__ import annotations
 
@@ -14,13 +15,17 @@ import time
 from pathlib import Path
 
 import numpy as np
+import orbax.checkpoint as ocp
 import pytest
 
-from tests.conftest import logged_losses, tiny_config
-from vocal_jax import DOF_NAMES, loop
+from tests.conftest import RUN_SETS, TINY_SETS, logged_losses, one_line_error, tiny_config
+from vocal_jax import DOF_NAMES, cli, loop
+from vocal_jax import config as config_lib
+from vocal_jax.checkpoints import CheckpointError
+from vocal_jax.workdir import prepare_run_dir
 
 REPO = Path(__file__).resolve().parents[1]
-# train.steps=12 everywhere here (and in tests/test_predict.py): one compiled step for all.
+# train.steps=12 everywhere here (and in the session's trained run, tests/conftest.py): one compiled step for all.
 SCHEDULE = ("train.steps=12", "train.eval_every=100")
 
 
@@ -148,3 +153,90 @@ def test_exact_resume_after_kill_9(toy_data, tmp_path):
     straight, resumed = logged_losses(tmp_path / "straight"), logged_losses(killed)
     assert sorted(resumed) == list(range(1, 13))
     assert resumed == straight  # bitwise: the same floats, step by step
+
+
+def _logged_metrics(run: Path) -> dict[int, dict]:
+    """Per logged step, every logged number but the timings."""
+    out: dict[int, dict] = {}
+    for line in (run / "metrics.jsonl").read_text().splitlines():
+        record = json.loads(line)
+        out.setdefault(record["step"], {}).update({k: v for k, v in record.items() if k not in ("steps_per_s", "samples_per_s")})
+    return out
+
+
+@pytest.fixture(scope="module")
+def stopped_run(toy_data, tmp_path_factory) -> tuple[Path, str, list[str], dict[int, dict]]:
+    """A tiny 12-step run whose checkpoint folder refuses step 12 (a PermissionError, as orbax
+    raises it): ``(run, the error, the checkpoints left, the logged metrics of steps 1–12)``.
+
+    Shared by the two checkpoint faults, so that they cost one training run between them.
+    """
+    run = tmp_path_factory.mktemp("stopped") / "run"
+    real = ocp.CheckpointManager.save
+
+    def failing(self, step, *args, **kwargs):
+        if step == 12:
+            raise PermissionError(13, "Permission denied", f"{self.directory}/12.orbax-checkpoint-tmp")
+        return real(self, step, *args, **kwargs)
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(ocp.CheckpointManager, "save", failing)
+        with pytest.raises(CheckpointError) as info:
+            loop.train_and_evaluate(tiny_config(toy_data, run.parent / "cache", *RUN_SETS), run, progress=False)
+    return run, str(info.value), sorted(p.name for p in (run / "checkpoints").iterdir()), _logged_metrics(run)
+
+
+@pytest.mark.slow
+def test_a_checkpoint_folder_unwritable_mid_run_stops_naming_the_last_good_step(stopped_run):
+    """Fault: a checkpoint folder that became unwritable mid-run raised orbax's PermissionError
+    traceback. Now one CheckpointError naming the step and the last good checkpoint, which is kept."""
+    _, error, left, _ = stopped_run
+    assert error.endswith("training stopped, the last good checkpoint is step 8"), error
+    assert "cannot write checkpoint step 12 (PermissionError: " in error and "\n" not in error
+    assert left == ["4", "8"]
+
+
+@pytest.mark.slow
+def test_a_damaged_latest_checkpoint_is_set_aside_and_training_resumes_from_the_previous_one(stopped_run, toy_data, capsys):
+    """Fault: a damaged latest checkpoint (a truncated data file) blocked resume and eval with
+    tensorstore tracebacks. Now `eval --step 8` is one line naming the step, and a resume says
+    in one line that step 8 is skipped (moved to checkpoints-damaged/), continues from step 4 and
+    ends with exactly the metrics of the uninterrupted run."""
+    run, _, _, straight = stopped_run
+    assert sorted(straight) == list(range(1, 13))  # the stopped run computed and logged all 12 steps
+    for f in (run / "checkpoints" / "8" / "state" / "d").iterdir():
+        f.write_bytes(f.read_bytes()[: f.stat().st_size // 2])
+    assert cli.main(["eval", str(run), "--step", "8", "--no-progress", "--no-classical"]) == 2
+    one_line_error(capsys, "checkpoint step 8 cannot be restored")
+    loop.train_and_evaluate(tiny_config(toy_data, run.parent / "cache", *RUN_SETS), run, progress=False)
+    warning = [line for line in capsys.readouterr().err.splitlines() if "checkpoint step 8" in line]
+    assert len(warning) == 1 and "cannot be restored" in warning[0] and "resuming from step 4" in warning[0], warning
+    assert (run / "checkpoints-damaged" / "8").is_dir() and (run / "checkpoints" / "12").is_dir()
+    assert _logged_metrics(run) == straight
+
+
+def test_a_run_folder_of_another_config_or_a_file_is_refused_before_any_data_work(tmp_path, capsys):
+    """Fault: `train --out RUN_OF_ANOTHER_CONFIG` rendered 843 MB of frames before refusing, and an
+    --out that is a file failed only after data prep. Now both are refused first."""
+    data, other = tmp_path / "data", tmp_path / "other"
+    argv = ["train", "--config", "synthetic:runlocal", "--no-progress", "--set", f"data.root={data}", "--set", f"data.cache={tmp_path / 'cache'}"]
+    cfg = config_lib.resolve_paths(config_lib.load_config("synthetic:runlocal"))
+    prepare_run_dir(other, config_lib.to_json(cfg), restart=False)
+    assert cli.main([*argv, "--out", str(other)]) == 2
+    one_line_error(capsys, "holds a run with a different config")
+    (tmp_path / "file").write_text("x")
+    assert cli.main([*argv, "--out", str(tmp_path / "file")]) == 2
+    one_line_error(capsys, "is a file")
+    assert not data.exists() and not (tmp_path / "cache").exists()
+
+
+def test_a_batch_larger_than_the_training_pairs_is_refused_before_the_run_folder_is_claimed(toy_root, tmp_path, capsys):
+    """Fault: a batch larger than the training pairs was a ValueError from the pipeline. Now a
+    ConfigError naming train.batch_size, before the run folder is claimed."""
+    argv = ["train", "--config", "synthetic:runlocal", "--no-progress", "--out", str(tmp_path / "run")]
+    for s in (f"data.root={toy_root}", f"data.cache={tmp_path / 'cache'}", *TINY_SETS, *RUN_SETS, "data.val_sequences=01",
+              "data.test_sequences=01", "data.prepare_workers=1", "train.batch_size=200"):
+        argv += ["--set", s]
+    assert cli.main(argv) == 2
+    one_line_error(capsys, "train.batch_size = 200 is larger than the 20 training pairs")
+    assert not (tmp_path / "run" / "config.json").exists()

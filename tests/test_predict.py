@@ -15,37 +15,25 @@ import pytest
 from evo.tools import file_interface
 from scipy.spatial.transform import Rotation
 
-from tests.conftest import make_toy_sequence
+from tests.conftest import TrainedRun, make_toy_sequence
 from vocal_jax import DOF_NAMES, cli, geometry
-from vocal_jax import config as config_lib
 from vocal_jax.data import kitti
-from vocal_jax.loop import train_and_evaluate
-
-# The loop tests' tiny model and schedule (width 4, 96 px crop → 32 px input, 12 steps): the
-# persistent compilation cache then serves the training step already compiled for them.
-SETS = [
-    "data.synthetic.enabled=False", "data.train_sequences=00,01", "data.val_sequences=02", "data.test_sequences=02",
-    "data.crop=96", "model.width=4", "model.decoder=(8, 4)", "train.log_every=1", "train.steps=12",
-    "train.checkpoint_every=4", "train.eval_every=100",
-]
 
 
 @pytest.fixture(scope="module")
-def run(tmp_path_factory) -> tuple[Path, Path]:
-    """A trained tiny run whose training data and cache are then deleted; and a copy of one sequence."""
+def run(session_trained_run: TrainedRun, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    """A copy of the session's trained run as on a machine without its data (its config's
+    data.root and data.cache name folders that do not exist), and a foreign root holding a
+    copy of one sequence (02)."""
     base = tmp_path_factory.mktemp("predict")
-    root = base / "train_data"
-    for k, name in enumerate(("00", "01", "02")):
-        make_toy_sequence(root, name, frames=24, seed=k)
-    cfg = config_lib.load_config("synthetic:runlocal")
-    config_lib.apply_overrides(cfg, [f"data.root={root}", f"data.cache={base / 'cache'}", *SETS])
-    train_and_evaluate(cfg, base / "run", progress=False)
+    shutil.copytree(session_trained_run.run, base / "run")
+    config = json.loads((base / "run" / "config.json").read_text())
+    config["data"]["root"], config["data"]["cache"] = str(base / "gone" / "data"), str(base / "gone" / "cache")
+    (base / "run" / "config.json").write_text(json.dumps(config, indent=2, sort_keys=True))
     foreign = base / "foreign"
-    shutil.copytree(root / "sequences" / "02", foreign / "sequences" / "02")
+    shutil.copytree(session_trained_run.root / "sequences" / "02", foreign / "sequences" / "02")
     (foreign / "poses").mkdir()
-    shutil.copy(root / "poses" / "02.txt", foreign / "poses" / "02.txt")
-    shutil.rmtree(root)
-    shutil.rmtree(base / "cache")
+    shutil.copy(session_trained_run.root / "poses" / "02.txt", foreign / "poses" / "02.txt")
     return base / "run", foreign
 
 
@@ -93,7 +81,7 @@ def test_predict_a_kitti_sequence_without_poses_and_a_submission(run, tmp_path, 
 
 def test_predict_an_image_folder_and_a_video(run, tmp_path, capsys):
     run_dir, foreign = run
-    frames = [kitti.read_image(p) for p in kitti.list_images(foreign / "sequences" / "02" / "image_0")]
+    frames = [kitti.read_image(p) for p in kitti.list_images(foreign / "sequences" / "02" / "image_0")[:24]]
     images = tmp_path / "frames"
     images.mkdir()
     for k, f in enumerate(frames):  # colour JPEGs: converted to grey
@@ -112,7 +100,8 @@ def test_predict_an_image_folder_and_a_video(run, tmp_path, capsys):
 
 
 def test_eval_on_a_foreign_root_holding_one_sequence(run, tmp_path):
-    """The training data and cache are gone: eval reads the ranking's directions from the checkpoint."""
+    """The run's training data and cache are not there: eval reads the ranking's directions from
+    the checkpoint, and writes its flow cache into its output folder, not the data root."""
     run_dir, foreign = run
     out = tmp_path / "eval"
     assert cli.main(["eval", str(run_dir), "--data", str(foreign), "--sequences", "02", "--out", str(out), "--no-progress", "--no-classical"]) == 0
