@@ -1,5 +1,6 @@
-"""The package's shape: the import graph of vocal_jax has no cycles and follows the layering
-that docs/architecture.md ("## Layering") writes down; no "SPEC §" reference is left."""
+"""The package's shape: the import graph of vocal_jax has no cycles, follows the layering that
+docs/architecture.md ("## Layering") writes down, and is exactly its module table ("## Modules");
+no "SPEC §" reference is left."""
 
 from __future__ import annotations
 
@@ -96,6 +97,39 @@ def _doc_layers() -> tuple[dict[str, int], dict[str, set[str]]]:
     return layers, before
 
 
+PACKAGE_INITS = ("vocal_jax.data", "vocal_jax.synth")  # a docstring only
+ANYONE_MAY_IMPORT = {"vocal_jax", "vocal_jax.paper"}
+
+
+def _doc_table() -> dict[str, set[str]]:
+    """docs/architecture.md's module table: module → the package modules it imports."""
+    text = (REPO / "docs" / "architecture.md").read_text()
+    section = text.split("## Modules", 1)[1].split("\n## ", 1)[0]
+    table: dict[str, set[str]] = {}
+
+    def name(cell: str) -> str:
+        cell = cell.strip().strip("`")
+        return "vocal_jax" if cell == "vocal_jax/__init__" else "vocal_jax." + cell.replace("/", ".")
+
+    for line in section.splitlines():
+        if not line.startswith("| `"):
+            continue
+        cells = line.strip().strip("|").split("|")
+        module, imports = name(cells[0]), cells[-1].strip()
+        assert module not in table, f"docs/architecture.md: {module} has two rows"
+        table[module] = set() if imports == "nothing" else {name(c) for c in imports.split(",")}
+    return table
+
+
+def test_the_module_table_is_the_import_graph():
+    """Each module has one row, and its last column is exactly what the code imports."""
+    graph = {m: deps - ANYONE_MAY_IMPORT for m, deps in _graph().items() if m not in PACKAGE_INITS}
+    table = _doc_table()
+    assert sorted(table) == sorted(graph), f"rows without a module: {sorted(set(table) - set(graph))}; modules without a row: {sorted(set(graph) - set(table))}"
+    wrong = {m: {"written": sorted(table[m]), "imported": sorted(graph[m])} for m in graph if table[m] != graph[m]}
+    assert not wrong, f"docs/architecture.md's module table disagrees with the imports: {wrong}"
+
+
 def test_the_import_graph_has_no_cycles():
     graph = _graph()
     assert graph["vocal_jax.loop"] >= {"vocal_jax.train", "vocal_jax.workdir", "vocal_jax.config"}  # the parser sees imports
@@ -118,7 +152,7 @@ def test_the_import_graph_has_no_cycles():
 
 def test_no_module_imports_a_higher_layer():
     layers, before = _doc_layers()
-    for package in ("vocal_jax.data", "vocal_jax.synth"):  # the packages' __init__: a docstring only
+    for package in PACKAGE_INITS:
         layers.setdefault(package, layers["vocal_jax"])
     graph = _graph()
     missing = sorted(set(graph) - set(layers))

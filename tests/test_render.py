@@ -28,9 +28,9 @@ def sky(value: int = 40) -> tuple[np.ndarray, ...]:
     return tuple(np.full((16, 16), value, np.uint8) for _ in range(6))
 
 
-def world_of(quads: list[list[list[float]]], axes: list[np.ndarray], *, two_sided: bool = True, mips: bool = True) -> render.World:
+def world_of(quads: list[list[list[float]]], axes: list[np.ndarray], *, two_sided: bool = True, mips: bool = True) -> render.Polygons:
     n = len(quads)
-    return render.make_world(
+    return render.make_polygons(
         np.array(quads, dtype=np.float64),
         np.stack(axes),
         np.zeros(n, int),
@@ -91,7 +91,7 @@ def test_translation_shifts_a_facing_plane_by_whole_pixels() -> None:
     assert np.abs(img1.astype(int) - img0.astype(int)).mean() > 5  # the shift is not trivial
 
 
-def _reprojection_error(world: render.World, pose1: np.ndarray, claimed: np.ndarray) -> float:
+def _reprojection_error(world: render.Polygons, pose1: np.ndarray, claimed: np.ndarray) -> float:
     """Median |frame 0 − frame 1 sampled where depth and the ``claimed`` pose send each pixel|."""
     img0, d0 = render.render(world, np.eye(4), K, SIZE)
     img1, d1 = render.render(world, pose1, K, SIZE)
@@ -117,7 +117,7 @@ def test_general_motion_is_photometrically_consistent() -> None:
     wall = [[4.0, -6, 2], [4, -6, 40], [4, 1.5, 40], [4, 1.5, 2]]
     quads = [GROUND, wall, facing_quad(45.0, 60.0)]
     axes = [XZ, np.array([[0.0, 0, 1, 0], [0, 1, 0, 0]]), XY]
-    world = render.make_world(np.array(quads), np.stack(axes), np.zeros(3, int), (noise_material(0, texel=0.3, mips=False),), sky())
+    world = render.make_polygons(np.array(quads), np.stack(axes), np.zeros(3, int), (noise_material(0, texel=0.3, mips=False),), sky())
     pose1 = geometry.se3_from_6dof(np.array([0.05, -0.01, 0.6, 0.004, 0.02, -0.003]))
     off_by_a_pixel = pose1 @ geometry.se3_from_6dof(np.array([0, 0, 0, 0, 1.0 / K[0, 0], 0]))
     assert _reprojection_error(world, pose1, pose1) <= 1.0
@@ -160,7 +160,7 @@ def test_one_sided_polygons_are_culled_from_behind() -> None:
 
 
 def test_empty_world_is_all_sky() -> None:
-    world = render.make_world(np.zeros((0, 4, 3)), np.zeros((0, 2, 4)), np.zeros(0, int), (noise_material(0),), sky(77))
+    world = render.make_polygons(np.zeros((0, 4, 3)), np.zeros((0, 2, 4)), np.zeros(0, int), (noise_material(0),), sky(77))
     image, depth = render.render(world, geometry.se3_from_6dof(np.array([1.0, 2, 3, 0.1, 0.7, -0.2])), K, SIZE)
     assert (image == 77).all() and np.isinf(depth).all()
 
@@ -171,7 +171,7 @@ def test_bad_input_messages() -> None:
     with pytest.raises(ValueError, match="texture axes"):
         world_of([facing_quad(5.0)], [XZ])  # axes x, z on a plane of constant z
     with pytest.raises(ValueError, match=r"\(P, 4, 3\)"):
-        render.make_world(np.zeros((2, 3, 3)), np.zeros((2, 2, 4)), np.zeros(2, int), (noise_material(0),), sky())
+        render.make_polygons(np.zeros((2, 3, 3)), np.zeros((2, 2, 4)), np.zeros(2, int), (noise_material(0),), sky())
     world = world_of([facing_quad(5.0)], [XY])
     with pytest.raises(ValueError, match="pose"):
         render.render(world, np.eye(3), K, SIZE)

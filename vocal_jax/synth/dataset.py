@@ -29,7 +29,7 @@ from vocal_jax.data import kitti
 from vocal_jax.synth import camera, traffic
 from vocal_jax.synth.camera import CameraEffects
 from vocal_jax.synth.paths import DRIVES, car_path
-from vocal_jax.synth.render import World, render
+from vocal_jax.synth.render import Polygons, render
 from vocal_jax.synth.road import Road, check_poses, road
 from vocal_jax.synth.scene import build_world
 from vocal_jax.synth.worlds import Family, family
@@ -178,7 +178,7 @@ class Frames:
     drawn in frame order.
     """
 
-    def __init__(self, world: World, poses: np.ndarray, k: np.ndarray, size: tuple[int, int], *, family: Family, effects: CameraEffects, seed: int):
+    def __init__(self, world: Polygons, poses: np.ndarray, k: np.ndarray, size: tuple[int, int], *, family: Family, effects: CameraEffects, seed: int):
         self.world, self.poses, self.k, self.size, self.effects = world, poses, k, size, effects
         self.road: Road = road(poses)
         self.vehicles = traffic.plan(self.road, family, seed=seed)

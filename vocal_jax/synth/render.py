@@ -72,8 +72,8 @@ class Material:
 
 
 @dataclass(frozen=True)
-class World:
-    """A fixed world of P textured planar polygons and a sky box; build it with :func:`make_world`.
+class Polygons:
+    """A static scene: P textured planar polygons and a sky box; build it with :func:`make_polygons`.
 
     Attributes:
       vertices: (P, 4, 3) world vertices of convex polygons (triangles repeat a vertex).
@@ -130,7 +130,7 @@ def mip_pyramid(texture: np.ndarray, *, min_size: int = 8) -> tuple[np.ndarray, 
     return tuple(levels)
 
 
-def make_world(
+def make_polygons(
     vertices: np.ndarray,
     tex_axes: np.ndarray,
     material: np.ndarray,
@@ -140,8 +140,8 @@ def make_world(
     two_sided: np.ndarray | None = None,
     gain: np.ndarray | None = None,
     sky_rotation: np.ndarray | None = None,
-) -> World:
-    """Assemble a :class:`World`: planes, texture maps and the range-query tree.
+) -> Polygons:
+    """Assemble a :class:`Polygons`: planes, texture maps and the range-query tree.
 
     Args:
       vertices: (P, 4, 3) convex planar polygons in world coordinates (a triangle repeats one
@@ -162,7 +162,7 @@ def make_world(
     >>> axes = np.array([[[1., 0, 0, 0], [0, 0, 1, 0]]])
     >>> tex = Material(mip_pyramid(np.full((16, 16), 200, np.uint8)), texel=0.1)
     >>> sky = tuple(np.zeros((8, 8), np.uint8) for _ in range(6))
-    >>> make_world(quad, axes, np.array([0]), (tex,), sky).plane.round(3).tolist()
+    >>> make_polygons(quad, axes, np.array([0]), (tex,), sky).plane.round(3).tolist()
     [[0.0, -1.0, 0.0, -2.0]]
     """
     vertices = np.asarray(vertices, dtype=np.float64)
@@ -194,7 +194,7 @@ def make_world(
     rhs[:, 2, 2] = offset
     plane_from_tex = np.linalg.solve(system, rhs)
     radius = np.linalg.norm(vertices - centroid[:, None], axis=2).max(axis=1)
-    return World(
+    return Polygons(
         vertices=vertices,
         plane=np.concatenate([normal, offset[:, None]], axis=1),
         two_sided=np.ones(p, bool) if two_sided is None else np.asarray(two_sided, bool),
@@ -278,7 +278,7 @@ def _translate(u0: float, v0: float) -> np.ndarray:
     return np.array([[1.0, 0.0, u0], [0.0, 1.0, v0], [0.0, 0.0, 1.0]])
 
 
-def _draw_sky(world: World, r_wc: np.ndarray, k: np.ndarray, image: np.ndarray, inv_depth: np.ndarray) -> None:
+def _draw_sky(world: Polygons, r_wc: np.ndarray, k: np.ndarray, image: np.ndarray, inv_depth: np.ndarray) -> None:
     """Fill the pixels no polygon covered with the sky box, seen only through the rotation."""
     empty = inv_depth == 0.0
     rows = np.flatnonzero(empty.any(axis=1))
@@ -312,7 +312,7 @@ def _draw_sky(world: World, r_wc: np.ndarray, k: np.ndarray, image: np.ndarray, 
 
 
 def render(
-    world: World,
+    world: Polygons,
     pose: np.ndarray,
     k: np.ndarray,
     size: tuple[int, int],
@@ -323,7 +323,7 @@ def render(
     """Render one frame of a world.
 
     Args:
-      world: the scene (:func:`make_world`).
+      world: the scene (:func:`make_polygons`).
       pose: (4, 4) world-from-camera ``T_w←c``.
       k: (3, 3) camera intrinsics.
       size: (width, height) in pixels.
@@ -338,7 +338,7 @@ def render(
     >>> axes = np.array([[[1., 0, 0, 0], [0, 0, 1, 0]]])
     >>> tex = Material(mip_pyramid(np.full((16, 16), 200, np.uint8)), texel=0.1)
     >>> sky = tuple(np.full((8, 8), 50, np.uint8) for _ in range(6))
-    >>> w = make_world(quad, axes, np.array([0]), (tex,), sky, two_sided=np.array([False]))
+    >>> w = make_polygons(quad, axes, np.array([0]), (tex,), sky, two_sided=np.array([False]))
     >>> k = np.array([[100.0, 0, 80], [0, 100, 30], [0, 0, 1]])
     >>> img, depth = render(w, np.eye(4), k, (160, 60))
     >>> int(img[59, 80]), int(img[0, 80]), round(float(depth[59, 80]), 3)
@@ -369,7 +369,7 @@ def render(
 
 
 def _draw_polygons(
-    world: World,
+    world: Polygons,
     cand: np.ndarray,
     r_wc: np.ndarray,
     centre: np.ndarray,

@@ -23,7 +23,7 @@ import numpy as np
 import scipy.fft
 from scipy.spatial import cKDTree
 
-from vocal_jax.synth.render import SKY_FACES, Material, World, make_world, mip_pyramid
+from vocal_jax.synth.render import SKY_FACES, Material, Polygons, make_polygons, mip_pyramid
 from vocal_jax.synth.road import STATION_STEP, road
 from vocal_jax.synth.worlds import FAMILIES, Family
 
@@ -331,7 +331,7 @@ def _sun_shading(rng: np.random.Generator, polys: np.ndarray, two_sided: np.ndar
     return SUN_PEAK * (family.ambient + (1 - family.ambient) * np.maximum(normal @ sun, 0.0))
 
 
-def build_world(poses: np.ndarray, *, seed: int, family: Family = FAMILIES["street"], clearance: float = CLEARANCE) -> World:
+def build_world(poses: np.ndarray, *, seed: int, family: Family = FAMILIES["street"], clearance: float = CLEARANCE) -> Polygons:
     """The world of one family around a whole camera path.
 
     Args:
@@ -379,4 +379,4 @@ def build_world(poses: np.ndarray, *, seed: int, family: Family = FAMILIES["stre
     axes = _tex_axes(rng, vertices, material)
     # Back to world coordinates: X_w = Lᵀ X_l, and a texture axis a_l · X_l = (a_l L) · X_w.
     axes[:, :, :3] = axes[:, :, :3] @ level
-    return make_world(vertices @ level, axes, material, materials, sky, two_sided=two_sided, gain=gain, sky_rotation=level)
+    return make_polygons(vertices @ level, axes, material, materials, sky, two_sided=two_sided, gain=gain, sky_rotation=level)

@@ -18,7 +18,7 @@ import dataclasses
 import numpy as np
 
 from vocal_jax.synth import scene
-from vocal_jax.synth.render import World, make_world
+from vocal_jax.synth.render import Polygons, make_polygons
 from vocal_jax.synth.road import Road
 from vocal_jax.synth.worlds import CAR, Family
 
@@ -109,7 +109,7 @@ def body_pose(v: Vehicle, r: Road, t: float) -> np.ndarray:
     return out
 
 
-def layer(vehicles: list[Vehicle], r: Road, t: float, world: World) -> World | None:
+def layer(vehicles: list[Vehicle], r: Road, t: float, world: Polygons) -> Polygons | None:
     """The moving world at fractional frame ``t``: each vehicle a textured box (None: no vehicle).
 
     ``world`` lends its materials and sky (the sky is not drawn for a layer). A face's texture
@@ -132,4 +132,4 @@ def layer(vehicles: list[Vehicle], r: Road, t: float, world: World) -> World | N
     tex = np.array(axes)
     tex[:, :, :3] = tex[:, :, :3] @ r.level
     material = np.full(len(polys), scene.OBJECT)
-    return make_world(vertices, tex, material, world.materials, world.sky, two_sided=np.zeros(len(polys), bool), gain=np.array(gains))
+    return make_polygons(vertices, tex, material, world.materials, world.sky, two_sided=np.zeros(len(polys), bool), gain=np.array(gains))
