@@ -14,7 +14,7 @@ import pytest
 from tests.conftest import one_line_error
 from vocal_jax import cli, geometry
 from vocal_jax.data import cache, kitti
-from vocal_jax.flow import FlowWindow, pair_flow
+from vocal_jax.flow import FLOW_MARGIN, FlowWindow, pair_flow
 
 SMALL = FlowWindow("crop_resize", crop=96, size=32)
 
@@ -53,6 +53,30 @@ def test_reuse_and_invalidation(toy_root, tmp_path):
     kitti.write_poses(poses_path, poses)
     assert cache.prepare(toy_root, out, ["00"], spec=FlowWindow("crop_resize", crop=96, size=24), progress=False) == {"00": "computed"}
     np.testing.assert_allclose(cache.load_sequence(out, "00")[1], geometry.relative_6dof(kitti.read_poses(poses_path)))
+
+
+def test_another_margin_or_an_older_cache_is_recomputed(toy_root, tmp_path, capsys):
+    """The margin is part of the window in the manifest (docs/conventions.md §3): a cache made with
+    another margin, or by a version that computed the flow on the whole frame, is computed again."""
+    out = tmp_path / "cache"
+    wide = FlowWindow("crop_resize", crop=96, size=32, margin=4)
+    cache.prepare(toy_root, out, ["00"], spec=wide, progress=False)
+    assert json.loads((out / "00" / "manifest.json").read_text())["window"]["margin"] == 4
+    assert cache.prepare(toy_root, out, ["00"], spec=SMALL, progress=False) == {"00": "computed"}
+    assert "flow on the crop + 4 px); computing" in capsys.readouterr().err
+    assert json.loads((out / "00" / "manifest.json").read_text())["window"] == {"mode": "crop_resize", "crop": 96, "size": 32, "margin": FLOW_MARGIN}
+    assert cache.prepare(toy_root, out, ["00"], spec=SMALL, progress=False) == {"00": "cached"}
+    # A version-2 manifest (full-frame flow, no margin) is not read as this one.
+    path = out / "00" / "manifest.json"
+    old = json.loads(path.read_text())
+    old["version"] = 2
+    del old["window"]["margin"]
+    path.write_text(json.dumps(old, sort_keys=True))
+    with pytest.raises(cache.CacheError, match="flow cache of format 2"):
+        cache.load_sequence(out, "00")
+    assert cache.prepare(toy_root, out, ["00"], spec=SMALL, progress=False) == {"00": "computed"}
+    assert "centre 96×96 crop resized to 32×32, flow on the whole frame); computing" in capsys.readouterr().err
+    assert cache.read_manifest(out, "00")["version"] == cache.CACHE_VERSION
 
 
 _KILL_SCRIPT = """
@@ -131,7 +155,8 @@ def test_a_cache_of_another_window_is_named_before_it_is_recomputed(toy_root, tm
     status = cache.prepare(toy_root, out, ["00"], spec=FlowWindow("crop_resize", crop=96, size=32), progress=False)
     err = capsys.readouterr().err
     assert status == {"00": "computed"}
-    assert "holds the flow of another window (centre 96×96 crop); computing the centre 96×96 crop resized to 32×32" in err
+    m = FLOW_MARGIN
+    assert f"holds the flow of another window (centre 96×96 crop, flow on the crop + {m} px); computing the centre 96×96 crop resized to 32×32, flow on the crop + {m} px" in err
     assert cache.load_sequence(out, "00")[0].shape[1:] == (32, 32, 2)
 
 

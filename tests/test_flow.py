@@ -110,3 +110,64 @@ def test_mirrored_flow_is_the_flow_of_the_mirrored_motion():
     # and a batch of windows: each mirrored on its own
     batch = np.stack([_plane_flow(np.array([0.2, 0, 1.0, 0, 0.02, 0])), _plane_flow(np.array([-0.1, 0, 0.5, 0, -0.03, 0.01]))])
     np.testing.assert_array_equal(flow.mirror_flow(batch)[1], flow.mirror_flow(batch[1]))
+
+
+@pytest.mark.parametrize("height, width, crop, margin", [(376, 1241, 224, 32), (376, 1241, 224, 100), (370, 1226, 224, 76), (201, 399, 96, 52), (200, 400, 96, 0), (120, 240, 96, 10_000)])
+def test_flow_region_holds_the_centre_window(height, width, crop, margin):
+    """docs/conventions.md §3: the region is the centre window grown by the margin, its edges
+    moved outwards to multiples of 2^levels = 8 px of the frame, clipped to the frame."""
+    spec = flow.FlowWindow("crop", crop, crop, margin=margin)
+    top, bottom, left, right = spec.region(height, width)
+    t, lft = (height - crop) // 2, (width - crop) // 2
+    assert top <= max(0, t - margin) and left <= max(0, lft - margin)
+    assert bottom >= min(height, t + crop + margin) and right >= min(width, lft + crop + margin)
+    assert top % 8 == 0 and left % 8 == 0 and (bottom % 8 == 0 or bottom == height) and (right % 8 == 0 or right == width)
+    assert top > max(0, t - margin) - 8 and left > max(0, lft - margin) - 8 and bottom < t + crop + margin + 8 and right < lft + crop + margin + 8
+    assert flow.FlowWindow("resize", crop, 64, margin=margin).region(height, width) == (0, height, 0, width)
+    assert spec.region(height, width, flow.FarnebackParams(levels=2))[0] % 4 == 0
+    with pytest.raises(ValueError, match="flow margin"):
+        flow.FlowWindow(margin=-1)
+
+
+@pytest.fixture(scope="module")
+def rendered_pair(tmp_path_factory):
+    """Two consecutive rendered street frames (400×200): real parallax, up to ~4 px of flow."""
+    from vocal_jax.data import kitti
+    from vocal_jax.synth.dataset import synthesize
+
+    root = tmp_path_factory.mktemp("rendered")
+    synthesize(root, ["00"], frames=2, seed=0, size=(400, 200), progress=False, worlds="street")
+    return tuple(kitti.read_image(p) for p in kitti.open_sequence(root, "00").images)
+
+
+def test_margin_flow_is_the_full_frame_flow_in_the_window(rendered_pair):
+    """Farneback on the window + the default margin gives the window of the full-frame flow.
+
+    The bound: benchmarks/flow_margin.py measured, on five rendered 1241×376 drives at a margin
+    of 32, a mean difference of 1.1e-4 to 1.6e-3 of the mean |flow| (99 % of pixels within
+    0.032 px, the worst 0.55 px); here (400×200, crop 96) it is about 1e-5 and 0.001 px at most.
+    Asked: a mean under 1e-3 of the mean |flow| and every pixel within 0.05 px (the training
+    noise σ, docs/conventions.md §3). Without the margin the window's flow is 0.1 of the mean
+    |flow| off (up to ~3 px), which this refuses.
+    """
+    a, b = rendered_pair
+    full = flow.window(flow.farneback(a, b), flow.FlowWindow("crop", 96, 96))
+    mag = np.linalg.norm(full, axis=-1).mean()
+    assert mag > 0.3, "the pair must move"
+    got = flow.pair_flow(a, b, flow.FlowWindow("crop", 96, 96))
+    err = np.linalg.norm(got - full, axis=-1)
+    assert err.mean() < 1e-3 * mag and err.max() < 0.05, (err.mean() / mag, err.max())
+    bare = np.linalg.norm(flow.pair_flow(a, b, flow.FlowWindow("crop", 96, 96, margin=0)) - full, axis=-1)
+    assert bare.mean() > 1e-2 * mag, "the margin must matter at this crop (else the test shows nothing)"
+    # crop_resize cuts the same window, then resizes
+    small = flow.FlowWindow("crop_resize", 96, 32)
+    np.testing.assert_allclose(flow.pair_flow(a, b, small), flow.resize_flow(np.ascontiguousarray(got), 32, 32), atol=1e-6)
+
+
+def test_whole_frame_flow_where_the_window_needs_it(rendered_pair):
+    """``resize`` mode, and a margin that covers the frame, run Farneback on the whole frame:
+    bit for bit the full-frame flow, windowed."""
+    a, b = rendered_pair
+    full = flow.farneback(a, b)
+    for spec in (flow.FlowWindow("resize", 96, 48), flow.FlowWindow("resize", 96, 48, margin=0), flow.FlowWindow("crop", 96, 96, margin=400)):
+        np.testing.assert_array_equal(flow.pair_flow(a, b, spec), flow.window(full, spec), err_msg=str(spec))

@@ -2,7 +2,9 @@
 
 docs/conventions.md §3: OpenCV Gunnar–Farneback with the paper's values, two channels (dx, dy) in pixels of
 the source image; then the centre 224×224 window (top-left at row (H − 224) // 2, column
-(W − 224) // 2), or a resize that scales the vectors with the image. The second view for the
+(W − 224) // 2), or a resize that scales the vectors with the image. The window modes compute the
+flow on the window grown by :data:`FLOW_MARGIN` px on each side (snapped to the pyramid's grid,
+clipped to the frame: :meth:`FlowWindow.region`), not on the whole frame. The second view for the
 contrastive loss is the flow plus N(0, σ²) noise in the units the network sees, drawn on device.
 """
 
@@ -21,6 +23,9 @@ if TYPE_CHECKING:
 
 FlowMode = Literal["crop", "resize", "crop_resize"]
 FLOW_MODES: tuple[str, ...] = ("crop", "resize", "crop_resize")
+# Context around the window that the window modes compute Farneback on (docs/conventions.md §3;
+# measured by benchmarks/flow_margin.py).
+FLOW_MARGIN = 32
 
 
 @dataclasses.dataclass(frozen=True)
@@ -46,11 +51,16 @@ class FlowWindow:
         ``"crop_resize"``: the centre crop, then resized to ``size`` (small CPU models).
       crop: side of the centre window in source pixels.
       size: side of the output; equals ``crop`` in ``"crop"`` mode.
+      margin: in the window modes, Farneback runs on the window grown by this many pixels on
+        each side (edges snapped outwards to the pyramid's 2^levels grid, clipped to the frame:
+        :meth:`region`); a margin as large as the frame gives the full-frame flow. Unused in
+        ``"resize"`` mode.
     """
 
     mode: FlowMode = "crop"
     crop: int = CROP_SIZE
     size: int = CROP_SIZE
+    margin: int = FLOW_MARGIN
 
     def __post_init__(self) -> None:
         if self.mode not in FLOW_MODES:
@@ -59,6 +69,31 @@ class FlowWindow:
             raise ValueError(f"in 'crop' mode the output size ({self.size}) must equal the crop ({self.crop})")
         if self.crop <= 0 or self.size <= 0:
             raise ValueError(f"crop and size must be positive; got crop={self.crop}, size={self.size}")
+        if not isinstance(self.margin, int) or self.margin < 0:
+            raise ValueError(f"the flow margin must be a whole number of pixels ≥ 0; got {self.margin!r}")
+
+    def region(self, height: int, width: int, params: FarnebackParams = FarnebackParams()) -> tuple[int, int, int, int]:
+        """The part of a (height, width) frame that Farneback runs on: (top, bottom, left, right).
+
+        The whole frame in ``"resize"`` mode; else the centre window (top-left at row
+        ``(height − crop) // 2``, column ``(width − crop) // 2``, as :func:`center_crop`) grown
+        by ``margin`` on each side, its edges moved outwards to multiples of 2^levels px of the
+        frame (the pyramid's coarsest step), and clipped to the frame (docs/conventions.md §3).
+
+        >>> FlowWindow().region(376, 1241)
+        (40, 336, 472, 768)
+        >>> FlowWindow(margin=100).region(376, 1241)
+        (0, 376, 408, 832)
+        >>> FlowWindow("resize", size=64).region(376, 1241)
+        (0, 376, 0, 1241)
+        """
+        if self.mode == "resize":
+            return 0, height, 0, width
+        step = 1 << params.levels
+        top, left = (height - self.crop) // 2, (width - self.crop) // 2
+        r0, c0 = max(0, top - self.margin), max(0, left - self.margin)
+        r1, c1 = top + self.crop + self.margin, left + self.crop + self.margin
+        return r0 - r0 % step, min(height, -(-r1 // step) * step), c0 - c0 % step, min(width, -(-c1 // step) * step)
 
     def check_frames(self, size: tuple[int, int], where: str, *, hint: str | None = None) -> None:
         """Refuse frames of ``size`` (width, height) that the centre window does not fit in.
@@ -157,8 +192,21 @@ def mirror_flow(flow: np.ndarray) -> np.ndarray:
 
 
 def pair_flow(prev: np.ndarray, nxt: np.ndarray, spec: FlowWindow = FlowWindow(), params: FarnebackParams = FarnebackParams()) -> np.ndarray:
-    """Farneback on the full frames, then the network window: (size, size, 2) float32."""
-    return window(farneback(prev, nxt, params), spec)
+    """The network window of the flow from grey frame ``prev`` to ``nxt``: (size, size, 2) float32.
+
+    Farneback runs on ``spec.region`` of the frames (the window plus ``spec.margin`` in the window
+    modes, the whole frame in ``"resize"`` mode; docs/conventions.md §3), then :func:`window`.
+    """
+    if prev.shape != nxt.shape or prev.ndim != 2:
+        raise ValueError(f"pair_flow needs two grey frames of the same (H, W) shape; got {prev.shape} and {nxt.shape}")
+    h, w = prev.shape
+    top, bottom, left, right = spec.region(h, w, params)
+    if (top, bottom, left, right) == (0, h, 0, w) or spec.crop > min(h, w):  # (too small: window's error)
+        return window(farneback(prev, nxt, params), spec)
+    f = farneback(np.ascontiguousarray(prev[top:bottom, left:right]), np.ascontiguousarray(nxt[top:bottom, left:right]), params)
+    # The frame's centre window, in the region's coordinates (the snapping may put it off-centre).
+    row, col = (h - spec.crop) // 2 - top, (w - spec.crop) // 2 - left
+    return window(f[row : row + spec.crop, col : col + spec.crop], spec)
 
 
 def augment(key: jax.Array, flow: jax.Array, sigma: float = AUGMENT_SIGMA) -> jax.Array:

@@ -38,7 +38,8 @@ from vocal_jax.flow import FarnebackParams, FlowWindow, pair_flow
 from vocal_jax.progress import bar as progress_bar
 from vocal_jax.workers import WorkerPool
 
-CACHE_VERSION = 2  # 2: the manifest records the arrays' byte sizes
+CACHE_VERSION = 3  # 2: the manifest records the arrays' byte sizes; 3: flow on the window plus a margin
+# (FlowWindow.margin, in the manifest's window), not on the whole frame (docs/conventions.md §3)
 FLOW_DTYPE = np.float16
 # Pairs per work item: large enough to amortise process hand-off, small enough that an
 # interrupted run loses little and progress moves smoothly.
@@ -195,11 +196,13 @@ def prepare(
 
 
 def _window_text(window: dict) -> str:
-    if window["mode"] == "crop":
-        return f"centre {window['crop']}×{window['crop']} crop"
     if window["mode"] == "resize":
         return f"whole frame resized to {window['size']}×{window['size']}"
-    return f"centre {window['crop']}×{window['crop']} crop resized to {window['size']}×{window['size']}"
+    # Caches before version 3 have no margin: their flow was computed on the whole frame.
+    context = f"flow on the crop + {window['margin']} px" if "margin" in window else "flow on the whole frame"
+    if window["mode"] == "crop":
+        return f"centre {window['crop']}×{window['crop']} crop, {context}"
+    return f"centre {window['crop']}×{window['crop']} crop resized to {window['size']}×{window['size']}, {context}"
 
 
 def _say_why_stale(seq_cache: Path, manifest: dict) -> None:
