@@ -1,7 +1,11 @@
 """The thin CLI: synth → prepare on the real code path, and one-line errors for bad input."""
 
-import numpy as np
+import json
 
+import numpy as np
+import pytest
+
+from tests.conftest import one_line_error
 from vocal_jax import cli, geometry
 from vocal_jax.data import cache, kitti
 
@@ -56,10 +60,11 @@ def test_prepare_with_a_config_writes_the_window_that_config_trains_on(tmp_path,
     assert cli.main(argv) == 0
     cfg = config_lib.load_config("synthetic:runlocal")
     config_lib.apply_overrides(cfg, sets)
-    spec = FlowWindow(cfg.data.flow_mode, cfg.data.crop, cfg.model.input_size)
+    spec = config_lib.flow_window(cfg)
+    assert (spec.mode, spec.crop, spec.size) == ("crop_resize", 96, 32)
     for name in ("00", "01"):
         manifest = json.loads((tmp_path / "c" / name / "manifest.json").read_text())
-        assert manifest["window"] == {"mode": spec.mode, "crop": spec.crop, "size": spec.size} == {"mode": "crop_resize", "crop": 96, "size": 32}
+        assert FlowWindow(**manifest["window"]) == spec
     assert cli.main(argv) == 0 and "00: cached" in capsys.readouterr().out
     assert cli.main(["prepare", "--config", "synthetic:runlocal", "--mode", "crop"]) == 2
     assert "come from the config" in capsys.readouterr().err
@@ -83,6 +88,69 @@ def test_synth_world_options_and_their_errors(tmp_path, capsys):
     assert "not both" in capsys.readouterr().err
     assert cli.main(["train", "--set", "data.synthetic.worlds=00=mars", "--out", str(tmp_path / "r"), "--no-progress"]) == 2
     assert "data.synthetic.worlds: unknown world family 'mars'" in capsys.readouterr().err
+
+
+# Each value the validator refuses (vocal_jax.config.validate), with the words its message must hold.
+INVALID = [
+    ("train.steps=True", "train.steps expects int"),
+    ("train.learning_rate=1e400", "finite number"),
+    ("data.train_sequences=00,x1", "digit strings like '00'"),
+    ("data.train_sequences=()", "data.train_sequences is empty"),
+    ("data.train_fraction=1.5", "train_fraction must be in (0, 1]"),
+    ("data.mirror=2.0", "data.mirror is a probability"),
+    ("data.flow_mode=warp", "data.flow_mode must be one of"),
+    ("data.flow_mode=crop", "model.input_size (32) must equal data.crop (112)"),
+    ("model.dtype=float16", "model.dtype must be one of"),
+    ("train.batch_size=0", "train.batch_size must be positive"),
+    ("train.batch_size=1", "train.batch_size must be at least 2"),
+    ("loss.temperature=0.0", "loss.temperature must be > 0"),
+    ("data.crop=0", "data.crop must be ≥ 1"),
+    ("model.bn_momentum=1.0", "model.bn_momentum must be in [0, 1)"),
+    ("model.decoder=(8, 0)", "model.decoder must be a sequence of positive layer widths"),
+    ("data.synthetic.size=big", "WIDTHxHEIGHT"),
+    ("data.synthetic.frames=1", "data.synthetic.frames must be at least 2"),
+    ("data.synthetic.drives=fast", "data.synthetic.drives must be 'random' or 'kitti'"),
+    ("data.synthetic.worlds=00=moon", "data.synthetic.worlds"),
+]
+
+
+@pytest.mark.parametrize("command", ["prepare", "train", "sweep"])
+@pytest.mark.parametrize("override, message", INVALID)
+def test_every_command_refuses_every_invalid_value_in_one_line(command, override, message, tmp_path, capsys):
+    """Fault: config validation ran only inside the training loop, so `prepare --set …` with an
+    invalid value ended in a traceback. Every command that loads a config validates it first."""
+    if command == "sweep" and override.startswith("data.train_fraction"):
+        pytest.skip("the sweep sets data.train_fraction itself")
+    extra = {"prepare": ["--data", str(tmp_path / "d")], "train": ["--out", str(tmp_path / "run")], "sweep": ["--fractions", "0.5", "--out", str(tmp_path / "sw")]}
+    argv = [command, "--config", "synthetic:runlocal", "--set", override, *extra[command], "--no-progress"]
+    assert cli.main(argv) == 2
+    one_line_error(capsys, message)
+    assert not (tmp_path / "d").exists() and not (tmp_path / "run").exists() and not (tmp_path / "sw").exists()
+
+
+def test_prepare_kitti_with_a_crop_window_of_another_size_is_one_line(tmp_path, capsys):
+    """The reported case: `prepare --config kitti --set data.flow_mode=crop --set model.input_size=64`."""
+    (tmp_path / "kitti").mkdir()
+    argv = ["prepare", "--config", "kitti", "--set", f"data.root={tmp_path / 'kitti'}", "--set", "data.flow_mode=crop", "--set", "model.input_size=64"]
+    assert cli.main(argv) == 2
+    one_line_error(capsys, "model.input_size (64) must equal data.crop (224)")
+
+
+@pytest.mark.slow
+def test_a_changed_synthetic_seed_renders_new_frames(tmp_path, monkeypatch, capsys):
+    """Fault: the data root of a synthetic config depends only on data.synthetic.name, and the
+    on-disk sequences were reused when their frame count and family matched, so
+    `--set data.synthetic.seed=7` trained on the seed-0 frames. Every setting that draws a
+    sequence is in its world.json, compared whole."""
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    base = ["train", "--config", "synthetic:runlocal", "--set", "train.steps=1", "--no-progress"]
+    root = tmp_path / "cache" / "vocal-jax" / "synthetic-runlocal" / "data"
+    assert cli.main([*base, "--out", str(tmp_path / "a")]) == 0
+    first = (root / "sequences" / "00" / "image_0" / "000005.png").read_bytes()
+    assert cli.main([*base, "--set", "data.synthetic.seed=7", "--out", str(tmp_path / "b")]) == 0
+    for name in ("00", "01", "02"):
+        assert json.loads((root / "sequences" / name / "world.json").read_text())["seed"] == 7
+    assert (root / "sequences" / "00" / "image_0" / "000005.png").read_bytes() != first
 
 
 def test_an_eval_step_that_is_not_a_number_is_a_usage_error(tmp_path, capsys):

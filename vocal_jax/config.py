@@ -32,7 +32,7 @@ import ml_collections
 
 from vocal_jax import paper
 from vocal_jax.data.kitti import KittiFormatError, split_skip
-from vocal_jax.flow import FLOW_MODES, FlowWindow
+from vocal_jax.flow import FLOW_MARGIN, FLOW_MODES, FlowWindow
 from vocal_jax.synth.worlds import parse_worlds
 
 DEFAULT_CONFIG = "synthetic"
@@ -61,6 +61,7 @@ def base_config() -> ml_collections.ConfigDict:
             train_fraction=1.0,  # the nested data-scale subset
             flow_mode="crop",  # docs/conventions.md §3: the centre window
             crop=paper.CROP_SIZE,
+            flow_margin=FLOW_MARGIN,  # px of context around the window that Farneback sees (docs/conventions.md §3)
             prepare_workers=max(1, min(8, os.cpu_count() or 1)),
             loader_workers=4,  # grain worker processes (0: in the training process)
             mirror=0.0,  # probability of a left–right mirrored training pair (docs/conventions.md §9)
@@ -270,7 +271,7 @@ def validate(config: ml_collections.ConfigDict) -> None:
         ("loss.temperature", 0.0, True), ("loss.weight", 0.0, False), ("loss.augment_sigma", 0.0, False),
         ("train.weight_decay", 0.0, False), ("train.grad_clip", 0.0, False), ("train.warmup_steps", 0, False),
         ("train.keep_checkpoints", 1, False), ("train.val_pairs", 1, False), ("train.pca_fit_pairs", 2, False),
-        ("data.crop", 1, False), ("data.prepare_workers", 1, False), ("data.loader_workers", 0, False),
+        ("data.crop", 1, False), ("data.flow_margin", 0, False), ("data.prepare_workers", 1, False), ("data.loader_workers", 0, False),
     ):
         section, leaf = key.split(".")
         v = c[section][leaf]
@@ -313,8 +314,9 @@ def check_devices(config: ml_collections.ConfigDict, *, device_count: int) -> No
 
 
 def flow_window(config: ml_collections.ConfigDict) -> FlowWindow:
-    """The flow window a config trains on (``data.flow_mode``, ``data.crop``, ``model.input_size``)."""
-    return FlowWindow(config.data.flow_mode, config.data.crop, config.model.input_size)
+    """The flow window a config trains on (``data.flow_mode``, ``data.crop``, ``model.input_size``,
+    ``data.flow_margin``); the run's ``config.json`` records it, so prediction cuts the same flow."""
+    return FlowWindow(config.data.flow_mode, config.data.crop, config.model.input_size, config.data.flow_margin)
 
 
 def synthetic_worlds(config: ml_collections.ConfigDict) -> dict[str, str]:
