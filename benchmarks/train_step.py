@@ -26,6 +26,7 @@ step with an XLA option, ``--profile N`` prints the N costliest XLA operations o
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import gzip
 import json
 import os
@@ -118,11 +119,11 @@ def jax_step(
     flow_np = rng.normal(size=(batch, size, size, 2)).astype(np.float32)
     label_np = rng.normal(size=(batch, heads)).astype(np.float32)
     mesh = make_mesh()
-    kernels = lowering.by_name(lowering_name) if lowering_name else lowering.for_backend()
+    kernels = {"cpu": lowering.CPU, "xla": lowering.XLA}[lowering_name] if lowering_name else lowering.for_backend()
     if strategy:
-        kernels = kernels.replace(strategy=strategy)
+        kernels = dataclasses.replace(kernels, strategy=strategy)
     # --xla-option adds to (or overrides) the options the project compiles the step with.
-    kernels = kernels.replace(compiler_options={**(kernels.compiler_options or {}), **(xla_options or {})} or None)
+    kernels = dataclasses.replace(kernels, compiler_options={**(kernels.compiler_options or {}), **(xla_options or {})} or None)
     model = models.VocalHead(width=width, decoder=tuple(decoder), dtype=jnp.dtype(dtype), conv=kernels.conv, pool=kernels.pool)
     tx = state.make_optimizer(
         state.make_schedule(learning_rate=LEARNING_RATE, warmup_steps=WARMUP_STEPS, total_steps=TOTAL_STEPS),

@@ -68,10 +68,3 @@ def test_cpu_lowering_and_compiler_options_keep_the_numbers():
     ref = jax.jit(jax.value_and_grad(loss(xla)))(variables["params"])
     for a, b in zip(jax.tree_util.tree_leaves(ours), jax.tree_util.tree_leaves(ref)):
         np.testing.assert_allclose(a, b, rtol=2e-4, atol=2e-4)
-
-
-def test_unknown_lowering_is_refused():
-    with pytest.raises(ValueError, match="lowering must be"):
-        lowering.conv_general("gpu")
-    with pytest.raises(ValueError, match="lowering must be"):
-        lowering.by_name("tpu")

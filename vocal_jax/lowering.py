@@ -99,36 +99,25 @@ def patches_conv(
     return lax.dot_general(patches, kernel.reshape(kh * kw * cin, cout), (((3,), (0,)), ((), ())), precision=precision)
 
 
-def conv_general(lowering: LoweringName) -> Callable[..., jax.Array]:
-    """A drop-in for ``lax.conv_general_dilated`` in ``nn.Conv`` (its ``conv_general_dilated``).
-
-    ``"xla"``: always XLA's convolution. ``"cpu"``: :func:`patches_conv` for the undilated,
-    ungrouped 2-D convolutions that XLA:CPU runs slowly (cases (a), (b)), XLA's for the rest.
-
-    Raises:
-      ValueError: for another name.
-    """
-    if lowering not in ("xla", "cpu"):
-        raise ValueError(f"lowering must be 'xla' or 'cpu'; got {lowering!r}")
-
-    def conv(
-        lhs: jax.Array, rhs: jax.Array, window_strides: Sequence[int], padding: Any, *,
-        lhs_dilation: Sequence[int] | None = None, rhs_dilation: Sequence[int] | None = None,
-        dimension_numbers: Any = None, feature_group_count: int = 1, precision: Any = None, **kwargs: Any,
-    ) -> jax.Array:
-        plain = (
-            lowering == "cpu" and lhs.ndim == 4 and feature_group_count == 1 and not kwargs
-            and all(d == 1 for d in (*(lhs_dilation or ()), *(rhs_dilation or ())))
-            and _is_nhwc_hwio(dimension_numbers, lhs.ndim)
-        )
-        if plain and _needs_patches(lhs.shape, rhs.shape, window_strides):
-            return patches_conv(lhs, rhs, window_strides, padding, precision=precision)
-        return lax.conv_general_dilated(
-            lhs, rhs, window_strides, padding, lhs_dilation=lhs_dilation, rhs_dilation=rhs_dilation,
-            dimension_numbers=dimension_numbers, feature_group_count=feature_group_count, precision=precision, **kwargs,
-        )
-
-    return conv
+def cpu_conv_general_dilated(
+    lhs: jax.Array, rhs: jax.Array, window_strides: Sequence[int], padding: Any, *,
+    lhs_dilation: Sequence[int] | None = None, rhs_dilation: Sequence[int] | None = None,
+    dimension_numbers: Any = None, feature_group_count: int = 1, precision: Any = None, **kwargs: Any,
+) -> jax.Array:
+    """A drop-in for ``lax.conv_general_dilated`` in ``nn.Conv`` (its ``conv_general_dilated``)
+    on XLA:CPU: :func:`patches_conv` for the undilated, ungrouped 2-D convolutions that XLA:CPU
+    runs slowly (cases (a), (b)), XLA's convolution for the rest."""
+    plain = (
+        lhs.ndim == 4 and feature_group_count == 1 and not kwargs
+        and all(d == 1 for d in (*(lhs_dilation or ()), *(rhs_dilation or ())))
+        and _is_nhwc_hwio(dimension_numbers, lhs.ndim)
+    )
+    if plain and _needs_patches(lhs.shape, rhs.shape, window_strides):
+        return patches_conv(lhs, rhs, window_strides, padding, precision=precision)
+    return lax.conv_general_dilated(
+        lhs, rhs, window_strides, padding, lhs_dilation=lhs_dilation, rhs_dilation=rhs_dilation,
+        dimension_numbers=dimension_numbers, feature_group_count=feature_group_count, precision=precision, **kwargs,
+    )
 
 
 def _is_nhwc_hwio(dimension_numbers: Any, ndim: int) -> bool:
@@ -217,15 +206,11 @@ class Kernels:
     strategy: HeadStrategy
     compiler_options: dict[str, str] | None
 
-    def replace(self, **changes: Any) -> Kernels:
-        """A copy with some fields changed (benchmarks explore the combinations)."""
-        return dataclasses.replace(self, **changes)
-
 
 XLA = Kernels("xla", conv=nn.Conv, pool=xla_max_pool, strategy="vmap", compiler_options=None)
 CPU = Kernels(
     "cpu",
-    conv=partial(nn.Conv, conv_general_dilated=conv_general("cpu")),
+    conv=partial(nn.Conv, conv_general_dilated=cpu_conv_general_dilated),
     pool=max_pool,
     strategy="unroll",
     compiler_options={"xla_cpu_experimental_ynn_fusion_type": CPU_YNN_FUSIONS},
@@ -235,10 +220,3 @@ CPU = Kernels(
 def for_backend(backend: str | None = None) -> Kernels:
     """The kernels for ``backend`` (default: JAX's default backend): :data:`CPU` on "cpu", else :data:`XLA`."""
     return CPU if (backend or jax.default_backend()) == "cpu" else XLA
-
-
-def by_name(name: str) -> Kernels:
-    """:data:`XLA` or :data:`CPU` by name (benchmarks and tests); ValueError for another name."""
-    if name not in ("xla", "cpu"):
-        raise ValueError(f"lowering must be 'xla' or 'cpu'; got {name!r}")
-    return CPU if name == "cpu" else XLA

@@ -22,7 +22,7 @@ No scale, pose or origin alignment is applied: the estimate is compared as it is
 Precision: the devkit keeps distances, per-segment errors and speeds in float32 (poses and
 their products in float64). By default (``devkit_float32=True``) this module repeats that
 arithmetic, so its figures agree with the devkit's to ~1e-7 relative, its speed bins to ≤ 1.4e-6
-(``benchmarks/devkit_check.py``; benchmarks/RESULTS.md). ``devkit_float32=False`` computes the same definition in float64; it
+(``tools/devkit_check.py``; benchmarks/RESULTS.md). ``devkit_float32=False`` computes the same definition in float64; it
 differs from the devkit where rotation errors are small, because the devkit's float32
 ``acos(cos θ)`` resolves θ ≈ 0.006 rad only to ~0.4 % (r_rel ≈ 0.3 deg/100 m: 4th digit), and
 rarely where float32 distance sums over kilometres move a segment's end by one frame.
