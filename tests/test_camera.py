@@ -8,7 +8,8 @@ import pytest
 
 from vocal_jax import geometry
 from vocal_jax.data import kitti
-from vocal_jax.synth import camera, scene, dataset
+from vocal_jax.synth import camera, scene, dataset, worlds
+from vocal_jax.synth.paths import car_path
 from vocal_jax.synth.render import render
 from vocal_jax.flow import farneback
 
@@ -161,3 +162,41 @@ def test_lens_distortion_is_rectified_away_leaving_only_resampling() -> None:
     ideal = np.median(np.linalg.norm(farneback(img0, img1) - truth, axis=-1)[ok])
     through = np.median(np.linalg.norm(farneback(lens0, lens1) - truth, axis=-1)[ok])
     assert abs(through - ideal) < 0.1, (ideal, through)
+
+
+def test_a_window_of_the_frames_has_every_camera_effect_of_the_full_frames_bit_for_bit() -> None:
+    size = (400, 160)
+    k = dataset.kitti_intrinsics(size)
+    poses = car_path(5, seed=2)
+    fam = worlds.family("countryside")
+    world = scene.build_world(poses, seed=2, family=fam)
+    effects = camera.CameraEffects(exposure=0.05, vignette=0.25, noise=2.5, shutter=0.01, distortion=(-0.25, 0.08))
+    full = dataset.Frames(world, poses, k, size, family=fam, effects=effects, seed=9)
+    frames = [full(i) for i in range(len(poses))]
+    for window in [(120, 8, 160, 144), (0, 0, 50, 40), (350, 100, 50, 60)]:
+        part = dataset.Frames(world, poses, k, size, family=fam, effects=effects, seed=9, window=window)
+        left, top, w, h = window
+        assert part.source != window  # the lens reads beyond the window: a larger part is rendered
+        for i, (image, depth, moving) in enumerate(frames):
+            got = part(i)
+            for a, b in zip(got, (image, depth, moving)):
+                np.testing.assert_array_equal(a, b[top : top + h, left : left + w])
+
+
+def test_through_lens_and_apply_on_a_window_cut_the_full_frames_result() -> None:
+    size = (200, 90)
+    k = dataset.kitti_intrinsics(size)
+    maps = camera.lens_maps(k, (-0.3, 0.1), size)
+    ideal = np.random.default_rng(0).integers(0, 256, (size[1], size[0]), dtype=np.uint8)
+    full = camera.through_lens(ideal, maps)
+    effects = camera.CameraEffects(vignette=0.3, noise=3.0)
+    falloff = camera.vignetting(effects, size)
+    shot = camera.apply(full, gain=1.2, falloff=falloff, noise=effects.noise, rng=np.random.default_rng(5))
+    for left, top, w, h in [(60, 20, 80, 50), (0, 0, 30, 90), (170, 60, 30, 30)]:
+        sl, st, sw, sh = camera.lens_source(maps, (left, top, w, h), size)
+        part = camera.through_lens(ideal[st : st + sh, sl : sl + sw], maps, window=(left, top, w, h))
+        np.testing.assert_array_equal(part, full[top : top + h, left : left + w])
+        cut = camera.apply(part, gain=1.2, falloff=falloff, noise=effects.noise, rng=np.random.default_rng(5), window=(left, top, w, h), size=size)
+        np.testing.assert_array_equal(cut, shot[top : top + h, left : left + w])
+    with pytest.raises(ValueError, match="lens_source"):
+        camera.through_lens(ideal[:10, :10], maps, window=(60, 20, 80, 50))

@@ -18,7 +18,7 @@ from vocal_jax.synth import scene, dataset
 from vocal_jax.synth.dataset import RenderOptions, ensure_rendered
 from vocal_jax.synth.paths import car_path
 from vocal_jax.synth.render import render
-from vocal_jax.flow import farneback
+from vocal_jax.flow import FarnebackParams, FlowWindow, farneback, pair_flow
 
 SMALL = (320, 96)
 
@@ -179,3 +179,77 @@ def test_synth_refuses_to_replace_a_sequence_but_the_cache_redraws_an_incomplete
     parking = RenderOptions(frames=3, size=(96, 32), seed=0, worlds={"00": "parking"})
     ensure_rendered(root, ["00"], parking, progress=False)
     assert json.loads(record.read_text())["family"] == "parking"
+
+
+@pytest.mark.parametrize(
+    ("size", "crop", "margin"),
+    [((1241, 376), 224, 32), ((400, 160), 96, 32), ((400, 160), 96, 5), ((401, 161), 97, 13), ((400, 160), 150, 32), ((120, 100), 96, 32), ((400, 160), 96, 400)],
+)
+def test_the_training_window_holds_the_flow_region_and_shares_the_frames_centre_crop(size, crop, margin) -> None:
+    spec = FlowWindow("crop", crop, crop, margin)
+    width, height = size
+    region = spec.region(height, width)
+    window = dataset.centred_window(size, crop, region, 1 << FarnebackParams().levels)
+    if window is None:  # no window smaller than the frame works: the full frame
+        assert margin >= max(size) or crop + 2 * margin >= min(size)
+        return
+    left, top, w, h = window
+    assert 0 <= left and 0 <= top and left + w <= width and top + h <= height
+    # Its centre crop is the frame's, and the flow runs on the same pixels of it.
+    assert (left + (w - crop) // 2, top + (h - crop) // 2) == ((width - crop) // 2, (height - crop) // 2)
+    r = spec.region(h, w)
+    assert (r[0] + top, r[1] + top, r[2] + left, r[3] + left) == region
+
+
+def test_a_windowed_sequence_is_the_full_sequences_window_with_its_calibration_and_flow(tmp_path: Path) -> None:
+    size, crop = (400, 160), 96
+    spec = FlowWindow("crop", crop, crop, 32)
+    window = dataset.centred_window(size, crop, spec.region(size[1], size[0]), 8)
+    left, top, w, h = window
+    common = dict(frames=3, seed=1, size=size, depth=True, progress=False, worlds="downtown")
+    dataset.synthesize(tmp_path / "full", ["00"], **common)
+    dataset.synthesize(tmp_path / "win", ["00"], windows={"00": window}, **common)
+    full, win = kitti.open_sequence(tmp_path / "full", "00"), kitti.open_sequence(tmp_path / "win", "00")
+    np.testing.assert_allclose(win.intrinsics[:2, 2], full.intrinsics[:2, 2] - [left, top], atol=1e-6)
+    assert dataset.read_world(tmp_path / "win", "00")["window"] == list(window)
+    assert "window" not in dataset.read_world(tmp_path / "full", "00")
+    a = [kitti.read_image(p) for p in full.images]
+    b = [kitti.read_image(p) for p in win.images]
+    for i, (x, y) in enumerate(zip(a, b)):
+        assert y.shape == (h, w)
+        np.testing.assert_array_equal(y, x[top : top + h, left : left + w])
+        depth = np.load(tmp_path / "full" / "sequences" / "00" / "depth" / f"{i:06d}.npy")
+        np.testing.assert_array_equal(np.load(tmp_path / "win" / "sequences" / "00" / "depth" / f"{i:06d}.npy"), depth[top : top + h, left : left + w])
+    # The flow window the cache stores (pair_flow on the region) is the same from both.
+    for i in range(len(a) - 1):
+        np.testing.assert_array_equal(pair_flow(b[i], b[i + 1], spec), pair_flow(a[i], a[i + 1], spec))
+
+
+def test_a_sequence_rendered_with_another_window_is_drawn_again(tmp_path: Path) -> None:
+    size = (200, 80)
+    options = RenderOptions(frames=2, size=size, seed=0, windows={"00": (40, 8, 120, 64)})
+    ensure_rendered(tmp_path, ["00@2"], options, progress=False)
+    assert kitti.read_image(kitti.open_sequence(tmp_path, "00").images[0]).shape == (64, 120)
+    assert dataset.is_rendered(tmp_path, "00", options)
+    other = RenderOptions(frames=2, size=size, seed=0, windows={"00": (48, 8, 104, 64)})
+    full = RenderOptions(frames=2, size=size, seed=0)
+    assert not dataset.is_rendered(tmp_path, "00", other) and not dataset.is_rendered(tmp_path, "00", full)
+    assert ensure_rendered(tmp_path, ["00"], other, progress=False) == ["00"]
+    assert kitti.read_image(kitti.open_sequence(tmp_path, "00").images[0]).shape == (64, 104)
+    assert ensure_rendered(tmp_path, ["00"], full, progress=False) == ["00"]
+    assert kitti.read_image(kitti.open_sequence(tmp_path, "00").images[0]).shape == (80, 200)
+
+
+def test_render_options_window_the_training_and_validation_drives_only() -> None:
+    from vocal_jax import config as config_lib
+    from vocal_jax.loop import render_options
+
+    c = config_lib.base_config()
+    c.data.synthetic.enabled = True
+    c.data.train_sequences, c.data.val_sequences, c.data.test_sequences = ["00", "01@2", "03"], ["02"], ["03", "04"]
+    options = render_options(c)
+    assert set(options.windows) == {"00", "01", "02"}  # 03 is also a test drive: full frames
+    assert options.windows["00"] == (472, 40, 296, 296)  # 5.3× fewer pixels than 1241×376
+    assert options.record("01")["window"] == [472, 40, 296, 296] and "window" not in options.record("04")
+    c.data.flow_mode, c.model.input_size = "resize", 64
+    assert render_options(c).windows == {}

@@ -8,7 +8,9 @@ import pytest
 from scipy import ndimage
 
 from vocal_jax import geometry
-from vocal_jax.synth import render
+from vocal_jax.synth import render, scene, worlds
+from vocal_jax.synth.dataset import kitti_intrinsics
+from vocal_jax.synth.paths import car_path
 
 K = np.array([[300.0, 0, 160.0], [0, 300.0, 60.0], [0, 0, 1]])
 SIZE = (320, 120)
@@ -175,3 +177,28 @@ def test_bad_input_messages() -> None:
     world = world_of([facing_quad(5.0)], [XY])
     with pytest.raises(ValueError, match="pose"):
         render.render(world, np.eye(3), K, SIZE)
+
+
+@pytest.mark.parametrize("family", ["street", "downtown", "countryside"])
+def test_a_window_is_the_full_frames_pixels_bit_for_bit(family: str) -> None:
+    size = (400, 160)
+    k = kitti_intrinsics(size)
+    poses = car_path(30, seed=4)
+    world = scene.build_world(poses, seed=4, family=worlds.family(family))
+    windows = [(152, 32, 96, 96), (0, 0, 37, 160), (350, 120, 50, 40), (3, 77, 394, 5), (0, 0, 400, 160)]
+    for i in (0, 17, 29):
+        for with_sky in (True, False):
+            image, depth = render.render(world, poses[i], k, size, sky=with_sky)
+            for left, top, w, h in windows:
+                part, part_depth = render.render(world, poses[i], k, size, sky=with_sky, window=(left, top, w, h))
+                assert part.shape == (h, w)
+                np.testing.assert_array_equal(part, image[top : top + h, left : left + w])
+                np.testing.assert_array_equal(part_depth, depth[top : top + h, left : left + w])
+
+
+def test_a_window_must_lie_in_the_frame() -> None:
+    world = world_of([facing_quad(5.0)], [np.array([[1.0, 0, 0, 0], [0, 1, 0, 0]])])
+    k = np.array([[100.0, 0, 160], [0, 100, 60], [0, 0, 1]])
+    for bad in [(-1, 0, 10, 10), (0, 0, 321, 10), (300, 100, 30, 10), (0, 0, 0, 5)]:
+        with pytest.raises(ValueError, match="does not lie in the 320×120 frame"):
+            render.render(world, np.eye(4), k, SIZE, window=bad)

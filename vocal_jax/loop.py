@@ -169,11 +169,37 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | Path, *
 
 
 def render_options(config: ml_collections.ConfigDict) -> RenderOptions | None:
-    """How ``data.synthetic`` draws the config's sequences, or None for real data."""
+    """How ``data.synthetic`` draws the config's sequences, or None for real data.
+
+    In the window modes the training and validation drives (``NN@K``: NN) that are not also
+    test drives are rendered as the window the flow reads (:func:`vocal_jax.synth.dataset.centred_window`,
+    docs/conventions.md §1); test drives keep their full frames (the classical baseline and the
+    figures use them). A window is used only where the flow computed on it is the same pixels'.
+    """
     synth = config.data.synthetic
     if not synth.enabled:
         return None
-    return RenderOptions(synth.frames, parse_size(synth.size), synth.seed, synthetic_worlds(config), str(synth.drives))
+    size = parse_size(synth.size)
+    windows: dict[str, tuple[int, int, int, int]] = {}
+    spec = flow_window(config)
+    if spec.mode in ("crop", "crop_resize") and spec.crop <= min(size):
+        from vocal_jax.flow import FarnebackParams
+        from vocal_jax.synth.dataset import centred_window
+
+        width, height = size
+        step = 1 << FarnebackParams().levels
+        region = spec.region(height, width)
+        window = centred_window(size, spec.crop, region, step)
+        if window is not None:
+            left, top, w, h = window
+            r = spec.region(h, w)
+            if (r[0] + top, r[1] + top, r[2] + left, r[3] + left) == region and ((w - spec.crop) // 2 + left, (h - spec.crop) // 2 + top) == ((width - spec.crop) // 2, (height - spec.crop) // 2):
+                tests = {kitti.split_skip(n)[0] for n in config.data.test_sequences}
+                for name in (*config.data.train_sequences, *config.data.val_sequences):
+                    base = kitti.split_skip(name)[0]
+                    if base not in tests:
+                        windows[base] = window
+    return RenderOptions(synth.frames, size, synth.seed, synthetic_worlds(config), str(synth.drives), windows)
 
 
 def prepare_data(

@@ -90,28 +90,39 @@ def vignetting(effects: CameraEffects, size: tuple[int, int]) -> np.ndarray:
     return (1.0 - effects.vignette * r2).astype(np.float32)
 
 
-def apply(image: np.ndarray, *, gain: float, falloff: np.ndarray | None, noise: float, rng: np.random.Generator) -> np.ndarray:
+def apply(
+    image: np.ndarray, *, gain: float, falloff: np.ndarray | None, noise: float, rng: np.random.Generator,
+    window: tuple[int, int, int, int] | None = None, size: tuple[int, int] | None = None,
+) -> np.ndarray:
     """One frame through the camera: gain, vignetting, noise, then 8-bit rounding.
 
     Args:
-      image: (H, W) uint8 rendered frame.
+      image: (H, W) uint8 rendered frame, or its ``window``.
       gain: this frame's exposure gain.
-      falloff: :func:`vignetting`'s factor, or None.
+      falloff: :func:`vignetting`'s factor of the full frame, or None.
       noise: sensor noise σ in grey levels.
       rng: the sequence's effect stream.
+      window: (left, top, width, height) of the full frame that ``image`` is; ``falloff`` is
+        cut to it and the noise is drawn for the full frame and cut, so the stream and the
+        pixels are the full frame's.
+      size: (width, height) of the full frame, with ``window``.
 
     Returns:
-      (H, W) uint8.
+      uint8 of ``image``'s shape.
 
     >>> frame = np.full((2, 3), 100, np.uint8)
     >>> apply(frame, gain=1.5, falloff=None, noise=0.0, rng=np.random.default_rng(0)).tolist()
     [[150, 150, 150], [150, 150, 150]]
     """
+    if window is not None and size is None:
+        raise ValueError("apply: a window needs the full frame's size")
+    cut = np.s_[:, :] if window is None else np.s_[window[1] : window[1] + window[3], window[0] : window[0] + window[2]]
     out = image.astype(np.float32) * np.float32(gain)
     if falloff is not None:
-        out *= falloff
+        out *= falloff[cut]
     if noise:
-        out += rng.normal(scale=noise, size=out.shape).astype(np.float32)
+        full = out.shape if window is None else (size[1], size[0])
+        out += rng.normal(scale=noise, size=full).astype(np.float32)[cut]
     return np.clip(np.rint(out), 0, 255).astype(np.uint8)
 
 
@@ -159,7 +170,50 @@ def lens_maps(k: np.ndarray, distortion: tuple[float, float], size: tuple[int, i
     return ideal.astype(np.float32), np.stack([mx, my], axis=-1)
 
 
-def through_lens(image: np.ndarray, maps: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
-    """An ideal frame seen through a lens, then rectified (:func:`lens_maps`): (H, W) uint8."""
-    raw = cv2.remap(image, maps[0][..., 0], maps[0][..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    return cv2.remap(raw, maps[1][..., 0], maps[1][..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+def _taps(maps: np.ndarray, window: tuple[int, int, int, int], size: tuple[int, int]) -> tuple[int, int, int, int]:
+    """The part (left, top, width, height) of a frame of ``size`` that bilinear remapping with
+    ``maps`` reads on ``window``: the pixels its taps fall on, clamped to the frame as
+    ``BORDER_REPLICATE`` clamps them, with 2 px to spare (the tables' fixed-point rounding)."""
+    left, top, w, h = window
+    part = maps[top : top + h, left : left + w]
+    box = []
+    for axis, n in ((0, size[0]), (1, size[1])):
+        lo, hi = np.floor(np.nanmin(part[..., axis])), np.floor(np.nanmax(part[..., axis]))
+        a = int(min(max(lo - 2, 0), n - 1))
+        box.append((a, int(min(max(hi + 3, a + 1), n))))
+    (u0, u1), (v0, v1) = box
+    return u0, v0, u1 - u0, v1 - v0
+
+
+def lens_source(maps: tuple[np.ndarray, np.ndarray], window: tuple[int, int, int, int], size: tuple[int, int]) -> tuple[int, int, int, int]:
+    """The window (left, top, width, height) of the ideal frame that :func:`through_lens` needs
+    to give ``window`` of the rectified frame (the distorted region the two remaps read)."""
+    return _taps(maps[0], _taps(maps[1], window, size), size)
+
+
+def _remap_part(image: np.ndarray, maps: np.ndarray, out: tuple[int, int, int, int], source: tuple[int, int, int, int]) -> np.ndarray:
+    """``out`` of ``cv2.remap(full, maps)`` from ``image``, the ``source`` part of ``full``."""
+    left, top, w, h = out
+    part = maps[top : top + h, left : left + w]
+    # Exact: every tap lies in ``source`` (or clamps to a frame edge that it shares), so a map value
+    # minus the integer offset loses no bit and rounds to the same fixed-point tap.
+    mx, my = part[..., 0] - np.float32(source[0]), part[..., 1] - np.float32(source[1])
+    return cv2.remap(image, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+
+
+def through_lens(image: np.ndarray, maps: tuple[np.ndarray, np.ndarray], *, window: tuple[int, int, int, int] | None = None) -> np.ndarray:
+    """An ideal frame seen through a lens, then rectified (:func:`lens_maps`): (H, W) uint8.
+
+    With ``window`` (left, top, width, height), ``image`` is the :func:`lens_source` window of
+    the ideal frame and the result is ``window`` of the rectified frame, bit for bit.
+    """
+    if window is None:
+        raw = cv2.remap(image, maps[0][..., 0], maps[0][..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        return cv2.remap(raw, maps[1][..., 0], maps[1][..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    size = maps[0].shape[1::-1]
+    raw_part = _taps(maps[1], window, size)
+    source = _taps(maps[0], raw_part, size)
+    if image.shape != (source[3], source[2]):
+        raise ValueError(f"through_lens: the ideal image must be the {source} window of the frame (lens_source); got shape {image.shape}")
+    raw = _remap_part(image, maps[0], raw_part, source)
+    return _remap_part(raw, maps[1], window, raw_part)

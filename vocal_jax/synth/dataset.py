@@ -29,7 +29,7 @@ from vocal_jax.data import kitti
 from vocal_jax.synth import camera, traffic
 from vocal_jax.synth.camera import CameraEffects
 from vocal_jax.synth.paths import DRIVES, car_path
-from vocal_jax.synth.render import Polygons, render
+from vocal_jax.synth.render import Polygons, check_window, render
 from vocal_jax.synth.road import Road, check_poses, road
 from vocal_jax.synth.scene import build_world
 from vocal_jax.synth.worlds import Family, family
@@ -43,6 +43,47 @@ KITTI_SIZE = (1241, 376)
 """KITTI odometry's image size (width, height)."""
 KITTI_FOCAL, KITTI_CX, KITTI_CY = 718.856, 607.1928, 185.2157
 """KITTI odometry's grey camera intrinsics (sequences 00–02), in pixels at ``KITTI_SIZE``."""
+Window = tuple[int, int, int, int]
+"""(left, top, width, height) of a frame, in pixels."""
+
+
+def centred_window(size: tuple[int, int], crop: int, region: tuple[int, int, int, int], step: int) -> Window | None:
+    """The window a training drive is rendered as: the flow's ``region`` of the frame, grown so
+    that the window's own centre crop is the frame's (docs/conventions.md §1).
+
+    Per axis (n frame pixels, the centre crop starting at c0 = (n − crop) // 2 as
+    :func:`vocal_jax.flow.center_crop` cuts it), the window starts at the region's start, moved
+    back by ``step`` while needed, and is ``crop + 2·(c0 − start)`` px long (one more where that
+    is what reaches the region's end), so that ``(length − crop) // 2 = c0 − start``; its start
+    stays a multiple of ``step`` (the pyramid's grid) so that the region the flow computes on the
+    window is the same pixels. An axis where no such window fits keeps the whole frame.
+
+    Args:
+      size: (width, height) of the full frame.
+      crop: side of the centre crop.
+      region: (top, bottom, left, right), the part of the frame the flow runs on.
+      step: the grid the region's edges are snapped to.
+
+    Returns:
+      (left, top, width, height), or None where the window would be the whole frame.
+
+    >>> centred_window((1241, 376), 224, (40, 336, 472, 768), 8)
+    (472, 40, 296, 296)
+    """
+    top, bottom, left, right = region
+
+    def axis(n: int, lo: int, hi: int) -> tuple[int, int]:
+        c0 = (n - crop) // 2
+        start = lo
+        while 0 <= start <= c0:
+            for length in (crop + 2 * (c0 - start), crop + 2 * (c0 - start) + 1):
+                if start + length >= hi and start + length <= n:
+                    return start, length
+            start -= step
+        return 0, n
+
+    (x0, w), (y0, h) = axis(size[0], left, right), axis(size[1], top, bottom)
+    return None if (x0, y0, w, h) == (0, 0, *size) else (x0, y0, w, h)
 
 
 def kitti_intrinsics(size: tuple[int, int] = KITTI_SIZE) -> np.ndarray:
@@ -87,6 +128,7 @@ def synthesize(
     worlds: str | Mapping[str, str] = "street",
     drives: str = "random",
     effects: CameraEffects | None = None,
+    windows: Mapping[str, Window] | None = None,
 ) -> None:
     """Write synthetic sequences in the KITTI odometry layout.
 
@@ -116,6 +158,10 @@ def synthesize(
         ``random`` or ``kitti`` (speeds as in KITTI's training sequences).
       effects: the camera (:class:`vocal_jax.synth.camera.CameraEffects`), seeded per
         sequence; None: each family's own camera (``street``'s is ideal).
+      windows: sequence name → (left, top, width, height): that sequence's frames (and depth)
+        are only this window of the full frames, bit for bit (every camera effect computed in
+        the full frame); its ``calib.txt`` has the principal point moved by (−left, −top) and
+        its ``world.json`` records the window (docs/conventions.md §1). Unlisted: full frames.
 
     Raises:
       OverwriteError: a sequence exists already and ``overwrite`` is False.
@@ -139,6 +185,7 @@ def synthesize(
     if drives not in DRIVES:
         raise ValueError(f"unknown drives {drives!r} (known: {', '.join(DRIVES)})")
     families = {name: family(worlds if isinstance(worlds, str) else worlds.get(name, "street")) for name in names}
+    windows = {name: check_window(windows[name], size) for name in names if windows and windows.get(name) is not None}
     k = kitti_intrinsics(size)
     root = Path(root)
     existing = [name for name in names if _exists(root, name)]
@@ -153,14 +200,15 @@ def synthesize(
         path = poses if poses is not None else car_path(frames, seed=seq_seed, prior=DRIVES[drives])
         world = build_world(path, seed=seq_seed, family=fam)
         seq = root / "sequences" / name
-        kitti.write_calib(seq / "calib.txt", k)
+        window = windows.get(name)
+        kitti.write_calib(seq / "calib.txt", k if window is None else window_intrinsics(k, window))
         kitti.write_times(seq / "times.txt", len(path))
         kitti.write_poses(root / "poses" / f"{name}.txt", path)
         _remove_stale(seq, len(path))
-        made = world_record(fam.name, "replayed" if poses is not None else drives, seed=seed, sequence_seed=seq_seed, camera=cam, size=size, frames=len(path))
+        made = world_record(fam.name, "replayed" if poses is not None else drives, seed=seed, sequence_seed=seq_seed, camera=cam, size=size, frames=len(path), window=window)
         # Until the last frame is written, the record says so: a killed render never vouches for a mix of old and new frames.
         atomic.write_text(seq / "world.json", json.dumps({**made, "complete": False}, indent=1) + "\n")
-        draw = Frames(world, path, k, size, family=fam, effects=cam, seed=seq_seed)
+        draw = Frames(world, path, k, size, family=fam, effects=cam, seed=seq_seed, window=window)
         for i in progress_bar(range(len(path)), desc=f"synth {name}", unit="frame", enabled=progress):
             image, z, _ = draw(i)
             kitti.write_image(seq / "image_0" / f"{i:06d}.png", image)
@@ -169,32 +217,50 @@ def synthesize(
         atomic.write_text(seq / "world.json", json.dumps({**made, "complete": True}, indent=1) + "\n")
 
 
+def window_intrinsics(k: np.ndarray, window: Window) -> np.ndarray:
+    """The camera matrix of a window (left, top, …) of a frame: the principal point moved by (−left, −top).
+
+    >>> window_intrinsics(kitti_intrinsics(), (472, 40, 296, 296))[:2, 2].round(4).tolist()
+    [135.1928, 145.2157]
+    """
+    out = np.array(k, dtype=np.float64, copy=True)
+    out[0, 2] -= window[0]
+    out[1, 2] -= window[1]
+    return out
+
+
 class Frames:
     """The frames of one sequence: the static world, its traffic, and the camera, frame by frame.
 
     ``Frames(...)(i)`` returns frame i: the (H, W) uint8 image, the (H, W) float32 depth (of
     the frame's own instant, before the lens) and the (H, W) bool mask of the pixels where a
     moving vehicle is nearest. Call it with increasing i: the exposure and noise streams are
-    drawn in frame order.
+    drawn in frame order. With ``window`` (left, top, width, height) each is that window of the
+    full frame, bit for bit: only the window is rendered (with the lens, the distorted region it
+    reads), the lens, vignetting and noise are the full frame's, cut.
     """
 
-    def __init__(self, world: Polygons, poses: np.ndarray, k: np.ndarray, size: tuple[int, int], *, family: Family, effects: CameraEffects, seed: int):
+    def __init__(self, world: Polygons, poses: np.ndarray, k: np.ndarray, size: tuple[int, int], *, family: Family, effects: CameraEffects, seed: int,
+                 window: Window | None = None):
         self.world, self.poses, self.k, self.size, self.effects = world, poses, k, size, effects
+        self.window = None if window is None else check_window(window, size)
         self.road: Road = road(poses)
         self.vehicles = traffic.plan(self.road, family, seed=seed)
         self.rng = np.random.default_rng([seed, EFFECTS_STREAM])
         self.gain = camera.gains(effects, len(poses), self.rng)
         self.falloff = camera.vignetting(effects, size) if effects.vignette else None
         self.lens = camera.lens_maps(k, effects.distortion, size) if any(effects.distortion) else None
+        # The part of the ideal frame that is rendered: the window, or the distorted region its lens reads.
+        self.source = self.window if self.window is None or self.lens is None else camera.lens_source(self.lens, self.window, size)
 
     def instant(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The ideal image, depth and moving-vehicle mask at fractional frame ``t``."""
+        """The ideal image, depth and moving-vehicle mask at fractional frame ``t`` (of ``source``)."""
         pose = camera.pose_at(self.poses, t) if t != int(t) else self.poses[int(t)]
-        image, z = render(self.world, pose, self.k, self.size)
+        image, z = render(self.world, pose, self.k, self.size, window=self.source)
         moving = np.zeros(z.shape, bool)
         cars = traffic.layer(self.vehicles, self.road, t, self.world)
         if cars is not None:
-            car_image, car_z = render(cars, pose, self.k, self.size, sky=False)
+            car_image, car_z = render(cars, pose, self.k, self.size, sky=False, window=self.source)
             moving = car_z < z
             image, z = np.where(moving, car_image, image), np.where(moving, car_z, z)
         return image, z, moving
@@ -206,19 +272,28 @@ class Frames:
         if len(shots) > 1:
             image = np.clip(np.rint(np.mean([s[0].astype(np.float32) for s in shots], axis=0)), 0, 255).astype(np.uint8)
         if self.lens is not None:
-            image = camera.through_lens(image, self.lens)
+            image = camera.through_lens(image, self.lens, window=self.window)
+        if self.window is not None and self.source != self.window:
+            left, top, w, h = self.window
+            cut = np.s_[top - self.source[1] : top - self.source[1] + h, left - self.source[0] : left - self.source[0] + w]
+            z, moving = z[cut], moving[cut]
         if self.effects.photometric:
-            image = camera.apply(image, gain=self.gain[i], falloff=self.falloff, noise=self.effects.noise, rng=self.rng)
+            image = camera.apply(image, gain=self.gain[i], falloff=self.falloff, noise=self.effects.noise, rng=self.rng, window=self.window, size=self.size)
         return image, z, moving
 
 
-def world_record(family: str, drives: str, *, seed: int, sequence_seed: int, camera: CameraEffects, size: tuple[int, int], frames: int) -> dict:
+def world_record(family: str, drives: str, *, seed: int, sequence_seed: int, camera: CameraEffects, size: tuple[int, int], frames: int,
+                 window: Window | None = None) -> dict:
     """What ``world.json`` records of a rendered sequence: everything its pixels depend on.
 
     :func:`synthesize` writes it (with ``complete``) and :func:`is_rendered` compares it whole,
     so a sequence on disk is reused only when every setting that drew it is the one asked for.
+    ``size`` is the full frame's; a windowed sequence (:func:`synthesize`'s ``windows``) also
+    records its ``window`` [left, top, width, height] (a full-frame one has no such key).
     """
     record = {"family": family, "drives": drives, "seed": seed, "sequence_seed": sequence_seed, "camera": dataclasses.asdict(camera), "size": list(size), "frames": frames}
+    if window is not None:
+        record["window"] = [int(v) for v in window]
     return json.loads(json.dumps(record))  # tuples as lists, as read back
 
 
@@ -232,6 +307,8 @@ class RenderOptions:
       seed: the run's seed (each sequence's own: :func:`sequence_seed`).
       worlds: sequence name → world family (unlisted: ``street``).
       drives: the motion prior (:data:`vocal_jax.synth.paths.DRIVES`).
+      windows: sequence name → the (left, top, width, height) window of the frame it is
+        rendered as (:func:`centred_window`; unlisted: full frames).
     """
 
     frames: int
@@ -239,12 +316,13 @@ class RenderOptions:
     seed: int
     worlds: Mapping[str, str] = dataclasses.field(default_factory=dict)
     drives: str = "random"
+    windows: Mapping[str, Window] = dataclasses.field(default_factory=dict)
 
     def record(self, name: str) -> dict:
         """The ``world.json`` a sequence drawn with these options carries (complete)."""
         fam = family(self.worlds.get(name, "street"))
         return {**world_record(fam.name, self.drives, seed=self.seed, sequence_seed=sequence_seed(self.seed, name), camera=fam.camera,
-                               size=self.size, frames=self.frames), "complete": True}
+                               size=self.size, frames=self.frames, window=self.windows.get(name)), "complete": True}
 
 
 def is_rendered(root: str | Path, name: str, options: RenderOptions) -> bool:
@@ -272,7 +350,7 @@ def ensure_rendered(root: str | Path, names: Sequence[str], options: RenderOptio
     missing = [n for n in bases if not is_rendered(root, n, options)]
     if not missing:
         return missing
-    kwargs = dict(frames=options.frames, seed=options.seed, size=options.size, overwrite=True, worlds=dict(options.worlds), drives=options.drives)
+    kwargs = dict(frames=options.frames, seed=options.seed, size=options.size, overwrite=True, worlds=dict(options.worlds), drives=options.drives, windows=dict(options.windows))
     if len(missing) == 1 or (not isinstance(workers, WorkerPool) and workers <= 1):
         synthesize(root, missing, progress=progress, **kwargs)
         return missing

@@ -6,14 +6,21 @@ sky box at infinity. Each polygon carries a texture map, a fixed affine function
 points to texture metres, so a point of the world looks the same from every viewpoint: the
 image motion is exactly the one that camera motion and scene depth induce.
 
-A polygon is drawn with ``cv2.warpPerspective`` on its clipped image bounding box (the
-image-to-texture map of a plane is a homography), a ``cv2.fillConvexPoly`` mask and a
-z-buffer of inverse depth, which is affine in the pixel coordinates on a plane; polygons go
-front to back and only the still-visible part of a box is textured. Polygons are clipped
+A polygon is drawn on its clipped image bounding box: a ``cv2.fillConvexPoly`` mask, a
+z-buffer of inverse depth, which is affine in the pixel coordinates on a plane, and texture
+sampled by ``cv2.remap`` at the texel coordinates of the plane's image-to-texture homography,
+evaluated per pixel from the pixel's own frame coordinates; polygons go front to back and
+only the still-visible part of a box is textured. Polygons are clipped
 against the near plane in 3-D first. Distant texture must not alias, so texture is filtered
 trilinearly: the continuous mip level grows with log2 of the depth, each polygon is cut in
 3-D where that level crosses an integer, and each piece blends its two levels per pixel. The
 blur of a point thus changes smoothly with its distance, as a camera's pixel footprint does.
+
+Every pixel is a function of its own frame coordinates only, so :func:`render` can draw a
+``window`` of the frame, bit for bit the same pixels as the full frame's: the texture maps are
+computed per pixel (``cv2.warpPerspective`` is not used, since its float32 arithmetic depends
+on the output box's origin and width) and each mask is rasterised on the polygon's box clipped
+to the full frame, whatever the window (the rasteriser's result depends on its clipping).
 
 Conventions: poses are 4×4 world-from-camera ``T_w←c``, camera x right, y down, z forward;
 pixel centres sit at integer coordinates (OpenCV's and KITTI's convention).
@@ -39,7 +46,8 @@ SKY_EPS = 1e-3
 """Camera-frame z below which a sky-box direction counts as behind the camera."""
 _SUBPIXEL_BITS = 4
 """Fixed-point fraction bits of the vertices given to ``cv2.fillConvexPoly``."""
-_WARP_FLAGS = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
+_MAX_SIDE = 1 << 15
+"""Largest frame side (px) :func:`render` accepts."""
 
 SKY_FACES = np.array(
     [
@@ -266,26 +274,63 @@ def _project_box(poly: list[np.ndarray], k: np.ndarray, width: int, height: int)
     return None if box is None else (uv, box)
 
 
-def _mask(uv: np.ndarray, u0: int, v0: int, shape: tuple[int, int]) -> np.ndarray:
-    """Boolean (bh, bw) coverage of a convex polygon with vertices ``uv`` in box coordinates."""
-    mask = np.zeros(shape, np.uint8)
+def _mask(uv: np.ndarray, box: tuple[int, int, int, int], cut: tuple[int, int, int, int]) -> np.ndarray:
+    """Boolean coverage of a convex polygon with frame vertices ``uv`` on ``cut``, a part of its box.
+
+    The polygon is rasterised on its whole ``box`` (:func:`_bbox`, clipped to the full frame),
+    then cut: ``cv2.fillConvexPoly``'s pixels depend on where the image clips the polygon, so
+    a window's mask is the full frame's only when both are drawn on the same box.
+    """
+    u0, u1, v0, v1 = box
+    mask = np.zeros((v1 - v0, u1 - u0), np.uint8)
     pts = np.round((uv - (u0, v0)) * (1 << _SUBPIXEL_BITS)).astype(np.int32)
     cv2.fillConvexPoly(mask, pts, 1, cv2.LINE_8, _SUBPIXEL_BITS)
-    return mask.view(bool)
+    cu0, cu1, cv0, cv1 = cut
+    return mask[cv0 - v0 : cv1 - v0, cu0 - u0 : cu1 - u0].view(bool)
 
 
-def _translate(u0: float, v0: float) -> np.ndarray:
-    return np.array([[1.0, 0.0, u0], [0.0, 1.0, v0], [0.0, 0.0, 1.0]])
+def _texel_maps(h: np.ndarray, us: np.ndarray, vs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``cv2.remap`` tables of a homography on a box: (len(vs), len(us)) float32 each.
+
+    Args:
+      h: (3, 3) homography from frame pixels to texels.
+      us, vs: float64 frame coordinates of the box's columns and rows.
+
+    Every entry is computed from its own pixel's (u, v) alone, in the same operations whatever
+    the box, so a pixel's texel is the same in every box that holds it.
+    """
+    x = np.add.outer(h[0, 1] * vs + h[0, 2], h[0, 0] * us)
+    y = np.add.outer(h[1, 1] * vs + h[1, 2], h[1, 0] * us)
+    w = np.add.outer(h[2, 1] * vs + h[2, 2], h[2, 0] * us)
+    np.divide(1.0, w, out=w)
+    mx, my = np.empty(w.shape, np.float32), np.empty(w.shape, np.float32)
+    np.multiply(x, w, out=mx, casting="same_kind")
+    np.multiply(y, w, out=my, casting="same_kind")
+    return mx, my
 
 
-def _draw_sky(world: Polygons, r_wc: np.ndarray, k: np.ndarray, image: np.ndarray, inv_depth: np.ndarray) -> None:
-    """Fill the pixels no polygon covered with the sky box, seen only through the rotation."""
+def _window_box(box: tuple[int, int, int, int], window: tuple[int, int, int, int]) -> tuple[int, int, int, int] | None:
+    """A frame box [u0, u1) × [v0, v1) cut to a window (left, top, width, height); None: disjoint."""
+    u0, u1, v0, v1 = box
+    left, top, width, height = window
+    u0, u1, v0, v1 = max(u0, left), min(u1, left + width), max(v0, top), min(v1, top + height)
+    return None if u1 <= u0 or v1 <= v0 else (u0, u1, v0, v1)
+
+
+def _draw_sky(world: Polygons, r_wc: np.ndarray, k: np.ndarray, size: tuple[int, int], window: tuple[int, int, int, int],
+              image: np.ndarray, inv_depth: np.ndarray) -> None:
+    """Fill the pixels no polygon covered with the sky box, seen only through the rotation.
+
+    ``image`` and ``inv_depth`` are the ``window`` (left, top, width, height) of a frame of ``size``.
+    """
     empty = inv_depth == 0.0
     rows = np.flatnonzero(empty.any(axis=1))
     if rows.size == 0:
         return
-    height, width = image.shape
-    v_lo, v_hi = int(rows[0]), int(rows[-1]) + 1
+    width, height = size
+    left, top = window[:2]
+    # Only rows with empty pixels are sampled (the mask stays the full-frame box's: see _mask).
+    reach = (left, top + int(rows[0]), window[2], int(rows[-1]) + 1 - int(rows[0]))
     sky_from_cam = world.sky_rotation @ r_wc
     k_inv = np.linalg.inv(k)
     for face, texture in zip(SKY_FACES, world.sky):
@@ -297,18 +342,20 @@ def _draw_sky(world: Polygons, r_wc: np.ndarray, k: np.ndarray, image: np.ndarra
         projected = _project_box(poly, k, width, height)
         if projected is None:
             continue
-        uv, (u0, u1, v0, v1) = projected
-        v0, v1 = max(v0, v_lo), min(v1, v_hi)
-        if v1 <= v0:
+        uv, box = projected
+        cut = _window_box(box, reach)
+        if cut is None:
             continue
-        test = _mask(uv, u0, v0, (v1 - v0, u1 - u0)) & empty[v0:v1, u0:u1]
+        u0, u1, v0, v1 = cut
+        lu, lv = u0 - left, v0 - top
+        test = _mask(uv, box, cut) & empty[lv : lv + v1 - v0, lu : lu + u1 - u0]
         if not test.any():
             continue
         # Face coordinates (a, b) in [-1, 1] to texel centres.
         to_texel = np.array([[m / 2, 0, m / 2 - 0.5], [0, m / 2, m / 2 - 0.5], [0, 0, 1.0]])
-        h = to_texel @ face @ sky_from_cam @ k_inv @ _translate(u0, v0)
-        warped = cv2.warpPerspective(texture, h, (u1 - u0, v1 - v0), flags=_WARP_FLAGS, borderMode=cv2.BORDER_REPLICATE)
-        np.copyto(image[v0:v1, u0:u1], warped, where=test)
+        mx, my = _texel_maps(to_texel @ face @ sky_from_cam @ k_inv, np.arange(u0, u1, dtype=np.float64), np.arange(v0, v1, dtype=np.float64))
+        warped = cv2.remap(texture, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        np.copyto(image[lv : lv + v1 - v0, lu : lu + u1 - u0], warped, where=test)
 
 
 def render(
@@ -317,22 +364,26 @@ def render(
     k: np.ndarray,
     size: tuple[int, int],
     *,
+    window: tuple[int, int, int, int] | None = None,
     view_range: float = VIEW_RANGE,
     sky: bool = True,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Render one frame of a world.
+    """Render one frame of a world, or a window of it.
 
     Args:
       world: the scene (:func:`make_polygons`).
       pose: (4, 4) world-from-camera ``T_w←c``.
-      k: (3, 3) camera intrinsics.
-      size: (width, height) in pixels.
+      k: (3, 3) camera intrinsics of the full frame.
+      size: (width, height) of the full frame in pixels.
+      window: (left, top, width, height) of the frame to draw, or None for all of it; the
+        result is bit for bit ``render(...)[top : top + height, left : left + width]``.
       view_range: polygons farther than this (m) are skipped.
       sky: draw the sky box where no polygon is (False: leave those pixels 0, for a layer of
         moving objects laid over another render by depth).
 
     Returns:
-      image (H, W) uint8 and depth (H, W) float32: camera-frame z in metres, inf on the sky.
+      image (h, w) uint8 and depth (h, w) float32 of the window (default: the frame):
+      camera-frame z in metres, inf on the sky.
 
     >>> quad = np.array([[[-50., 1.65, 1], [50, 1.65, 1], [50, 1.65, 60], [-50, 1.65, 60]]])
     >>> axes = np.array([[[1., 0, 0, 0], [0, 0, 1, 0]]])
@@ -343,29 +394,53 @@ def render(
     >>> img, depth = render(w, np.eye(4), k, (160, 60))
     >>> int(img[59, 80]), int(img[0, 80]), round(float(depth[59, 80]), 3)
     (200, 50, 5.69)
+    >>> bool((render(w, np.eye(4), k, (160, 60), window=(70, 20, 30, 40))[0] == img[20:60, 70:100]).all())
+    True
     """
     width, height = size
     pose = np.asarray(pose, dtype=np.float64)
     k = np.asarray(k, dtype=np.float64)
     if pose.shape != (4, 4) or k.shape != (3, 3):
         raise ValueError(f"render needs a (4, 4) pose and (3, 3) intrinsics; got {pose.shape} and {k.shape}")
-    if width <= 0 or height <= 0:
-        raise ValueError(f"image size must be positive (width, height); got {size}")
+    if width <= 0 or height <= 0 or width > _MAX_SIDE or height > _MAX_SIDE:
+        raise ValueError(f"image size must be positive (width, height), each side at most {_MAX_SIDE}; got {size}")
+    window = check_window(window, size)
     r_wc, centre = pose[:3, :3], pose[:3, 3]
-    image = np.zeros((height, width), np.uint8)
-    inv_depth = np.zeros((height, width), np.float32)
+    image = np.zeros((window[3], window[2]), np.uint8)
+    inv_depth = np.zeros((window[3], window[2]), np.float32)
 
     reach = view_range + (float(world.radius.max()) if len(world.radius) else 0.0)
     cand = np.asarray(world.tree.query_ball_point(centre, reach), dtype=np.int64)
     if cand.size:
         cand = cand[np.linalg.norm(world.centroid[cand] - centre, axis=1) - world.radius[cand] < view_range]
     if cand.size:
-        _draw_polygons(world, cand, r_wc, centre, k, image, inv_depth)
+        _draw_polygons(world, cand, r_wc, centre, k, (width, height), window, image, inv_depth)
     if sky:
-        _draw_sky(world, r_wc, k, image, inv_depth)
+        _draw_sky(world, r_wc, k, (width, height), window, image, inv_depth)
     with np.errstate(divide="ignore"):
         depth = np.where(inv_depth > 0.0, 1.0 / inv_depth, np.inf).astype(np.float32)
     return image, depth
+
+
+def check_window(window: tuple[int, int, int, int] | None, size: tuple[int, int]) -> tuple[int, int, int, int]:
+    """A window (left, top, width, height) as four ints, checked to lie in a frame of ``size``;
+    None: the whole frame.
+
+    >>> check_window(None, (160, 60))
+    (0, 0, 160, 60)
+    """
+    width, height = size
+    if window is None:
+        return 0, 0, width, height
+    left, top, w, h = (int(v) for v in window)
+    if w <= 0 or h <= 0 or left < 0 or top < 0 or left + w > width or top + h > height:
+        raise ValueError(f"window (left, top, width, height) = {tuple(window)} does not lie in the {width}×{height} frame")
+    return left, top, w, h
+
+
+# A polygon whose every vertex lies this far (px) beyond a window's edge cannot reach the window
+# (the rasteriser rounds vertices to 1/16 px; its spans to the nearest pixel).
+_CULL_SLACK = 4.0
 
 
 def _draw_polygons(
@@ -374,11 +449,18 @@ def _draw_polygons(
     r_wc: np.ndarray,
     centre: np.ndarray,
     k: np.ndarray,
+    size: tuple[int, int],
+    window: tuple[int, int, int, int],
     image: np.ndarray,
     inv_depth: np.ndarray,
 ) -> None:
-    """Cull, clip, band and draw the candidate polygons ``cand`` front to back."""
-    height, width = image.shape
+    """Cull, clip, band and draw the candidate polygons ``cand`` front to back.
+
+    ``image`` and ``inv_depth`` are the ``window`` of a frame of ``size``. Everything up to the
+    drawing loop is the full frame's, whatever the window; the window only skips polygons.
+    """
+    width, height = size
+    left, top, win_w, win_h = window
     fx, cx, fy, cy = k[0, 0], k[0, 2], k[1, 1], k[1, 2]
     cam = (world.vertices[cand] - centre) @ r_wc  # (n, 4, 3): R_cw (X - c)
     x, y, z = cam[..., 0], cam[..., 1], cam[..., 2]
@@ -398,6 +480,17 @@ def _draw_polygons(
     cam, plane, side, cand = cam[keep], plane[keep], side[keep], cand[keep]
     zmin_all = np.maximum(cam[..., 2].min(axis=1), NEAR)
     order = np.argsort(zmin_all, kind="stable")
+    if window != (0, 0, width, height):
+        # Polygons wholly beyond an edge of the window (by a margin) draw nothing in it.
+        x, y, z = cam[..., 0], cam[..., 1], cam[..., 2]
+        s = _CULL_SLACK
+        away = (
+            np.all(fx * x + (cx - (left - s)) * z < 0, axis=1)
+            | np.all(fx * x + (cx - (left + win_w + s)) * z > 0, axis=1)
+            | np.all(fy * y + (cy - (top - s)) * z < 0, axis=1)
+            | np.all(fy * y + (cy - (top + win_h + s)) * z > 0, axis=1)
+        )
+        order = order[~away[order]]
 
     r_cw = r_wc.T
     t_cw = -r_cw @ centre
@@ -413,8 +506,10 @@ def _draw_polygons(
     centre_cam = cam.mean(axis=1)
     cos_view = np.abs(np.einsum("pi,pi->p", n_cam, centre_cam)) / np.maximum(np.linalg.norm(centre_cam, axis=1), 1e-9)
     cos_view = np.maximum(cos_view, 1e-3)
-    us = np.arange(width, dtype=np.float32)
-    vs = np.arange(height, dtype=np.float32)
+    # Frame coordinates of the window's columns and rows (every per-pixel value is computed from these).
+    us = np.arange(left, left + win_w, dtype=np.float32)
+    vs = np.arange(top, top + win_h, dtype=np.float32)
+    us64, vs64 = us.astype(np.float64), vs.astype(np.float64)
     f_mean = 0.5 * (fx + fy)
 
     for i in order:
@@ -430,14 +525,20 @@ def _draw_polygons(
         # The continuous mip level is log2(z / unit); texel footprint = z / f · |cos θ|^-a.
         unit = mat.texel * f_mean * cos_view[i] ** MIP_ANISOTROPY * 2.0**-MIP_BIAS
         cu, cv, cw = (float(c) for c in coef[i])
+        shift = None  # _texel_shift, once the polygon shows
         for piece, n in _depth_bands(poly, float(zs.min()), float(zs.max()), unit, len(mat.levels) - 1):
             projected = _project_box(piece, k, width, height)
             if projected is None:
                 continue
-            uv, (u0, u1, v0, v1) = projected
-            inv_z = (cu * us[u0:u1])[None, :] + (cv * vs[v0:v1] + cw)[:, None]
-            zbuf = inv_depth[v0:v1, u0:u1]
-            test = _mask(uv, u0, v0, inv_z.shape) & (inv_z > zbuf)
+            uv, box = projected
+            cut = _window_box(box, window)
+            if cut is None:
+                continue
+            u0, u1, v0, v1 = cut
+            lu0, lu1, lv0, lv1 = u0 - left, u1 - left, v0 - top, v1 - top
+            inv_z = (cu * us[lu0:lu1])[None, :] + (cv * vs[lv0:lv1] + cw)[:, None]
+            zbuf = inv_depth[lv0:lv1, lu0:lu1]
+            test = _mask(uv, box, cut) & (inv_z > zbuf)
             rows = np.flatnonzero(test.any(axis=1))
             if rows.size == 0:
                 continue
@@ -445,33 +546,55 @@ def _draw_polygons(
             cols = np.flatnonzero(test.any(axis=0))
             r0, r1, c0, c1 = int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1
             test, inv_z, zbuf = test[r0:r1, c0:c1], inv_z[r0:r1, c0:c1], zbuf[r0:r1, c0:c1]
-            texels = _sample(mat, n, tex_from_img[i] @ _translate(u0 + c0, v0 + r0), inv_z, unit)
+            if shift is None:
+                shift = _texel_shift(mat, tex_from_img[i], k @ poly[0])
+            texels = _sample(mat, n, tex_from_img[i], shift, us64[lu0 + c0 : lu0 + c1], vs64[lv0 + r0 : lv0 + r1], inv_z, unit)
             if alpha != 1.0 or beta != 0.0:
                 texels = cv2.convertScaleAbs(texels, alpha=float(alpha), beta=float(beta))
-            np.copyto(image[v0 + r0 : v0 + r1, u0 + c0 : u0 + c1], texels, where=test)
+            np.copyto(image[lv0 + r0 : lv0 + r1, lu0 + c0 : lu0 + c1], texels, where=test)
             np.copyto(zbuf, inv_z, where=test)
 
 
-def _sample(mat: Material, n: int, tex_from_box: np.ndarray, inv_z: np.ndarray, unit: float) -> np.ndarray:
+def _texel_shift(mat: Material, tex_from_img: np.ndarray, anchor: np.ndarray) -> np.ndarray:
+    """Whole texture periods (s, t) to take off a polygon's texel coordinates.
+
+    The texture tiles, so moving the texel of the homogeneous pixel ``anchor`` (a point of the
+    polygon) near the origin changes nothing but precision: the float32 remap tables keep it
+    however far the polygon lies from the world's origin.
+    """
+    st = tex_from_img @ anchor
+    return np.floor(st[:2] / st[2] / (mat.levels[0].shape[0] * mat.texel))
+
+
+def _level_homography(mat: Material, level: int, tex_from_img: np.ndarray, shift: np.ndarray) -> np.ndarray:
+    """The homography from frame pixels to the texels of mip ``level``, less ``shift`` periods."""
+    n_level = mat.levels[level].shape[0]
+    scale = 1.0 / (mat.texel * 2.0**level)
+    h = tex_from_img * np.array([[scale], [scale], [1.0]])
+    h[:2] -= (shift * n_level)[:, None] * h[2]
+    return h
+
+
+def _sample(mat: Material, n: int, tex_from_img: np.ndarray, shift: np.ndarray, us: np.ndarray, vs: np.ndarray, inv_z: np.ndarray, unit: float) -> np.ndarray:
     """Texture values on a pixel box, blended between mip levels n and n + 1 by depth (trilinear).
 
     Args:
       mat: the material.
       n: the piece's lower mip level (its continuous level lies in [n, n + 1]).
-      tex_from_box: (3, 3) homography from box pixels to texture metres.
+      tex_from_img: (3, 3) homography from frame pixels to texture metres.
+      shift: :func:`_texel_shift` of the polygon.
+      us, vs: float64 frame coordinates of the box's columns and rows.
       inv_z: (bh, bw) inverse depth on the box.
       unit: depth (m) at which the continuous level is 0.
 
     Returns:
       (bh, bw) uint8.
     """
-    size = inv_z.shape[::-1]
     top = len(mat.levels) - 1
 
     def warp(level: int) -> np.ndarray:
-        scale = 1.0 / (mat.texel * 2.0**level)
-        h = np.diag([scale, scale, 1.0]) @ tex_from_box
-        return cv2.warpPerspective(mat.levels[level], h, size, flags=_WARP_FLAGS, borderMode=cv2.BORDER_WRAP)
+        mx, my = _texel_maps(_level_homography(mat, level, tex_from_img, shift), us, vs)
+        return cv2.remap(mat.levels[level], mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
 
     if n < 0 or n >= top:
         return warp(min(max(n, 0), top))
