@@ -234,6 +234,7 @@ def _sweep(args: argparse.Namespace) -> None:
 def _predict(args: argparse.Namespace) -> None:
     from vocal_jax.data import footage, kitti
     from vocal_jax.predict import KITTI_TEST_SEQUENCES, load_run, predict_footage, write_submission
+    from vocal_jax.workers import WorkerPool
     from vocal_jax.workdir import check_output_dir
 
     if args.sequences and not args.data:
@@ -252,9 +253,10 @@ def _predict(args: argparse.Namespace) -> None:
         footages = [footage.video_footage(args.video, every=args.every, fps=args.fps)]
     check_output_dir(args.out, inputs=[args.data] if args.data else [])  # never over a data root's poses/ or sequences/
     run = load_run(args.run_dir, step=args.step)
-    for source in footages:
-        done = predict_footage(run, source, args.out, workers=args.workers, resize=args.resize, progress=not args.no_progress)
-        print(f"{done['name']}: {done['frames']} poses, {done['length_m']:.1f} m → {args.out / (done['name'] + '.txt')} (.tum, _motion.csv, _trajectory.png)")
+    with WorkerPool(args.workers) as pool:  # one pool for every sequence of the command
+        for source in footages:
+            done = predict_footage(run, source, args.out, workers=pool, resize=args.resize, progress=not args.no_progress)
+            print(f"{done['name']}: {done['frames']} poses, {done['length_m']:.1f} m → {args.out / (done['name'] + '.txt')} (.tum, _motion.csv, _trajectory.png)")
     if args.submission:
         names = [f.name for f in footages if f.name in KITTI_TEST_SEQUENCES]
         missing = [n for n in KITTI_TEST_SEQUENCES if n not in names]
@@ -334,7 +336,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fps", type=float, default=None, help="frame rate for the TUM timestamps (default: times.txt, the video's own, else 10)")
     p.add_argument("--resize", type=_size, default=None, metavar="WxH", help="resize frames to WxH before the flow (e.g. to the training size)")
     p.add_argument("--submission", action="store_true", help="also write OUT/submission.zip for the KITTI odometry server (11.txt … 21.txt)")
-    p.add_argument("--workers", type=int, default=max(1, (os.cpu_count() or 2) - 1), help="flow worker processes (default: cores − 1)")
+    p.add_argument("--workers", type=int, default=max(2, (os.cpu_count() or 2) - 1),
+                   help="flow worker processes (default: cores − 1, at least 2, so the flow of the next batch is computed while the model runs)")
 
     p = command("sweep", _sweep, "the data-scale study (nested fractions of the training pairs) or the variety study (distinct worlds)", parents=[configured])
     p.add_argument("--fractions", nargs="+", type=float, default=None, help="e.g. 0.2 0.4 0.6 0.8 1.0")

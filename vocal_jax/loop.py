@@ -24,12 +24,12 @@ from jax.sharding import Mesh
 from vocal_jax import DOF_NAMES, lowering, metrics
 from vocal_jax.config import ConfigError, check_devices, flow_window, parse_size, synthetic_worlds, to_json, validate
 from vocal_jax.data import cache, kitti, pipeline
-from vocal_jax.flow import FlowWindow
+from vocal_jax.flow import FarnebackParams, FlowWindow
 from vocal_jax.inference import Predict, make_predict, predict_rows
 from vocal_jax.parallel import global_batch, make_mesh, sync_processes
 from vocal_jax.progress import bar as progress_bar
 from vocal_jax.state import build_model, create_train_state
-from vocal_jax.synth.dataset import RenderOptions, ensure_rendered
+from vocal_jax.synth.dataset import RenderOptions, centred_window, ensure_rendered
 from vocal_jax.train import head_losses, make_train_step
 from vocal_jax.workers import WorkerPool
 from vocal_jax.checkpoints import BEST_METRIC, Meta, abstract_like, finish, make_manager, restore_latest_intact, save
@@ -183,9 +183,6 @@ def render_options(config: ml_collections.ConfigDict) -> RenderOptions | None:
     windows: dict[str, tuple[int, int, int, int]] = {}
     spec = flow_window(config)
     if spec.mode in ("crop", "crop_resize") and spec.crop <= min(size):
-        from vocal_jax.flow import FarnebackParams
-        from vocal_jax.synth.dataset import centred_window
-
         width, height = size
         step = 1 << FarnebackParams().levels
         region = spec.region(height, width)
@@ -267,7 +264,8 @@ def _train(config: ml_collections.ConfigDict, workdir: Path, mesh: Mesh, *, rest
         start, state, loader_state, _ = restored
         iterator.set_state(loader_state)
     log = MetricsLog(workdir, enabled=primary, start=start)
-    frame_size = kitti.read_image(kitti.list_images(root / "sequences" / kitti.split_skip(train_names[0])[0] / "image_0")[0]).shape[::-1]
+    # The camera's full frame: rendered training drives may hold only the flow window of it.
+    frame_size = synthetic.size if synthetic is not None else kitti.read_image(kitti.list_images(root / "sequences" / kitti.split_skip(train_names[0])[0] / "image_0")[0]).shape[::-1]
     step_fn = make_train_step(mesh, model, tx, kernels=kernels, temperature=temperature, weight=weight, sigma=sigma)
     predict = make_predict(mesh, model, kernels=kernels)
     fit_idx = pipeline.spread_indices(len(train_reader), fit_pairs)

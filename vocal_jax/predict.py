@@ -45,6 +45,7 @@ from vocal_jax.inference import Predict, make_predict, predict_rows
 from vocal_jax.parallel import make_mesh
 from vocal_jax.progress import bar as progress_bar
 from vocal_jax.state import abstract_train_state, build_model
+from vocal_jax.workers import WorkerPool
 from vocal_jax.checkpoints import Meta, choose_step, make_manager, restore
 
 KITTI_TEST_SEQUENCES = tuple(f"{i:02d}" for i in range(11, 22))
@@ -214,7 +215,7 @@ def predict_footage(
     footage: footage_lib.Footage,
     out: str | os.PathLike,
     *,
-    workers: int = 1,
+    workers: int | WorkerPool = 1,
     resize: tuple[int, int] | None = None,
     progress: bool = True,
 ) -> dict[str, Any]:
@@ -228,7 +229,10 @@ def predict_footage(
     if note:
         print(f"vocal-jax: note: {note}", file=sys.stderr)
     stamps: list[float | None] = []
-    flows = footage_lib.stream_flows(footage, spec=run.window, workers=workers, resize=resize, times=stamps)
+    pool_size = workers.workers if isinstance(workers, WorkerPool) else max(1, workers)
+    # A batch of flow in flight beyond the one the model is running: the workers never wait for it.
+    in_flight = run.batch_size + footage_lib.PAIRS_PER_WORKER * pool_size
+    flows = footage_lib.stream_flows(footage, spec=run.window, workers=workers, resize=resize, times=stamps, in_flight=in_flight)
     flows = progress_bar(flows, total=max(footage.count - 1, 0) or None, desc=f"predict {footage.name}", unit="frame", enabled=progress)
     trajectory = predict_trajectory(run, flow_batches(flows, run.batch_size), keep_features=False)
     if any(s is None for s in stamps):

@@ -174,6 +174,7 @@ def stream_flows(
     workers: int | WorkerPool = 1,
     resize: tuple[int, int] | None = None,
     times: list[float] | None = None,
+    in_flight: int | None = None,
 ) -> Iterator[np.ndarray]:
     """The network window of the flow of every consecutive pair, in order, computed as it is read.
 
@@ -181,8 +182,11 @@ def stream_flows(
       footage: an opened source.
       spec: the window the model was trained on.
       params: the Farneback settings.
-      workers: flow processes (≤ 1: in this process), or a pool to share. At most ``PAIRS_PER_WORKER · workers``
-        pairs are in flight, so memory is bounded whatever the length.
+      workers: flow processes (≤ 1: in this process), or a pool to share.
+      in_flight: at most this many pairs are computed ahead of the consumer (default
+        ``PAIRS_PER_WORKER · workers``), so memory is bounded whatever the length; a consumer
+        that works on batches (the model) asks for a batch more, so the workers compute the
+        next batch while it runs.
       resize: (width, height) to resize every frame to before the flow, or None.
       times: if given, each frame's timestamp (or None) is appended to it as it is read.
 
@@ -203,4 +207,4 @@ def stream_flows(
 
     calls = (partial(pair_flow, prev, nxt, spec, params) for prev, nxt in pairs())
     with contextlib.nullcontext(workers) if isinstance(workers, WorkerPool) else WorkerPool(workers) as pool:
-        yield from pool.ordered(calls, in_flight=PAIRS_PER_WORKER * pool.workers)
+        yield from pool.ordered(calls, in_flight=in_flight or PAIRS_PER_WORKER * pool.workers)

@@ -318,6 +318,14 @@ class RenderOptions:
     drives: str = "random"
     windows: Mapping[str, Window] = dataclasses.field(default_factory=dict)
 
+    def cost(self, name: str) -> float:
+        """A drive's relative rendering cost: its renders (frames × the shutter's instants) ×
+        the share of the full frame it draws; the longest drives are started first."""
+        width, height = self.size
+        window = self.windows.get(name)
+        share = 1.0 if window is None else window[2] * window[3] / (width * height)
+        return self.frames * len(camera.shutter_samples(family(self.worlds.get(name, "street")).camera.shutter)) * share
+
     def record(self, name: str) -> dict:
         """The ``world.json`` a sequence drawn with these options carries (complete)."""
         fam = family(self.worlds.get(name, "street"))
@@ -340,14 +348,15 @@ def ensure_rendered(root: str | Path, names: Sequence[str], options: RenderOptio
 
     These are the project's own sequences in its own cache, so re-rendering them in place is
     intended. Each sequence is seeded on its own, so the frames are the same however many
-    workers draw them.
+    workers draw them. The costliest drives start first (:meth:`RenderOptions.cost`), so no
+    worker is left drawing one long drive alone at the end; progress counts frames.
 
     Returns:
       The names rendered now.
     """
     root = Path(root)
     bases = list(dict.fromkeys(kitti.split_skip(n)[0] for n in names))
-    missing = [n for n in bases if not is_rendered(root, n, options)]
+    missing = sorted((n for n in bases if not is_rendered(root, n, options)), key=options.cost, reverse=True)
     if not missing:
         return missing
     kwargs = dict(frames=options.frames, seed=options.seed, size=options.size, overwrite=True, worlds=dict(options.worlds), drives=options.drives, windows=dict(options.windows))
@@ -355,9 +364,10 @@ def ensure_rendered(root: str | Path, names: Sequence[str], options: RenderOptio
         synthesize(root, missing, progress=progress, **kwargs)
         return missing
     calls = [partial(synthesize, root, [name], progress=False, **kwargs) for name in missing]
-    with contextlib.nullcontext(workers) if isinstance(workers, WorkerPool) else WorkerPool(workers) as pool:
-        for _ in progress_bar(pool.unordered(calls), total=len(calls), desc="synth", unit="seq", enabled=progress):
-            pass
+    with contextlib.nullcontext(workers) if isinstance(workers, WorkerPool) else WorkerPool(workers) as pool, \
+            progress_bar(total=len(calls) * options.frames, desc="synth", unit="frame", enabled=progress) as bar:
+        for _ in pool.unordered(calls):
+            bar.update(options.frames)
     return missing
 
 
