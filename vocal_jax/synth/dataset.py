@@ -282,6 +282,10 @@ class Frames:
         return image, z, moving
 
 
+RENDERER_VERSION = 2
+"""Bumped whenever the renderer's pixels change (2: textures sampled per pixel by cv2.remap, so a window is exact)."""
+
+
 def world_record(family: str, drives: str, *, seed: int, sequence_seed: int, camera: CameraEffects, size: tuple[int, int], frames: int,
                  window: Window | None = None) -> dict:
     """What ``world.json`` records of a rendered sequence: everything its pixels depend on.
@@ -290,8 +294,9 @@ def world_record(family: str, drives: str, *, seed: int, sequence_seed: int, cam
     so a sequence on disk is reused only when every setting that drew it is the one asked for.
     ``size`` is the full frame's; a windowed sequence (:func:`synthesize`'s ``windows``) also
     records its ``window`` [left, top, width, height] (a full-frame one has no such key).
+    ``renderer`` is :data:`RENDERER_VERSION`: frames drawn by another renderer are drawn again.
     """
-    record = {"family": family, "drives": drives, "seed": seed, "sequence_seed": sequence_seed, "camera": dataclasses.asdict(camera), "size": list(size), "frames": frames}
+    record = {"renderer": RENDERER_VERSION, "family": family, "drives": drives, "seed": seed, "sequence_seed": sequence_seed, "camera": dataclasses.asdict(camera), "size": list(size), "frames": frames}
     if window is not None:
         record["window"] = [int(v) for v in window]
     return json.loads(json.dumps(record))  # tuples as lists, as read back
