@@ -153,13 +153,13 @@ def prepare_rates(root: pathlib.Path, sequences: Sequence[str], crop: int, worke
     pairs = sum(len(kitti.open_sequence(root, s)) - 1 for s in sequences)
     new = FlowWindow("crop", crop, crop)
     old = FlowWindow("crop", crop, crop, margin=1 << 16)  # the region is the frame: the full-frame flow
-    cases = [(k, name, spec) for k in workers for name, spec in (("full frame (before)", old), (f"margin {new.margin} (after)", new))]
+    cases = [(k, name, window) for k in workers for name, window in (("full frame (before)", old), (f"margin {new.margin} (after)", new))]
     times: dict[tuple[int, str], list[float]] = {(k, n): [] for k, n, _ in cases}
     for r in range(rounds):
-        for k, name, spec in cases if r % 2 == 0 else cases[::-1]:
+        for k, name, window in cases if r % 2 == 0 else cases[::-1]:
             with tempfile.TemporaryDirectory(prefix="vocal-flow-margin-") as tmp:
                 start = time.perf_counter()
-                status = cache.prepare(root, tmp, sequences, spec=spec, workers=k, progress=False)
+                status = cache.prepare(root, tmp, sequences, window=window, workers=k, progress=False)
                 times[(k, name)].append(time.perf_counter() - start)
             assert set(status.values()) == {"computed"}, status
     rows = []

@@ -79,7 +79,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     config_lib.resolve_paths(config)
     root, cache_dir = pathlib.Path(config.data.root).expanduser(), pathlib.Path(config.data.cache).expanduser()
     names = tuple(config.data.train_sequences)
-    loop.prepare_data(root, cache_dir, names, synthetic=loop.render_options(config), spec=config_lib.flow_window(config),
+    loop.prepare_data(root, cache_dir, names, synthetic=loop.render_options(config), window=config_lib.flow_window(config),
                       workers=config.data.prepare_workers, progress=True)
     batch_size = int(config.train.batch_size)
     dataset = pipeline.train_dataset(pipeline.PairReader(str(cache_dir), names), batch_size=batch_size, seed=0)

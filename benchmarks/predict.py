@@ -165,7 +165,7 @@ def measure_round(p: Prepared, rec: harness.Rounds, out: pathlib.Path, *, flow_w
     rec.time(f"{name}/decode_png", lambda: sum(1 for _ in p.footage.frames()))
     rec.time(f"{name}/decode_video", lambda: sum(1 for _ in p.video.frames()))
     for k in sorted({*flow_workers, p.workers}):
-        flows = rec.time(f"{name}/flow_w{k}", lambda: list(footage_lib.stream_flows(p.footage, spec=base.window, workers=k)))
+        flows = rec.time(f"{name}/flow_w{k}", lambda: list(footage_lib.stream_flows(p.footage, window=base.window, workers=k)))
     if not p.batches:
         batches = list(flow_batches(flows, base.batch_size))
         p.batches = batches[: p.setting.model_batches] if p.setting.model_batches else batches

@@ -37,18 +37,18 @@ PACKAGES = ("numpy", "opencv-python-headless")
 TARGET = 0.9
 
 
-def time_prepare(root: pathlib.Path, sequences: Sequence[str], *, workers: int, chunk: int, spec: FlowWindow) -> float:
+def time_prepare(root: pathlib.Path, sequences: Sequence[str], *, workers: int, chunk: int, window: FlowWindow) -> float:
     """Seconds of one from-scratch ``cache.prepare`` of ``sequences`` with ``workers`` workers."""
     with tempfile.TemporaryDirectory(prefix="vocal-prepare-") as tmp:
         start = time.perf_counter()
-        status = cache.prepare(root, tmp, sequences, spec=spec, workers=workers, chunk=chunk, progress=False)
+        status = cache.prepare(root, tmp, sequences, window=window, workers=workers, chunk=chunk, progress=False)
         seconds = time.perf_counter() - start
     assert set(status.values()) == {"computed"}, status
     return seconds
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
-    spec = FlowWindow(args.flow_mode, args.crop, args.input_size)
+    window = FlowWindow(args.flow_mode, args.crop, args.input_size)
     with tempfile.TemporaryDirectory(prefix="vocal-frames-") as tmp:
         root = args.data
         if root is None:
@@ -62,7 +62,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         times: dict[int, list[float]] = {k: [] for k in workers}
         for _ in range(args.repeats):
             for k in workers:
-                times[k].append(time_prepare(root, args.sequences, workers=k, chunk=args.chunk, spec=spec))
+                times[k].append(time_prepare(root, args.sequences, workers=k, chunk=args.chunk, window=window))
     results: dict[str, Any] = {}
     base = None
     for k in workers:
@@ -74,7 +74,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     table = harness.format_table(rows, [("k", "workers", "d"), ("rate", "pairs/s", ".2f"), ("eff", "efficiency", ".2f"), ("s", "seconds", ".1f")])
     return {
         "config": {"sequences": list(args.sequences), "frames": args.frames, "size": args.size, "chunk": args.chunk,
-                   "window": [spec.mode, spec.crop, spec.size], "repeats": args.repeats, "data": str(args.data) if args.data else None,
+                   "window": [window.mode, window.crop, window.size], "repeats": args.repeats, "data": str(args.data) if args.data else None,
                    "target_efficiency": TARGET},
         "workers": results, "table": table,
     }

@@ -78,8 +78,8 @@ def run(args) -> dict[str, Any]:
         os.sched_setaffinity(0, {args.cpu})
     cv2.setNumThreads(1)
     width, height = args.size
-    spec = FlowWindow()
-    window = dataset.centred_window(args.size, spec.crop, spec.region(height, width), 1 << FarnebackParams().levels)
+    window = FlowWindow()
+    window = dataset.centred_window(args.size, window.crop, window.region(height, width), 1 << FarnebackParams().levels)
     if window is None:
         raise SystemExit(f"no window smaller than the {width}×{height} frame holds the flow region")
     out: dict[str, Any] = {"size": list(args.size), "window": list(window), "pixel_ratio": width * height / (window[2] * window[3]),

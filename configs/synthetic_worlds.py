@@ -15,15 +15,9 @@ Run::
     # the variety study: 1, 2, 3 or 6 distinct training worlds at the pairs of one drive
     vocal-jax sweep --config synthetic_worlds --variety 1 2 3 6 --out runs/variety_sweep
 
-Expected on our 2-core CPU: rendering and flow of the 13 drives about 20 minutes on first use,
-training about 16 minutes, eval about 3 minutes; t_rel about 5 % and r_rel about 2.5 deg/100 m
-over the six test drives, the out-of-family drift no worse than the in-family drift.
-Seen (2026-12-15, benchmarks/RESULTS.md "Synthetic worlds"): ``vocal-jax train`` 2,085 s in all
-(render + flow 1,112 s, 3,000 steps ~970 s), best validation at step 2,750; ``vocal-jax eval``
-197 s: all six 5.03 % / 2.42 deg/100 m; in-family (07 street, 08 downtown, 09 suburb) 6.37 /
-2.97, out-of-family (10 parking, 11 countryside, 12 parking) 3.63 / 1.85 (0.57×); classical VO
-with the ground-truth scale 8.74 / 4.70 (it fails on 08, 25.4 %, and 11, 12.9 %), constant mean
-motion 60.5 / 28.8; Spearman r_s z 0.86–0.99, pitch 0.97–0.996.
+Expected on a 2-core CPU: t_rel about 5 % and r_rel about 2.5 deg/100 m over the six test
+drives, the out-of-family drift no worse than the in-family drift; each measured run, with its
+times, machine and commit, is in benchmarks/RESULTS.md ("Synthetic worlds").
 
 ``--config synthetic_worlds:runlocal``: a seconds-long smoke variant.
 """

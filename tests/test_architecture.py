@@ -177,3 +177,14 @@ def test_no_spec_references_are_left():
         if "SPEC §" in line
     ]
     assert not hits, f"'SPEC §' (cite docs/conventions.md instead) in: {hits}"
+
+
+def test_every_test_the_docs_cite_exists():
+    """docs/, the README and RESULTS.md cite tests as tests/test_X.py::name: each must exist."""
+    missing = []
+    for doc in ("docs/conventions.md", "docs/architecture.md", "README.md", "benchmarks/RESULTS.md"):
+        for module, name in re.findall(r"tests/(test_\w+)\.py::(\w+)", (REPO / doc).read_text()):
+            path = REPO / "tests" / f"{module}.py"
+            if not path.is_file() or not re.search(rf"^def {name}\(", path.read_text(), re.M):
+                missing.append(f"{doc}: tests/{module}.py::{name}")
+    assert not missing, f"cited tests that do not exist: {missing}"

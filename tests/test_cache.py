@@ -21,7 +21,7 @@ SMALL = FlowWindow("crop_resize", crop=96, size=32)
 
 def test_prepare_and_load(toy_root, tmp_path):
     out = tmp_path / "cache"
-    assert cache.prepare(toy_root, out, ["00", "01"], spec=SMALL, chunk=3, progress=False) == {"00": "computed", "01": "computed"}
+    assert cache.prepare(toy_root, out, ["00", "01"], window=SMALL, chunk=3, progress=False) == {"00": "computed", "01": "computed"}
     flows, labels = cache.load_sequence(out, "00")
     seq = kitti.open_sequence(toy_root, "00")
     assert flows.shape == (8, 32, 32, 2) and flows.dtype == np.float16 and isinstance(flows, np.memmap)
@@ -35,23 +35,23 @@ def test_prepare_and_load(toy_root, tmp_path):
 
 def test_reuse_and_invalidation(toy_root, tmp_path):
     out = tmp_path / "cache"
-    cache.prepare(toy_root, out, ["00"], spec=SMALL, progress=False)
+    cache.prepare(toy_root, out, ["00"], window=SMALL, progress=False)
     stamp = (out / "00" / "flows.npy").stat().st_mtime_ns
-    assert cache.prepare(toy_root, out, ["00"], spec=SMALL, progress=False) == {"00": "cached"}
+    assert cache.prepare(toy_root, out, ["00"], window=SMALL, progress=False) == {"00": "cached"}
     assert (out / "00" / "flows.npy").stat().st_mtime_ns == stamp
     # A changed parameter recomputes.
-    assert cache.prepare(toy_root, out, ["00"], spec=FlowWindow("crop_resize", crop=96, size=24), progress=False) == {"00": "computed"}
+    assert cache.prepare(toy_root, out, ["00"], window=FlowWindow("crop_resize", crop=96, size=24), progress=False) == {"00": "computed"}
     assert cache.load_sequence(out, "00")[0].shape[1] == 24
     # A changed source file recomputes.
     img = toy_root / "sequences" / "00" / "image_0" / "000003.png"
     kitti.write_image(img, 255 - kitti.read_image(img))
-    assert cache.prepare(toy_root, out, ["00"], spec=FlowWindow("crop_resize", crop=96, size=24), progress=False) == {"00": "computed"}
+    assert cache.prepare(toy_root, out, ["00"], window=FlowWindow("crop_resize", crop=96, size=24), progress=False) == {"00": "computed"}
     # A changed pose file too.
     poses_path = toy_root / "poses" / "00.txt"
     poses = kitti.read_poses(poses_path)
     poses[3:, 0, 3] += 1.0
     kitti.write_poses(poses_path, poses)
-    assert cache.prepare(toy_root, out, ["00"], spec=FlowWindow("crop_resize", crop=96, size=24), progress=False) == {"00": "computed"}
+    assert cache.prepare(toy_root, out, ["00"], window=FlowWindow("crop_resize", crop=96, size=24), progress=False) == {"00": "computed"}
     np.testing.assert_allclose(cache.load_sequence(out, "00")[1], geometry.relative_6dof(kitti.read_poses(poses_path)))
 
 
@@ -60,12 +60,12 @@ def test_another_margin_or_an_older_cache_is_recomputed(toy_root, tmp_path, caps
     another margin, or by a version that computed the flow on the whole frame, is computed again."""
     out = tmp_path / "cache"
     wide = FlowWindow("crop_resize", crop=96, size=32, margin=4)
-    cache.prepare(toy_root, out, ["00"], spec=wide, progress=False)
+    cache.prepare(toy_root, out, ["00"], window=wide, progress=False)
     assert json.loads((out / "00" / "manifest.json").read_text())["window"]["margin"] == 4
-    assert cache.prepare(toy_root, out, ["00"], spec=SMALL, progress=False) == {"00": "computed"}
+    assert cache.prepare(toy_root, out, ["00"], window=SMALL, progress=False) == {"00": "computed"}
     assert "flow on the crop + 4 px); computing" in capsys.readouterr().err
     assert json.loads((out / "00" / "manifest.json").read_text())["window"] == {"mode": "crop_resize", "crop": 96, "size": 32, "margin": FLOW_MARGIN}
-    assert cache.prepare(toy_root, out, ["00"], spec=SMALL, progress=False) == {"00": "cached"}
+    assert cache.prepare(toy_root, out, ["00"], window=SMALL, progress=False) == {"00": "cached"}
     # A version-2 manifest (full-frame flow, no margin) is not read as this one.
     path = out / "00" / "manifest.json"
     old = json.loads(path.read_text())
@@ -74,7 +74,7 @@ def test_another_margin_or_an_older_cache_is_recomputed(toy_root, tmp_path, caps
     path.write_text(json.dumps(old, sort_keys=True))
     with pytest.raises(cache.CacheError, match="flow cache of format 2"):
         cache.load_sequence(out, "00")
-    assert cache.prepare(toy_root, out, ["00"], spec=SMALL, progress=False) == {"00": "computed"}
+    assert cache.prepare(toy_root, out, ["00"], window=SMALL, progress=False) == {"00": "computed"}
     assert "centre 96×96 crop resized to 32×32, flow on the whole frame); computing" in capsys.readouterr().err
     assert cache.read_manifest(out, "00")["version"] == cache.CACHE_VERSION
 
@@ -89,7 +89,7 @@ def slow(*a):
     time.sleep(0.3)
     return n
 cache._compute_chunk = slow
-cache.prepare(sys.argv[1], sys.argv[2], ["00", "01"], spec=FlowWindow("crop_resize", crop=96, size=32), chunk=2, progress=False)
+cache.prepare(sys.argv[1], sys.argv[2], ["00", "01"], window=FlowWindow("crop_resize", crop=96, size=32), chunk=2, progress=False)
 """
 
 
@@ -111,24 +111,24 @@ def test_resume_after_kill_9(toy_root, tmp_path, monkeypatch):
     computed = []
     real = cache._compute_chunk
 
-    def recording(images, spec, params, out_path):
+    def recording(images, window, params, out_path):
         computed.append(Path(out_path).name)
-        return real(images, spec, params, out_path)
+        return real(images, window, params, out_path)
 
     monkeypatch.setattr(cache, "_compute_chunk", recording)
-    cache.prepare(toy_root, out, ["00", "01"], spec=SMALL, chunk=2, progress=False)
+    cache.prepare(toy_root, out, ["00", "01"], window=SMALL, chunk=2, progress=False)
     assert not set(finished) & set(computed[: len(finished)]), "finished chunks were recomputed"
     assert len(computed) == (4 - len(finished)) + 6  # 8 pairs of 00 in 4 chunks; 12 pairs of 01 in 6
     fresh = tmp_path / "fresh"
     monkeypatch.setattr(cache, "_compute_chunk", real)
-    cache.prepare(toy_root, fresh, ["00", "01"], spec=SMALL, chunk=2, progress=False)
+    cache.prepare(toy_root, fresh, ["00", "01"], window=SMALL, chunk=2, progress=False)
     for name in ("00", "01"):
         np.testing.assert_array_equal(cache.load_sequence(out, name)[0], cache.load_sequence(fresh, name)[0])
 
 
 def test_two_workers_equal_one(toy_root, tmp_path):
-    cache.prepare(toy_root, tmp_path / "a", ["00", "01"], spec=SMALL, chunk=3, workers=1, progress=False)
-    cache.prepare(toy_root, tmp_path / "b", ["00", "01"], spec=SMALL, chunk=3, workers=2, progress=False)
+    cache.prepare(toy_root, tmp_path / "a", ["00", "01"], window=SMALL, chunk=3, workers=1, progress=False)
+    cache.prepare(toy_root, tmp_path / "b", ["00", "01"], window=SMALL, chunk=3, workers=2, progress=False)
     for name in ("00", "01"):
         np.testing.assert_array_equal(cache.load_sequence(tmp_path / "a", name)[0], cache.load_sequence(tmp_path / "b", name)[0])
 
@@ -138,21 +138,21 @@ def test_corrupt_frame_is_named(toy_root, tmp_path, workers):
     bad = toy_root / "sequences" / "01" / "image_0" / "000007.png"
     bad.write_bytes(bad.read_bytes()[:100])
     with pytest.raises(kitti.KittiFormatError, match=r"01/image_0/000007\.png: truncated PNG"):
-        cache.prepare(toy_root, tmp_path / "c", ["00", "01"], spec=SMALL, workers=workers, progress=False)
+        cache.prepare(toy_root, tmp_path / "c", ["00", "01"], window=SMALL, workers=workers, progress=False)
 
 
 def test_validation_happens_before_work(toy_root, tmp_path):
     (toy_root / "poses" / "01.txt").write_text("1 0 0\n")
     with pytest.raises(kitti.KittiFormatError, match=r"01\.txt:1: expected 12 numbers"):
-        cache.prepare(toy_root, tmp_path / "c", ["00", "01"], spec=SMALL, progress=False)
+        cache.prepare(toy_root, tmp_path / "c", ["00", "01"], window=SMALL, progress=False)
     assert not (tmp_path / "c").exists()
 
 
 def test_a_cache_of_another_window_is_named_before_it_is_recomputed(toy_root, tmp_path, capsys):
     out = tmp_path / "cache"
-    cache.prepare(toy_root, out, ["00"], spec=FlowWindow("crop", crop=96, size=96), progress=False)
+    cache.prepare(toy_root, out, ["00"], window=FlowWindow("crop", crop=96, size=96), progress=False)
     assert "note" not in capsys.readouterr().err
-    status = cache.prepare(toy_root, out, ["00"], spec=FlowWindow("crop_resize", crop=96, size=32), progress=False)
+    status = cache.prepare(toy_root, out, ["00"], window=FlowWindow("crop_resize", crop=96, size=32), progress=False)
     err = capsys.readouterr().err
     assert status == {"00": "computed"}
     m = FLOW_MARGIN
@@ -165,7 +165,7 @@ def test_a_frame_skip_is_the_same_drive_k_times_as_fast(toy_root, tmp_path):
     over two frames, the composition of the two one-frame motions, and its flow is the flow
     between frames 2i and 2i + 2."""
     out = tmp_path / "cache"
-    assert cache.prepare(toy_root, out, ["00", "00@2"], spec=SMALL, chunk=3, progress=False) == {"00": "computed", "00@2": "computed"}
+    assert cache.prepare(toy_root, out, ["00", "00@2"], window=SMALL, chunk=3, progress=False) == {"00": "computed", "00@2": "computed"}
     seq = kitti.open_sequence(toy_root, "00")
     flows, labels = cache.load_sequence(out, "00@2")
     assert flows.shape == (4, 32, 32, 2)  # frames 0, 2, 4, 6, 8
@@ -189,13 +189,13 @@ def test_a_truncated_flow_file_is_named_and_computed_again(toy_root, tmp_path):
     is greater than file size). Now the manifest records the arrays' sizes: loading says
     CacheError naming the file, and prepare computes the damaged sequence again."""
     out = tmp_path / "cache"
-    cache.prepare(toy_root, out, ["00", "01"], spec=SMALL, progress=False)
+    cache.prepare(toy_root, out, ["00", "01"], window=SMALL, progress=False)
     good = np.array(cache.load_sequence(out, "00")[0])
     flows = out / "00" / "flows.npy"
     flows.write_bytes(flows.read_bytes()[:-1000])
     with pytest.raises(cache.CacheError, match=r"00/flows\.npy has \d+ bytes, the manifest records \d+"):
         cache.load_sequence(out, "00")
-    assert cache.prepare(toy_root, out, ["00", "01"], spec=SMALL, progress=False) == {"00": "computed", "01": "cached"}
+    assert cache.prepare(toy_root, out, ["00", "01"], window=SMALL, progress=False) == {"00": "computed", "01": "cached"}
     np.testing.assert_array_equal(cache.load_sequence(out, "00")[0], good)
 
 

@@ -60,11 +60,11 @@ def test_prepare_with_a_config_writes_the_window_that_config_trains_on(tmp_path,
     assert cli.main(argv) == 0
     cfg = config_lib.load_config("synthetic:runlocal")
     config_lib.apply_overrides(cfg, sets)
-    spec = config_lib.flow_window(cfg)
-    assert (spec.mode, spec.crop, spec.size) == ("crop_resize", 96, 32)
+    window = config_lib.flow_window(cfg)
+    assert (window.mode, window.crop, window.size) == ("crop_resize", 96, 32)
     for name in ("00", "01"):
         manifest = json.loads((tmp_path / "c" / name / "manifest.json").read_text())
-        assert FlowWindow(**manifest["window"]) == spec
+        assert FlowWindow(**manifest["window"]) == window
     assert cli.main(argv) == 0 and "00: cached" in capsys.readouterr().out
     assert cli.main(["prepare", "--config", "synthetic:runlocal", "--mode", "crop"]) == 2
     assert "come from the config" in capsys.readouterr().err

@@ -186,9 +186,9 @@ def test_synth_refuses_to_replace_a_sequence_but_the_cache_redraws_an_incomplete
     [((1241, 376), 224, 32), ((400, 160), 96, 32), ((400, 160), 96, 5), ((401, 161), 97, 13), ((400, 160), 150, 32), ((120, 100), 96, 32), ((400, 160), 96, 400)],
 )
 def test_the_training_window_holds_the_flow_region_and_shares_the_frames_centre_crop(size, crop, margin) -> None:
-    spec = FlowWindow("crop", crop, crop, margin)
+    flow_window = FlowWindow("crop", crop, crop, margin)
     width, height = size
-    region = spec.region(height, width)
+    region = flow_window.region(height, width)
     window = dataset.centred_window(size, crop, region, 1 << FarnebackParams().levels)
     if window is None:  # no window smaller than the frame works: the full frame
         assert margin >= max(size) or crop + 2 * margin >= min(size)
@@ -197,14 +197,14 @@ def test_the_training_window_holds_the_flow_region_and_shares_the_frames_centre_
     assert 0 <= left and 0 <= top and left + w <= width and top + h <= height
     # Its centre crop is the frame's, and the flow runs on the same pixels of it.
     assert (left + (w - crop) // 2, top + (h - crop) // 2) == ((width - crop) // 2, (height - crop) // 2)
-    r = spec.region(h, w)
+    r = flow_window.region(h, w)
     assert (r[0] + top, r[1] + top, r[2] + left, r[3] + left) == region
 
 
 def test_a_windowed_sequence_is_the_full_sequences_window_with_its_calibration_and_flow(tmp_path: Path) -> None:
     size, crop = (400, 160), 96
-    spec = FlowWindow("crop", crop, crop, 32)
-    window = dataset.centred_window(size, crop, spec.region(size[1], size[0]), 8)
+    flow_window = FlowWindow("crop", crop, crop, 32)
+    window = dataset.centred_window(size, crop, flow_window.region(size[1], size[0]), 8)
     left, top, w, h = window
     common = dict(frames=3, seed=1, size=size, depth=True, progress=False, worlds="downtown")
     dataset.synthesize(tmp_path / "full", ["00"], **common)
@@ -222,7 +222,7 @@ def test_a_windowed_sequence_is_the_full_sequences_window_with_its_calibration_a
         np.testing.assert_array_equal(np.load(tmp_path / "win" / "sequences" / "00" / "depth" / f"{i:06d}.npy"), depth[top : top + h, left : left + w])
     # The flow window the cache stores (pair_flow on the region) is the same from both.
     for i in range(len(a) - 1):
-        np.testing.assert_array_equal(pair_flow(b[i], b[i + 1], spec), pair_flow(a[i], a[i + 1], spec))
+        np.testing.assert_array_equal(pair_flow(b[i], b[i + 1], flow_window), pair_flow(a[i], a[i + 1], flow_window))
 
 
 def test_a_sequence_rendered_with_another_window_is_drawn_again(tmp_path: Path) -> None:

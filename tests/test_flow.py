@@ -30,8 +30,8 @@ def test_non_default_farneback_params_reach_opencv():
         got = flow.farneback(a, b, params)
         np.testing.assert_array_equal(got, direct, err_msg=str(change))
         assert not np.array_equal(got, default), f"{change} changes the flow"
-        spec = flow.FlowWindow("crop_resize", crop=96, size=32)
-        np.testing.assert_array_equal(flow.pair_flow(a, b, spec, params), flow.window(direct, spec), err_msg=str(change))
+        window = flow.FlowWindow("crop_resize", crop=96, size=32)
+        np.testing.assert_array_equal(flow.pair_flow(a, b, window, params), flow.cut_window(direct, window), err_msg=str(change))
 
 
 def test_farneback_recovers_a_known_shift():
@@ -64,10 +64,10 @@ def test_resize_scales_the_vectors():
 
 def test_window_modes():
     field = np.random.default_rng(1).normal(size=(300, 400, 2)).astype(np.float32)
-    assert flow.window(field, flow.FlowWindow()).shape == (224, 224, 2)
-    np.testing.assert_array_equal(flow.window(field, flow.FlowWindow()), flow.center_crop(field))
-    assert flow.window(field, flow.FlowWindow("resize", size=64)).shape == (64, 64, 2)
-    small = flow.window(field, flow.FlowWindow("crop_resize", crop=128, size=64))
+    assert flow.cut_window(field, flow.FlowWindow()).shape == (224, 224, 2)
+    np.testing.assert_array_equal(flow.cut_window(field, flow.FlowWindow()), flow.center_crop(field))
+    assert flow.cut_window(field, flow.FlowWindow("resize", size=64)).shape == (64, 64, 2)
+    small = flow.cut_window(field, flow.FlowWindow("crop_resize", crop=128, size=64))
     np.testing.assert_allclose(small, flow.resize_flow(np.ascontiguousarray(flow.center_crop(field, 128)), 64, 64))
     with pytest.raises(ValueError, match="must equal the crop"):
         flow.FlowWindow("crop", crop=224, size=64)
@@ -116,15 +116,15 @@ def test_mirrored_flow_is_the_flow_of_the_mirrored_motion():
 def test_flow_region_holds_the_centre_window(height, width, crop, margin):
     """docs/conventions.md §3: the region is the centre window grown by the margin, its edges
     moved outwards to multiples of 2^levels = 8 px of the frame, clipped to the frame."""
-    spec = flow.FlowWindow("crop", crop, crop, margin=margin)
-    top, bottom, left, right = spec.region(height, width)
+    window = flow.FlowWindow("crop", crop, crop, margin=margin)
+    top, bottom, left, right = window.region(height, width)
     t, lft = (height - crop) // 2, (width - crop) // 2
     assert top <= max(0, t - margin) and left <= max(0, lft - margin)
     assert bottom >= min(height, t + crop + margin) and right >= min(width, lft + crop + margin)
     assert top % 8 == 0 and left % 8 == 0 and (bottom % 8 == 0 or bottom == height) and (right % 8 == 0 or right == width)
     assert top > max(0, t - margin) - 8 and left > max(0, lft - margin) - 8 and bottom < t + crop + margin + 8 and right < lft + crop + margin + 8
     assert flow.FlowWindow("resize", crop, 64, margin=margin).region(height, width) == (0, height, 0, width)
-    assert spec.region(height, width, flow.FarnebackParams(levels=2))[0] % 4 == 0
+    assert window.region(height, width, flow.FarnebackParams(levels=2))[0] % 4 == 0
     with pytest.raises(ValueError, match="flow margin"):
         flow.FlowWindow(margin=-1)
 
@@ -151,7 +151,7 @@ def test_margin_flow_is_the_full_frame_flow_in_the_window(rendered_pair):
     |flow| off (up to ~3 px), which this refuses.
     """
     a, b = rendered_pair
-    full = flow.window(flow.farneback(a, b), flow.FlowWindow("crop", 96, 96))
+    full = flow.cut_window(flow.farneback(a, b), flow.FlowWindow("crop", 96, 96))
     mag = np.linalg.norm(full, axis=-1).mean()
     assert mag > 0.3, "the pair must move"
     got = flow.pair_flow(a, b, flow.FlowWindow("crop", 96, 96))
@@ -169,5 +169,5 @@ def test_whole_frame_flow_where_the_window_needs_it(rendered_pair):
     bit for bit the full-frame flow, windowed."""
     a, b = rendered_pair
     full = flow.farneback(a, b)
-    for spec in (flow.FlowWindow("resize", 96, 48), flow.FlowWindow("resize", 96, 48, margin=0), flow.FlowWindow("crop", 96, 96, margin=400)):
-        np.testing.assert_array_equal(flow.pair_flow(a, b, spec), flow.window(full, spec), err_msg=str(spec))
+    for window in (flow.FlowWindow("resize", 96, 48), flow.FlowWindow("resize", 96, 48, margin=0), flow.FlowWindow("crop", 96, 96, margin=400)):
+        np.testing.assert_array_equal(flow.pair_flow(a, b, window), flow.cut_window(full, window), err_msg=str(window))

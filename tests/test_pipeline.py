@@ -13,7 +13,7 @@ N_PAIRS = 8 + 12  # toy sequences 00 and 01
 @pytest.fixture
 def cache_dir(toy_root, tmp_path):
     out = tmp_path / "cache"
-    cache.prepare(toy_root, out, ["00", "01"], spec=SMALL, progress=False)
+    cache.prepare(toy_root, out, ["00", "01"], window=SMALL, progress=False)
     return out
 
 

@@ -123,7 +123,7 @@ def _prepare(args: argparse.Namespace) -> None:
         cfg = load_experiment(args.config, args.overrides)
         if cfg.data.synthetic.enabled and args.data is None:
             args.parser.error("a synthetic config renders its data in `vocal-jax train`; give --data ROOT to prepare rendered sequences")
-        spec = flow_window(cfg)
+        window = flow_window(cfg)
         data, cache_dir = args.data or Path(cfg.data.root).expanduser(), args.cache or Path(cfg.data.cache).expanduser()
         default_names = list(dict.fromkeys([*cfg.data.train_sequences, *cfg.data.val_sequences, *cfg.data.test_sequences]))
         workers = args.workers or cfg.data.prepare_workers
@@ -131,12 +131,12 @@ def _prepare(args: argparse.Namespace) -> None:
         if args.data is None or args.cache is None:
             args.parser.error("give --data ROOT --cache DIR (and --mode/--crop/--size), or --config/--set to prepare what that config trains on")
         mode, crop = args.mode or "crop", args.crop or CROP_SIZE
-        spec = FlowWindow(mode, crop, (args.size or CROP_SIZE) if mode != "crop" else crop)
+        window = FlowWindow(mode, crop, (args.size or CROP_SIZE) if mode != "crop" else crop)
         data, cache_dir, default_names, workers = args.data, args.cache, None, args.workers or os.cpu_count() or 1
     names = args.sequences or default_names or [n for n in kitti.list_sequences(data) if (data / "poses" / f"{n}.txt").is_file()]
     if not names:
         raise kitti.KittiFormatError(f"{data}: no sequence with a pose file under poses/")
-    status = cache.prepare(data, cache_dir, names, spec=spec, workers=workers, progress=not args.no_progress)
+    status = cache.prepare(data, cache_dir, names, window=window, workers=workers, progress=not args.no_progress)
     for name, what in status.items():
         print(f"{name}: {what} → {cache_dir / name}")
 

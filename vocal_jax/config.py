@@ -103,7 +103,7 @@ def _builtin(name: str) -> bool:
     return name.isidentifier() and importlib.util.find_spec(f"vocal_jax.configs.{name}") is not None
 
 
-def load_config(spec: str | os.PathLike | None = None) -> ml_collections.ConfigDict:
+def load_config(name: str | os.PathLike | None = None) -> ml_collections.ConfigDict:
     """Load a config by built-in name (``"synthetic"``, ``"kitti"``) or by file path.
 
     ``NAME_OR_PATH:ARG`` passes ARG to ``get_config(ARG)`` (big_vision style), e.g.
@@ -114,13 +114,13 @@ def load_config(spec: str | os.PathLike | None = None) -> ml_collections.ConfigD
     Returns:
       The locked ConfigDict (unknown keys cannot be added).
     """
-    spec = str(spec or DEFAULT_CONFIG)
-    spec, _, arg = spec.partition(":")
-    path = Path(spec)
-    builtin = not _is_path(spec) and _builtin(spec)
+    name = str(name or DEFAULT_CONFIG)
+    name, _, arg = name.partition(":")
+    path = Path(name)
+    builtin = not _is_path(name) and _builtin(name)
     if builtin:
-        module = importlib.import_module(f"vocal_jax.configs.{spec}")
-    elif _is_path(spec) or path.is_file():
+        module = importlib.import_module(f"vocal_jax.configs.{name}")
+    elif _is_path(name) or path.is_file():
         if not path.is_file():
             raise ConfigError(f"{path}: config file not found" + (" (it is a folder)" if path.is_dir() else ""))
         # An explicit source loader: spec_from_file_location() gives no loader for a file
@@ -132,19 +132,19 @@ def load_config(spec: str | os.PathLike | None = None) -> ml_collections.ConfigD
         except Exception as e:
             raise ConfigError(f"{path}: failed to load: {type(e).__name__}: {e}") from e
     else:
-        raise ConfigError(f"no built-in config named {spec!r} (built-in: synthetic, synthetic_worlds, kitti; or give a path to a .py file)")
+        raise ConfigError(f"no built-in config named {name!r} (built-in: synthetic, synthetic_worlds, kitti; or give a path to a .py file)")
     if not hasattr(module, "get_config"):
-        raise ConfigError(f"{spec}: a config file must define get_config()")
+        raise ConfigError(f"{name}: a config file must define get_config()")
     try:
         config = module.get_config(arg) if arg else module.get_config()
     except (TypeError, ValueError) as e:
-        raise ConfigError(f"{spec}: get_config({arg!r}) failed: {e}") from None
+        raise ConfigError(f"{name}: get_config({arg!r}) failed: {e}") from None
     except Exception as e:
         if builtin:
             raise
-        raise ConfigError(f"{spec}: get_config({arg!r}) failed: {type(e).__name__}: {e}") from None
+        raise ConfigError(f"{name}: get_config({arg!r}) failed: {type(e).__name__}: {e}") from None
     if not isinstance(config, ml_collections.ConfigDict):
-        raise ConfigError(f"{spec}: get_config() must return an ml_collections.ConfigDict; got {type(config).__name__}")
+        raise ConfigError(f"{name}: get_config() must return an ml_collections.ConfigDict; got {type(config).__name__}")
     config.lock()
     return config
 

@@ -73,7 +73,7 @@ def evaluate_run(
     cache_path = Path(cache_dir or (out / "flow_cache" if foreign else c.data.cache)).expanduser()
     names = list(sequences or c.data.test_sequences)
     opened = {name: kitti.open_sequence(root, name) for name in names}  # checked before any work
-    cache.prepare(root, cache_path, names, spec=run.window, workers=c.data.prepare_workers, progress=progress)
+    cache.prepare(root, cache_path, names, window=run.window, workers=c.data.prepare_workers, progress=progress)
     meta = run.meta
     directions = [(meta.ranking_mean[h], meta.ranking_direction[h]) for h in range(len(DOF_NAMES))]
 

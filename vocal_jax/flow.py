@@ -164,14 +164,14 @@ def resize_flow(flow: np.ndarray, width: int, height: int) -> np.ndarray:
     return out
 
 
-def window(flow: np.ndarray, spec: FlowWindow = FlowWindow()) -> np.ndarray:
+def cut_window(flow: np.ndarray, window: FlowWindow = FlowWindow()) -> np.ndarray:
     """Apply a :class:`FlowWindow`: full-resolution (H, W, 2) → (size, size, 2) float32."""
-    if spec.mode == "crop":
-        out = center_crop(flow, spec.crop)
-    elif spec.mode == "resize":
-        out = resize_flow(flow, spec.size, spec.size)
+    if window.mode == "crop":
+        out = center_crop(flow, window.crop)
+    elif window.mode == "resize":
+        out = resize_flow(flow, window.size, window.size)
     else:
-        out = resize_flow(np.ascontiguousarray(center_crop(flow, spec.crop)), spec.size, spec.size)
+        out = resize_flow(np.ascontiguousarray(center_crop(flow, window.crop)), window.size, window.size)
     return np.ascontiguousarray(out, dtype=np.float32)
 
 
@@ -191,22 +191,22 @@ def mirror_flow(flow: np.ndarray) -> np.ndarray:
     return out
 
 
-def pair_flow(prev: np.ndarray, nxt: np.ndarray, spec: FlowWindow = FlowWindow(), params: FarnebackParams = FarnebackParams()) -> np.ndarray:
+def pair_flow(prev: np.ndarray, nxt: np.ndarray, window: FlowWindow = FlowWindow(), params: FarnebackParams = FarnebackParams()) -> np.ndarray:
     """The network window of the flow from grey frame ``prev`` to ``nxt``: (size, size, 2) float32.
 
-    Farneback runs on ``spec.region`` of the frames (the window plus ``spec.margin`` in the window
-    modes, the whole frame in ``"resize"`` mode; docs/conventions.md §3), then :func:`window`.
+    Farneback runs on ``window.region`` of the frames (the window plus ``window.margin`` in the window
+    modes, the whole frame in ``"resize"`` mode; docs/conventions.md §3), then :func:`cut_window`.
     """
     if prev.shape != nxt.shape or prev.ndim != 2:
         raise ValueError(f"pair_flow needs two grey frames of the same (H, W) shape; got {prev.shape} and {nxt.shape}")
     h, w = prev.shape
-    top, bottom, left, right = spec.region(h, w, params)
-    if (top, bottom, left, right) == (0, h, 0, w) or spec.crop > min(h, w):  # (too small: window's error)
-        return window(farneback(prev, nxt, params), spec)
+    top, bottom, left, right = window.region(h, w, params)
+    if (top, bottom, left, right) == (0, h, 0, w) or window.crop > min(h, w):  # (too small: window's error)
+        return cut_window(farneback(prev, nxt, params), window)
     f = farneback(np.ascontiguousarray(prev[top:bottom, left:right]), np.ascontiguousarray(nxt[top:bottom, left:right]), params)
     # The frame's centre window, in the region's coordinates (the snapping may put it off-centre).
-    row, col = (h - spec.crop) // 2 - top, (w - spec.crop) // 2 - left
-    return window(f[row : row + spec.crop, col : col + spec.crop], spec)
+    row, col = (h - window.crop) // 2 - top, (w - window.crop) // 2 - left
+    return cut_window(f[row : row + window.crop, col : col + window.crop], window)
 
 
 def augment(key: jax.Array, flow: jax.Array, sigma: float = AUGMENT_SIGMA) -> jax.Array:

@@ -181,35 +181,35 @@ def render_options(config: ml_collections.ConfigDict) -> RenderOptions | None:
         return None
     size = parse_size(synth.size)
     windows: dict[str, tuple[int, int, int, int]] = {}
-    spec = flow_window(config)
-    if spec.mode in ("crop", "crop_resize") and spec.crop <= min(size):
+    window = flow_window(config)
+    if window.mode in ("crop", "crop_resize") and window.crop <= min(size):
         width, height = size
         step = 1 << FarnebackParams().levels
-        region = spec.region(height, width)
-        window = centred_window(size, spec.crop, region, step)
-        if window is not None:
-            left, top, w, h = window
-            r = spec.region(h, w)
-            if (r[0] + top, r[1] + top, r[2] + left, r[3] + left) == region and ((w - spec.crop) // 2 + left, (h - spec.crop) // 2 + top) == ((width - spec.crop) // 2, (height - spec.crop) // 2):
+        region = window.region(height, width)
+        frame_window = centred_window(size, window.crop, region, step)
+        if frame_window is not None:
+            left, top, w, h = frame_window
+            r = window.region(h, w)
+            if (r[0] + top, r[1] + top, r[2] + left, r[3] + left) == region and ((w - window.crop) // 2 + left, (h - window.crop) // 2 + top) == ((width - window.crop) // 2, (height - window.crop) // 2):
                 tests = {kitti.split_skip(n)[0] for n in config.data.test_sequences}
                 for name in (*config.data.train_sequences, *config.data.val_sequences):
                     base = kitti.split_skip(name)[0]
                     if base not in tests:
-                        windows[base] = window
+                        windows[base] = frame_window
     return RenderOptions(synth.frames, size, synth.seed, synthetic_worlds(config), str(synth.drives), windows)
 
 
 def prepare_data(
-    root: Path, cache_dir: Path, names: tuple[str, ...], *, synthetic: RenderOptions | None, spec: FlowWindow, workers: int, progress: bool
+    root: Path, cache_dir: Path, names: tuple[str, ...], *, synthetic: RenderOptions | None, window: FlowWindow, workers: int, progress: bool
 ) -> None:
     """Render the synthetic sequences that are missing or drawn otherwise (when asked), then
     bring their flow cache up to date, on one pool of worker processes."""
     if synthetic is not None:
-        spec.check_frames(synthetic.size, "data.synthetic.size")  # before an hour of rendering
+        window.check_frames(synthetic.size, "data.synthetic.size")  # before an hour of rendering
     with WorkerPool(workers) as pool:
         if synthetic is not None:
             ensure_rendered(root, names, synthetic, workers=pool, progress=progress)
-        cache.prepare(root, cache_dir, names, spec=spec, workers=pool, progress=progress)
+        cache.prepare(root, cache_dir, names, window=window, workers=pool, progress=progress)
 
 
 def _check_batch(reader: pipeline.PairReader, fraction: float, batch_size: int) -> None:
@@ -229,7 +229,7 @@ def _train(config: ml_collections.ConfigDict, workdir: Path, mesh: Mesh, *, rest
     root, cache_dir = Path(config.data.root).expanduser(), Path(config.data.cache).expanduser()
     train_names, val_names = tuple(config.data.train_sequences), tuple(config.data.val_sequences)
     fraction = float(config.data.train_fraction)
-    spec = flow_window(config)
+    window = flow_window(config)
     all_names = tuple(dict.fromkeys(train_names + val_names + tuple(config.data.test_sequences)))
     synthetic = render_options(config)
     steps, batch_size, log_every = config.train.steps, config.train.batch_size, config.train.log_every
@@ -241,7 +241,7 @@ def _train(config: ml_collections.ConfigDict, workdir: Path, mesh: Mesh, *, rest
     config_json = to_json(config)
 
     if primary:
-        prepare_data(root, cache_dir, all_names, synthetic=synthetic, spec=spec, workers=config.data.prepare_workers, progress=progress)
+        prepare_data(root, cache_dir, all_names, synthetic=synthetic, window=window, workers=config.data.prepare_workers, progress=progress)
         train_reader = pipeline.PairReader(str(cache_dir), train_names)
         _check_batch(train_reader, fraction, batch_size)
         resume = prepare_run_dir(workdir, config_json, restart=restart)
@@ -254,7 +254,7 @@ def _train(config: ml_collections.ConfigDict, workdir: Path, mesh: Mesh, *, rest
         train_reader, batch_size=batch_size, seed=seed, fraction=fraction,
         process_index=jax.process_index(), process_count=jax.process_count(), mirror=float(config.data.mirror),
     )
-    state = create_train_state(jax.random.PRNGKey(seed), model, tx, input_size=spec.size, mesh=mesh)
+    state = create_train_state(jax.random.PRNGKey(seed), model, tx, input_size=window.size, mesh=mesh)
     manager = make_manager(workdir, keep=config.train.keep_checkpoints)
     iterator = pipeline.train_iterator(dataset, workers=config.data.loader_workers)
     start = 0

@@ -232,7 +232,7 @@ def predict_footage(
     pool_size = workers.workers if isinstance(workers, WorkerPool) else max(1, workers)
     # A batch of flow in flight beyond the one the model is running: the workers never wait for it.
     in_flight = run.batch_size + footage_lib.PAIRS_PER_WORKER * pool_size
-    flows = footage_lib.stream_flows(footage, spec=run.window, workers=workers, resize=resize, times=stamps, in_flight=in_flight)
+    flows = footage_lib.stream_flows(footage, window=run.window, workers=workers, resize=resize, times=stamps, in_flight=in_flight)
     flows = progress_bar(flows, total=max(footage.count - 1, 0) or None, desc=f"predict {footage.name}", unit="frame", enabled=progress)
     trajectory = predict_trajectory(run, flow_batches(flows, run.batch_size), keep_features=False)
     if any(s is None for s in stamps):

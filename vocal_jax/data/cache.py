@@ -55,7 +55,7 @@ def _fingerprint(path: Path) -> list[int]:
     return [st.st_size, st.st_mtime_ns]
 
 
-def build_manifest(seq: kitti.KittiSequence, spec: FlowWindow, params: FarnebackParams) -> dict:
+def build_manifest(seq: kitti.KittiSequence, window: FlowWindow, params: FarnebackParams) -> dict:
     """The manifest that a cache of ``seq`` made with these settings must carry."""
     base = kitti.split_skip(seq.name)[0]  # NN@K reads NN's files
     seq_dir = seq.root / "sequences" / base
@@ -65,7 +65,7 @@ def build_manifest(seq: kitti.KittiSequence, spec: FlowWindow, params: Farneback
         "pairs": len(seq) - 1,
         "dtype": np.dtype(FLOW_DTYPE).name,
         "farneback": dataclasses.asdict(params),
-        "window": dataclasses.asdict(spec),
+        "window": dataclasses.asdict(window),
         "sources": {
             "images": [_fingerprint(p) for p in seq.images],
             "poses": _fingerprint(seq.root / "poses" / f"{base}.txt"),
@@ -110,15 +110,15 @@ def _chunks(n_pairs: int, chunk: int) -> list[tuple[int, int]]:
     return [(s, min(s + chunk, n_pairs)) for s in range(0, n_pairs, chunk)]
 
 
-def _compute_chunk(images: Sequence[str], spec: FlowWindow, params: FarnebackParams, out: str) -> int:
+def _compute_chunk(images: Sequence[str], window: FlowWindow, params: FarnebackParams, out: str) -> int:
     """Worker: flows of pairs (images[k], images[k+1]) into ``out`` (atomic). Returns pairs done."""
     prev = kitti.read_image(images[0])
-    flows = np.empty((len(images) - 1, spec.size, spec.size, 2), FLOW_DTYPE)
+    flows = np.empty((len(images) - 1, window.size, window.size, 2), FLOW_DTYPE)
     for k, path in enumerate(images[1:]):
         nxt = kitti.read_image(path)
         if nxt.shape != prev.shape:
             raise kitti.KittiFormatError(f"{path}: frame size {nxt.shape[::-1]} differs from the previous frame's {prev.shape[::-1]}")
-        flows[k] = pair_flow(prev, nxt, spec, params)
+        flows[k] = pair_flow(prev, nxt, window, params)
         prev = nxt
     tmp = f"{out}.tmp{os.getpid()}.npy"
     np.save(tmp, flows)
@@ -131,7 +131,7 @@ def prepare(
     cache_dir: str | os.PathLike,
     sequences: Sequence[str],
     *,
-    spec: FlowWindow = FlowWindow(),
+    window: FlowWindow = FlowWindow(),
     params: FarnebackParams = FarnebackParams(),
     workers: int | WorkerPool = 1,
     chunk: int = CHUNK_PAIRS,
@@ -148,7 +148,7 @@ def prepare(
       data_root: KITTI-layout root.
       cache_dir: where the cache lives.
       sequences: names such as ``["00", "02"]``.
-      spec: the network window (crop / resize) (docs/conventions.md §3).
+      window: the network window (crop / resize) (docs/conventions.md §3).
       params: the Farneback settings.
       workers: worker processes (1 computes in this process), or a pool to share.
       chunk: pairs per work item.
@@ -160,8 +160,8 @@ def prepare(
     data_root, cache_dir = Path(data_root), Path(cache_dir)
     opened = [kitti.open_sequence(data_root, name) for name in sequences]
     for seq in opened:
-        spec.check_frames(kitti.read_image(seq.images[0]).shape[::-1], str(seq.images[0]))
-    manifests = [build_manifest(seq, spec, params) for seq in opened]
+        window.check_frames(kitti.read_image(seq.images[0]).shape[::-1], str(seq.images[0]))
+    manifests = [build_manifest(seq, window, params) for seq in opened]
     status = {seq.name: "cached" for seq, m in zip(opened, manifests) if is_current(cache_dir, m)}
     todo = [(seq, m) for seq, m in zip(opened, manifests) if seq.name not in status]
     jobs = []  # (sequence, chunk index, image paths, output path)
@@ -185,7 +185,7 @@ def prepare(
     total = sum(len(seq) - 1 for seq, _ in todo)
     done_already = total - sum(len(images) - 1 for _, images, _ in jobs)
     with progress_bar(total=total, initial=done_already, unit="pair", desc="flow", enabled=progress and bool(total)) as bar:
-        calls = [partial(_compute_chunk, images, spec, params, out) for _, images, out in jobs]
+        calls = [partial(_compute_chunk, images, window, params, out) for _, images, out in jobs]
         with contextlib.nullcontext(workers) if isinstance(workers, WorkerPool) else WorkerPool(workers) as pool:
             for pairs in pool.unordered(calls):
                 bar.update(pairs)

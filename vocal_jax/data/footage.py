@@ -169,7 +169,7 @@ def _resize(frame: Frame, size: tuple[int, int] | None) -> Frame:
 def stream_flows(
     footage: Footage,
     *,
-    spec: FlowWindow,
+    window: FlowWindow,
     params: FarnebackParams = FarnebackParams(),
     workers: int | WorkerPool = 1,
     resize: tuple[int, int] | None = None,
@@ -180,7 +180,7 @@ def stream_flows(
 
     Args:
       footage: an opened source.
-      spec: the window the model was trained on.
+      window: the window the model was trained on.
       params: the Farneback settings.
       workers: flow processes (≤ 1: in this process), or a pool to share.
       in_flight: at most this many pairs are computed ahead of the consumer (default
@@ -205,6 +205,6 @@ def stream_flows(
                 yield prev, frame
             prev = frame
 
-    calls = (partial(pair_flow, prev, nxt, spec, params) for prev, nxt in pairs())
+    calls = (partial(pair_flow, prev, nxt, window, params) for prev, nxt in pairs())
     with contextlib.nullcontext(workers) if isinstance(workers, WorkerPool) else WorkerPool(workers) as pool:
         yield from pool.ordered(calls, in_flight=in_flight or PAIRS_PER_WORKER * pool.workers)
