@@ -32,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from vocal_jax import geometry
+from vocal_jax import atomic, geometry
 from vocal_jax.data import kitti
 from vocal_jax.flow import FarnebackParams, FlowWindow, pair_flow
 from vocal_jax.progress import bar as progress_bar
@@ -120,9 +120,7 @@ def _compute_chunk(images: Sequence[str], window: FlowWindow, params: FarnebackP
             raise kitti.KittiFormatError(f"{path}: frame size {nxt.shape[::-1]} differs from the previous frame's {prev.shape[::-1]}")
         flows[k] = pair_flow(prev, nxt, window, params)
         prev = nxt
-    tmp = f"{out}.tmp{os.getpid()}.npy"
-    np.save(tmp, flows)
-    os.replace(tmp, out)
+    atomic.save_npy(out, flows)
     return len(flows)
 
 
@@ -223,21 +221,16 @@ def _assemble(seq: kitti.KittiSequence, manifest: dict, seq_cache: Path, chunk: 
     work = seq_cache / f".work-{_key(manifest)}"
     n_pairs = len(seq) - 1
     size = manifest["window"]["size"]
-    tmp = seq_cache / f".flows.tmp{os.getpid()}.npy"
-    out = np.lib.format.open_memmap(tmp, mode="w+", dtype=FLOW_DTYPE, shape=(n_pairs, size, size, 2))
-    for c, (start, stop) in enumerate(_chunks(n_pairs, chunk)):
-        out[start:stop] = np.load(work / f"chunk_{c:06d}.npy")
-    out.flush()
-    del out
-    os.replace(tmp, seq_cache / "flows.npy")
-    labels = geometry.relative_6dof(seq.poses)
-    tmp_labels = seq_cache / f".labels.tmp{os.getpid()}.npy"
-    np.save(tmp_labels, labels)
-    os.replace(tmp_labels, seq_cache / "labels.npy")
+    with atomic.replacing(seq_cache / "flows.npy", ".npy") as tmp:
+        out = np.lib.format.open_memmap(tmp, mode="w+", dtype=FLOW_DTYPE, shape=(n_pairs, size, size, 2))
+        for c, (start, stop) in enumerate(_chunks(n_pairs, chunk)):
+            out[start:stop] = np.load(work / f"chunk_{c:06d}.npy")
+        out.flush()
+        del out
+    atomic.save_npy(seq_cache / "labels.npy", geometry.relative_6dof(seq.poses))
     files = {name: (seq_cache / name).stat().st_size for name in ARRAYS}
-    tmp_manifest = seq_cache / f".manifest.tmp{os.getpid()}"
-    tmp_manifest.write_text(json.dumps({**manifest, "files": files}, sort_keys=True))
-    os.replace(tmp_manifest, seq_cache / "manifest.json")
+    # Written last: its presence vouches for the two arrays.
+    atomic.write_text(seq_cache / "manifest.json", json.dumps({**manifest, "files": files}, sort_keys=True))
     shutil.rmtree(work)
 
 
