@@ -1,6 +1,7 @@
 """The thin CLI: synth → prepare on the real code path, and one-line errors for bad input."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -136,21 +137,29 @@ def test_prepare_kitti_with_a_crop_window_of_another_size_is_one_line(tmp_path, 
     one_line_error(capsys, "model.input_size (64) must equal data.crop (224)")
 
 
-@pytest.mark.slow
-def test_a_changed_synthetic_seed_renders_new_frames(tmp_path, monkeypatch, capsys):
+def test_a_changed_synthetic_seed_renders_new_frames(tmp_path, monkeypatch):
     """Fault: the data root of a synthetic config depends only on data.synthetic.name, and the
     on-disk sequences were reused when their frame count and family matched, so
-    `--set data.synthetic.seed=7` trained on the seed-0 frames. Every setting that draws a
-    sequence is in its world.json, compared whole."""
+    `--set data.synthetic.seed=7` trained on the seed-0 frames (the same scenario through
+    `vocal-jax train` twice failed on c7c49de: every world.json still said seed 0). Every
+    setting that draws a sequence is in its world.json, compared whole: here through the data
+    preparation `train` runs (config → render options → renders → flow cache)."""
+    from vocal_jax import config as config_lib
+    from vocal_jax import loop
+
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
-    base = ["train", "--config", "synthetic:runlocal", "--set", "train.steps=1", "--no-progress"]
     root = tmp_path / "cache" / "vocal-jax" / "synthetic-runlocal" / "data"
-    assert cli.main([*base, "--out", str(tmp_path / "a")]) == 0
-    first = (root / "sequences" / "00" / "image_0" / "000005.png").read_bytes()
-    assert cli.main([*base, "--set", "data.synthetic.seed=7", "--out", str(tmp_path / "b")]) == 0
-    for name in ("00", "01", "02"):
-        assert json.loads((root / "sequences" / name / "world.json").read_text())["seed"] == 7
-    assert (root / "sequences" / "00" / "image_0" / "000005.png").read_bytes() != first
+    frames = {}
+    for seed in (0, 7):
+        cfg = cli.load_experiment("synthetic:runlocal", [f"data.synthetic.seed={seed}", "data.synthetic.frames=6"])
+        names = tuple(dict.fromkeys([*cfg.data.train_sequences, *cfg.data.val_sequences, *cfg.data.test_sequences]))
+        loop.prepare_data(Path(cfg.data.root), Path(cfg.data.cache), names, synthetic=loop.render_options(cfg),
+                          window=config_lib.flow_window(cfg), workers=1, progress=False)
+        for name in names:
+            assert json.loads((root / "sequences" / name / "world.json").read_text())["seed"] == seed
+        frames[seed] = (root / "sequences" / "00" / "image_0" / "000005.png").read_bytes()
+    assert frames[0] != frames[7]
+
 
 
 def test_an_eval_step_that_is_not_a_number_is_a_usage_error(tmp_path, capsys):
