@@ -317,6 +317,17 @@ def _window_box(box: tuple[int, int, int, int], window: tuple[int, int, int, int
     return None if u1 <= u0 or v1 <= v0 else (u0, u1, v0, v1)
 
 
+def _visible(poly: list[np.ndarray], k: np.ndarray, width: int, height: int, window: tuple[int, int, int, int]):
+    """A clipped polygon's pixel vertices, frame box and the part of it inside ``window``, or
+    None when it projects off the frame or outside the window."""
+    projected = _project_box(poly, k, width, height)
+    if projected is None:
+        return None
+    uv, box = projected
+    cut = _window_box(box, window)
+    return None if cut is None else (uv, box, cut)
+
+
 def _draw_sky(world: Polygons, r_wc: np.ndarray, k: np.ndarray, size: tuple[int, int], window: tuple[int, int, int, int],
               image: np.ndarray, inv_depth: np.ndarray) -> None:
     """Fill the pixels no polygon covered with the sky box, seen only through the rotation.
@@ -339,13 +350,10 @@ def _draw_sky(world: Polygons, r_wc: np.ndarray, k: np.ndarray, size: tuple[int,
         poly = _clip(list(dirs_cam), 1.0, SKY_EPS)
         if len(poly) < 3:
             continue
-        projected = _project_box(poly, k, width, height)
-        if projected is None:
+        seen = _visible(poly, k, width, height, reach)
+        if seen is None:
             continue
-        uv, box = projected
-        cut = _window_box(box, reach)
-        if cut is None:
-            continue
+        uv, box, cut = seen
         u0, u1, v0, v1 = cut
         lu, lv = u0 - left, v0 - top
         test = _mask(uv, box, cut) & empty[lv : lv + v1 - v0, lu : lu + u1 - u0]
@@ -527,13 +535,10 @@ def _draw_polygons(
         cu, cv, cw = (float(c) for c in coef[i])
         shift = None  # _texel_shift, once the polygon shows
         for piece, n in _depth_bands(poly, float(zs.min()), float(zs.max()), unit, len(mat.levels) - 1):
-            projected = _project_box(piece, k, width, height)
-            if projected is None:
+            seen = _visible(piece, k, width, height, window)
+            if seen is None:
                 continue
-            uv, box = projected
-            cut = _window_box(box, window)
-            if cut is None:
-                continue
+            uv, box, cut = seen
             u0, u1, v0, v1 = cut
             lu0, lu1, lv0, lv1 = u0 - left, u1 - left, v0 - top, v1 - top
             inv_z = (cu * us[lu0:lu1])[None, :] + (cv * vs[lv0:lv1] + cw)[:, None]
