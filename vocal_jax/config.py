@@ -3,7 +3,7 @@
 A config is a Python file with ``get_config() -> ml_collections.ConfigDict`` (``configs/*.py``;
 installed as ``vocal_jax.configs``). It is read once, at the top of each command: the CLI
 loads and validates it; :func:`vocal_jax.loop.train_and_evaluate` and
-:func:`vocal_jax.evaluate.load_run` read it at their top (with
+:func:`vocal_jax.predict.load_run` read it at their top (with
 :func:`vocal_jax.state.build_model`, which turns it into the model and optimizer), and
 everything below them receives plain values, never the config object.
 
