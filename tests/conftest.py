@@ -75,13 +75,14 @@ def toy_data(tmp_path_factory) -> Path:
 
 TINY_SETS = (
     "data.synthetic.enabled=False", "data.train_sequences=00,01", "data.val_sequences=02", "data.test_sequences=02",
-    "data.crop=96", "model.width=4", "model.decoder=(8, 4)", "train.log_every=1",
+    "data.crop=96", "model.width=4", "model.stage_sizes=(1, 1)", "model.decoder=(8, 4)", "train.log_every=1",
 )
 """The ``--set`` overrides of :func:`tiny_config` on ``synthetic:runlocal``, for CLI tests."""
 
 
 def tiny_config(root: Path, cache: Path, *extra: str):
-    """The tiny training config of the loop tests: width 4, 96 px crop resized to 32, batch 8.
+    """The tiny training config of the loop tests: width 4, two one-block stages (a ResNet-18
+    step compiles ~3× longer), 96 px crop resized to 32, batch 8.
 
     Tests that train with it and ``train.steps=12`` share one compiled step (and predict
     program) through the persistent compilation cache set above.

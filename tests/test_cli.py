@@ -108,6 +108,7 @@ INVALID = [
     ("data.crop=0", "data.crop must be ≥ 1"),
     ("model.bn_momentum=1.0", "model.bn_momentum must be in [0, 1)"),
     ("model.decoder=(8, 0)", "model.decoder must be a sequence of positive layer widths"),
+    ("model.stage_sizes=(2, 0)", "model.stage_sizes must be a sequence of positive block counts"),
     ("data.synthetic.size=big", "WIDTHxHEIGHT"),
     ("data.synthetic.frames=1", "data.synthetic.frames must be at least 2"),
     ("data.synthetic.drives=fast", "data.synthetic.drives must be 'random' or 'kitti'"),

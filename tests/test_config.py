@@ -72,6 +72,7 @@ def test_built_in_configs_and_their_runlocal_variants():
     assert (kitti.data.flow_mode, kitti.data.crop, kitti.model.input_size) == ("crop", 224, 224)
     assert (kitti.loss.temperature, kitti.loss.weight, kitti.loss.augment_sigma) == (2.0, 2.0, 0.05)
     assert (kitti.model.width, tuple(kitti.model.decoder), kitti.model.bn_momentum) == (64, (256, 128), 0.9)
+    assert tuple(kitti.model.stage_sizes) == (2, 2, 2, 2)  # ResNet-18 (§4)
     synthetic = config_lib.load_config(None)  # the default
     assert synthetic.data.synthetic.enabled and synthetic.data.synthetic.name == "synthetic-v2"
     # Trained on street, downtown and suburb; tested on two of those and on two families never seen.

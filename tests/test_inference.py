@@ -16,12 +16,12 @@ B = 8
 
 @pytest.fixture(scope="module")
 def setup(tmp_path_factory):
-    # The training tests' tiny model (VocalHead(width=4, decoder=(8, 4)), 32 px), initialised by
+    # The training tests' tiny model (VocalHead(width=4, stage_sizes=(1, 1), decoder=(8, 4)), 32 px), initialised by
     # init_heads inside create_train_state, and their eval batch (8): the initialiser and the
     # predict program compiled for them serve this module through the compilation cache.
     base = tmp_path_factory.mktemp("inference")
     model, _, tx = state.build_model(tiny_config(base, base / "cache", "train.steps=12"), KERNELS)
-    assert model == models.VocalHead(width=4, decoder=(8, 4), conv=KERNELS.conv, pool=KERNELS.pool)
+    assert model == models.VocalHead(width=4, stage_sizes=(1, 1), decoder=(8, 4), conv=KERNELS.conv, pool=KERNELS.pool)
     mesh = make_mesh()
     ts = state.create_train_state(jax.random.PRNGKey(0), model, tx, input_size=32, mesh=mesh)
     variables = {"params": ts.params, "batch_stats": ts.batch_stats}
@@ -45,7 +45,7 @@ def test_predict_rows_keeps_exactly_the_valid_rows(setup):
     mesh, variables, predict, flows, labels = setup
     # Rows 0 … 11; the last batch's other 4 rows are padding (here: other flows, not repeats).
     rows = inference.predict_rows(predict, variables, mesh, _batches(flows, labels, np.arange(16), 4))
-    assert {k: v.shape for k, v in rows.items()} == {"features": (6, 12, 32), "predictions": (6, 12), "labels": (12, 6)}
+    assert {k: v.shape for k, v in rows.items()} == {"features": (6, 12, 8), "predictions": (6, 12), "labels": (12, 6)}
     assert rows["features"].dtype == rows["predictions"].dtype == np.float32
     np.testing.assert_array_equal(rows["labels"], labels[:12])
     # The same rows predicted in full batches arranged otherwise (rows 4 … 11, then 0 … 3 and 12 … 15).
@@ -64,7 +64,7 @@ def test_noisy_views_are_seeded(setup):
     a = inference.predict_rows(predict, variables, mesh, batches, noise=(7, 0.05))
     b = inference.predict_rows(predict, variables, mesh, batches, noise=(7, 0.05))
     c = inference.predict_rows(predict, variables, mesh, batches, noise=(8, 0.05))
-    assert a["view_features"].shape == a["features"].shape == (6, 12, 32) and a["view_predictions"].shape == (6, 12)
+    assert a["view_features"].shape == a["features"].shape == (6, 12, 8) and a["view_predictions"].shape == (6, 12)
     for key in ("view_features", "view_predictions"):
         np.testing.assert_array_equal(a[key], b[key])
         assert not np.allclose(a[key], c[key])

@@ -124,7 +124,7 @@ def test_resume_restores_the_state_and_the_loader_position(nan_run, tmp_path, mo
 @pytest.mark.slow
 def test_exact_resume_after_kill_9(toy_data, tmp_path):
     sets = [f"data.root={toy_data}", f"data.cache={tmp_path / 'cache'}", "data.synthetic.enabled=False", "data.train_sequences=00,01",
-            "data.val_sequences=02", "data.test_sequences=02", "data.crop=96", "model.width=4", "model.decoder=(8, 4)",
+            "data.val_sequences=02", "data.test_sequences=02", "data.crop=96", "model.width=4", "model.stage_sizes=(1, 1)", "model.decoder=(8, 4)",
             "train.steps=12", "train.log_every=1", "train.checkpoint_every=4", "train.eval_every=100"]
     cmd = [sys.executable, "-m", "vocal_jax.cli", "train", "--config", "synthetic:runlocal", "--no-progress"] + [a for s in sets for a in ("--set", s)]
     env = dict(os.environ, JAX_PLATFORMS="cpu")

@@ -10,7 +10,9 @@ from vocal_jax import config as config_lib
 from vocal_jax import lowering, models, state
 
 KERNELS = lowering.for_backend()
-TINY = models.VocalHead(width=8, decoder=(32, 16), conv=KERNELS.conv, pool=KERNELS.pool)
+# Two one-block stages: independence and vmap = unroll hold at any depth, and eager ResNet-18
+# heads cost ~3× the time (the parameter count above keeps ResNet-18's structure).
+TINY = models.VocalHead(width=8, stage_sizes=(1, 1), decoder=(32, 16), conv=KERNELS.conv, pool=KERNELS.pool)
 
 
 def test_encoder_parameter_count_at_paper_width():
@@ -32,7 +34,7 @@ def test_heads_are_independent_and_vmapped():
     variables = models.init_heads(TINY, jax.random.key(1), 32)
     x = jax.random.normal(jax.random.key(2), (5, 32, 32, 2))
     f, p, _ = models.apply_heads(TINY, variables, x, train=False, strategy=KERNELS.strategy)
-    assert f.shape == (6, 5, 64) and p.shape == (6, 5)
+    assert f.shape == (6, 5, 16) and p.shape == (6, 5)  # width · 2 features after two stages
     assert bool(jnp.all(f >= 0)), "features follow a ReLU and the pool"
     for h in (0, 4):
         one = jax.tree.map(lambda a: a[h], variables)
@@ -71,3 +73,10 @@ def test_build_model_passes_bn_momentum_through():
     model, _, _ = state.build_model(cfg, KERNELS)
     assert model.bn_momentum == 0.5
     assert state.build_model(config_lib.load_config("synthetic:runlocal"), KERNELS)[0].bn_momentum == 0.9
+
+
+def test_build_model_passes_the_stage_sizes_through():
+    cfg = config_lib.load_config("synthetic:runlocal")
+    assert tuple(state.build_model(cfg, KERNELS)[0].stage_sizes) == (2, 2, 2, 2)
+    config_lib.apply_overrides(cfg, ["model.stage_sizes=(1, 1)"])
+    assert tuple(state.build_model(cfg, KERNELS)[0].stage_sizes) == (1, 1)

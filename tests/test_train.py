@@ -21,7 +21,9 @@ from vocal_jax.rnc_loss import rnc_loss
 
 REPO = Path(__file__).resolve().parents[1]
 KERNELS = lowering.for_backend()
-TINY = models.VocalHead(width=8, decoder=(32, 16), conv=KERNELS.conv, pool=KERNELS.pool)
+# Two one-block stages: the step's arithmetic is the same for any depth, and a ResNet-18 step
+# compiles ~3× longer (tests/test_models.py keeps ResNet-18's structure).
+TINY = models.VocalHead(width=16, stage_sizes=(1, 1), decoder=(32, 16), conv=KERNELS.conv, pool=KERNELS.pool)
 
 
 def _random_batch(seed: int, b: int = 8, size: int = 32):
@@ -30,7 +32,7 @@ def _random_batch(seed: int, b: int = 8, size: int = 32):
 
 
 def _overfit_optimizer():
-    return state.make_optimizer(state.make_schedule(learning_rate=3e-3, warmup_steps=5, total_steps=300), weight_decay=0.0, grad_clip=0.0)
+    return state.make_optimizer(state.make_schedule(learning_rate=1e-2, warmup_steps=5, total_steps=300), weight_decay=0.0, grad_clip=0.0)
 
 
 def _steps_on_one_batch(step, train_state, flow, label, n: int):
@@ -48,8 +50,9 @@ def test_tiny_batch_overfit():
 
     A 10× fall of the total is out of reach by construction: each flow and its noisy view share
     a label, so for every pair (i, j) the view of j ties with j in the denominator and the RNC
-    term cannot go below (2N − 2)/(2N − 1) · log 2 ≈ 0.65 here (N = 8), from ≈ 2.1 at the start;
-    with λ·L1 ≈ 1.7 that bounds the fall of the total at ≈ 5.7×. (Seen: L1 ÷ 300, total ÷ 3.4.)
+    term cannot go below (2N − 2)/(2N − 1) · log 2 ≈ 0.65 here (N = 8), from ≈ 1.9 at the start;
+    with λ·L1 ≈ 1.6 that bounds the fall of the total at ≈ 5.4×. (Seen: L1 ÷ 700, total ÷ 3.5,
+    RNC − 0.9 in every head.)
     """
     mesh = make_mesh()
     tx = _overfit_optimizer()
@@ -109,7 +112,7 @@ if n > 1:
 from vocal_jax import lowering, models, state as state_lib, train
 from vocal_jax.parallel import global_batch, make_mesh, to_host
 kernels = lowering.for_backend()
-model = models.VocalHead(width=4, decoder=(8, 4), conv=kernels.conv, pool=kernels.pool)
+model = models.VocalHead(width=4, stage_sizes=(1, 1), decoder=(8, 4), conv=kernels.conv, pool=kernels.pool)
 mesh = make_mesh()
 # Plain SGD, no clipping: Adam divides by √v, which turns float32 noise in near-zero
 # gradients into full-size steps, and per-head clipping to a norm rescales every gradient;
@@ -153,11 +156,15 @@ if pid == 0:
 """
 
 
-def _run_steps(out: Path, *, processes: int = 1, local_devices: int = 1) -> dict[str, np.ndarray]:
+def _start_steps(out: Path, *, processes: int = 1, local_devices: int = 1) -> tuple[Path, list[subprocess.Popen]]:
     env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS=f"--xla_force_host_platform_device_count={local_devices}")
     port = str(_free_port())
-    procs = [subprocess.Popen([sys.executable, "-c", _STEPS_SCRIPT, str(p), str(processes), port, str(out)], env=env, cwd=REPO) for p in range(processes)]
-    assert [p.wait(timeout=600) for p in procs] == [0] * processes
+    return out, [subprocess.Popen([sys.executable, "-c", _STEPS_SCRIPT, str(p), str(processes), port, str(out)], env=env, cwd=REPO) for p in range(processes)]
+
+
+def _finish_steps(started: tuple[Path, list[subprocess.Popen]]) -> dict[str, np.ndarray]:
+    out, procs = started
+    assert [p.wait(timeout=600) for p in procs] == [0] * len(procs)
     return dict(np.load(out))
 
 
@@ -180,16 +187,17 @@ def _assert_same_training(a: dict[str, np.ndarray], b: dict[str, np.ndarray]) ->
 
 
 def test_two_devices_equal_one(tmp_path):
-    one = _run_steps(tmp_path / "one.npz")
-    two = _run_steps(tmp_path / "two.npz", local_devices=2)
+    # Both at once: each process compiles its own program, mostly on one core.
+    started = _start_steps(tmp_path / "one.npz"), _start_steps(tmp_path / "two.npz", local_devices=2)
+    one, two = map(_finish_steps, started)
     assert int(one["devices"]) == 1 and int(two["devices"]) == 2
     _assert_same_training(one, two)
 
 
 @pytest.mark.slow
 def test_two_processes_equal_one(tmp_path):
-    one = _run_steps(tmp_path / "one.npz")  # compiled already by the two-device test (cache)
-    two = _run_steps(tmp_path / "two.npz", processes=2)
+    started = _start_steps(tmp_path / "one.npz"), _start_steps(tmp_path / "two.npz", processes=2)
+    one, two = map(_finish_steps, started)  # one: compiled already by the two-device test (cache)
     assert int(two["devices"]) == 2
     _assert_same_training(one, two)
 

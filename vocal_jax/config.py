@@ -71,7 +71,9 @@ def base_config() -> ml_collections.ConfigDict:
         )
     )
     c.model = ml_collections.ConfigDict(
-        dict(width=paper.WIDTH, input_size=paper.CROP_SIZE, decoder=paper.DECODER, dtype="float32", bn_momentum=0.9)
+        dict(
+            width=paper.WIDTH, stage_sizes=paper.STAGE_SIZES, input_size=paper.CROP_SIZE, decoder=paper.DECODER, dtype="float32", bn_momentum=0.9
+        )
     )
     c.loss = ml_collections.ConfigDict(dict(temperature=paper.TEMPERATURE, weight=paper.L1_WEIGHT, augment_sigma=paper.AUGMENT_SIGMA))
     c.train = ml_collections.ConfigDict(
@@ -283,6 +285,8 @@ def validate(config: ml_collections.ConfigDict) -> None:
         raise ConfigError(f"data.flow_mode / data.crop / model.input_size: {e}") from None
     if not 0.0 <= c.model.bn_momentum < 1.0:
         raise ConfigError(f"model.bn_momentum must be in [0, 1); got {c.model.bn_momentum}")
+    if not c.model.stage_sizes or any(isinstance(v, bool) or not isinstance(v, int) or v <= 0 for v in c.model.stage_sizes):
+        raise ConfigError(f"model.stage_sizes must be a sequence of positive block counts like (2, 2, 2, 2); got {tuple(c.model.stage_sizes)}")
     if not c.model.decoder or any(isinstance(v, bool) or not isinstance(v, int) or v <= 0 for v in c.model.decoder):
         raise ConfigError(f"model.decoder must be a sequence of positive layer widths like (64, 32); got {tuple(c.model.decoder)}")
     if c.data.synthetic.enabled:

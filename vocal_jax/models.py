@@ -103,7 +103,8 @@ class VocalHead(nn.Module):
 
     Attributes:
       width: channels of the encoder's first stage (64 in the paper).
-      stage_sizes: encoder blocks per stage (ResNet-18: [2, 2, 2, 2]).
+      stage_sizes: encoder blocks per stage (ResNet-18: [2, 2, 2, 2]; fewer stages, e.g.
+        (1, 1), make a shallow model that compiles in a fraction of the time, for tests).
       decoder: the decoder's hidden layers.
       dtype: computation dtype (bfloat16: mixed precision, parameters stay float32).
       bn_momentum: batch-norm running-average momentum.
@@ -113,16 +114,18 @@ class VocalHead(nn.Module):
       pool: the "SAME" max pool (default XLA's).
 
     Returns:
-      ``(features (B, 8·width) float32, prediction (B,) float32)``.
+      ``(features (B, width · 2^(stages − 1)) float32, prediction (B,) float32)``: 8·width for ResNet-18.
 
-    >>> head = VocalHead(width=4, decoder=(8,))
+    A shallow head of two one-block stages (the default is ResNet-18's four of two):
+
+    >>> head = VocalHead(width=4, stage_sizes=(1, 1), decoder=(8,))
     >>> v = head.init(jax.random.key(0), jnp.zeros((2, 32, 32, 2)), train=False)
     >>> [a.shape for a in head.apply(v, jnp.zeros((2, 32, 32, 2)), train=False)]
-    [(2, 32), (2,)]
+    [(2, 8), (2,)]
     """
 
     width: int = paper.WIDTH
-    stage_sizes: Sequence[int] = (2, 2, 2, 2)
+    stage_sizes: Sequence[int] = paper.STAGE_SIZES
     decoder: Sequence[int] = paper.DECODER
     dtype: Any = jnp.float32
     bn_momentum: float = 0.9

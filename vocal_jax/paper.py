@@ -2,7 +2,7 @@
 
 Every default that comes from the VOCAL paper lives here, free of JAX so that any module (the
 flow workers, the config, the CLI) can read it cheaply: the loss (§5), the flow window and
-its noise view (§3), the network's width (§4) and the KITTI split (§1). The library's
+its noise view (§3), the network's width and depth (§4) and the KITTI split (§1). The library's
 defaults (:func:`vocal_jax.rnc_loss.rnc_loss`, :class:`vocal_jax.flow.FlowWindow`, …) and
 the config's (:func:`vocal_jax.config.base_config`) are read from these names.
 """
@@ -23,6 +23,9 @@ CROP_SIZE = 224
 
 WIDTH = 64
 """Channels of ResNet-18's first stage (features: 8 · WIDTH = 512)."""
+
+STAGE_SIZES = (2, 2, 2, 2)
+"""Basic blocks per stage of the encoder: ResNet-18."""
 
 DECODER = (256, 128)
 """Hidden layers of the MLP decoder (512 → 256 → 128 → 1)."""

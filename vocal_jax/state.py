@@ -93,7 +93,7 @@ def build_model(config: ml_collections.ConfigDict, kernels: Kernels) -> tuple[Vo
     """
     m, t = config.model, config.train
     model = VocalHead(
-        m.width, decoder=tuple(m.decoder), dtype=jnp.dtype(m.dtype), bn_momentum=float(m.bn_momentum),
+        m.width, stage_sizes=tuple(m.stage_sizes), decoder=tuple(m.decoder), dtype=jnp.dtype(m.dtype), bn_momentum=float(m.bn_momentum),
         conv=kernels.conv, pool=kernels.pool,
     )
     schedule = make_schedule(learning_rate=t.learning_rate, warmup_steps=t.warmup_steps, total_steps=t.steps)
