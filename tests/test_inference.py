@@ -23,7 +23,7 @@ def setup(tmp_path_factory):
     model, _, tx = state.build_model(tiny_config(base, base / "cache", "train.steps=12"), KERNELS)
     assert model == models.VocalHead(width=4, stage_sizes=(1, 1), decoder=(8, 4), conv=KERNELS.conv, pool=KERNELS.pool)
     mesh = make_mesh()
-    ts = state.create_train_state(jax.random.PRNGKey(0), model, tx, input_size=32, mesh=mesh)
+    ts = state.create_train_state(jax.random.PRNGKey(0), model, tx, input_size=32, mesh=mesh, compiler_options=KERNELS.init_compiler_options)
     variables = {"params": ts.params, "batch_stats": ts.batch_stats}
     predict = inference.make_predict(mesh, model, kernels=KERNELS)
     rng = np.random.default_rng(0)

@@ -51,7 +51,8 @@ def test_cpu_lowering_and_compiler_options_keep_the_numbers():
     """A 64×64 input puts the last stage at 2×2 (the patch-matrix path) and runs the max-pool."""
     cpu = models.VocalHead(width=4, decoder=(8, 4), conv=lowering.CPU.conv, pool=lowering.CPU.pool)
     xla = models.VocalHead(width=4, decoder=(8, 4), conv=lowering.XLA.conv, pool=lowering.XLA.pool)
-    variables = jax.jit(lambda k: cpu.init(k, jnp.zeros((1, 64, 64, 2)), train=False))(jax.random.key(0))
+    init = jax.jit(lambda k: cpu.init(k, jnp.zeros((1, 64, 64, 2)), train=False), compiler_options=lowering.CPU.init_compiler_options)
+    variables = init(jax.random.key(0))
     assert jax.tree.structure(variables) == jax.tree.structure(jax.eval_shape(lambda k: xla.init(k, jnp.zeros((1, 64, 64, 2)), train=False), jax.random.key(0)))
     x = jax.random.normal(jax.random.key(1), (4, 64, 64, 2))
 
@@ -62,7 +63,7 @@ def test_cpu_lowering_and_compiler_options_keep_the_numbers():
         return f
 
     assert lowering.CPU.compiler_options == {"xla_cpu_experimental_ynn_fusion_type": lowering.CPU_YNN_FUSIONS}
-    assert lowering.XLA.compiler_options is None
+    assert lowering.XLA.compiler_options is None and lowering.XLA.init_compiler_options is None
     assert lowering.for_backend("cpu") is lowering.CPU and lowering.for_backend("gpu") is lowering.XLA
     ours = jax.jit(jax.value_and_grad(loss(cpu)), compiler_options=lowering.CPU.compiler_options)(variables["params"])
     ref = jax.jit(jax.value_and_grad(loss(xla)))(variables["params"])

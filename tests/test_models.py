@@ -15,6 +15,11 @@ KERNELS = lowering.for_backend()
 TINY = models.VocalHead(width=8, stage_sizes=(1, 1), decoder=(32, 16), conv=KERNELS.conv, pool=KERNELS.pool)
 
 
+def _init(model: models.VocalHead, seed: int) -> models.Variables:
+    """init_heads compiled as training compiles it (eagerly, each vmapped draw compiles alone)."""
+    return jax.jit(lambda k: models.init_heads(model, k, 32), compiler_options=KERNELS.init_compiler_options)(jax.random.key(seed))
+
+
 def test_encoder_parameter_count_at_paper_width():
     variables = jax.eval_shape(lambda k: models.init_heads(models.VocalHead(width=64), k, 224), jax.random.key(0))
     # Independent count: convolutions (no bias) + batch norm (scale, bias) of ResNet-18 on 2 channels.
@@ -31,7 +36,7 @@ def test_encoder_parameter_count_at_paper_width():
 
 
 def test_heads_are_independent_and_vmapped():
-    variables = models.init_heads(TINY, jax.random.key(1), 32)
+    variables = _init(TINY, 1)
     x = jax.random.normal(jax.random.key(2), (5, 32, 32, 2))
     f, p, _ = models.apply_heads(TINY, variables, x, train=False, strategy=KERNELS.strategy)
     assert f.shape == (6, 5, 16) and p.shape == (6, 5)  # width · 2 features after two stages
@@ -58,7 +63,7 @@ def test_bn_momentum_sets_the_running_average():
     stats = {}
     for m in (0.9, 0.5):
         model = TINY.clone(bn_momentum=m)
-        variables = models.init_heads(model, jax.random.key(1), 32)
+        variables = _init(model, 1)
         _, _, new = models.apply_heads(model, variables, x, train=True, strategy="unroll")
         stats[m] = jax.device_get(new["encoder"]["bn_init"])
     assert stats[0.9]["mean"].shape == (6, 8)

@@ -65,7 +65,7 @@ def test_abstract_train_state_matches_the_created_one(tmp_path):
     model, _, tx = state.build_model(cfg, kernels)
     mesh = make_mesh()
     abstract = state.abstract_train_state(model, tx, input_size=32, mesh=mesh)
-    created = state.create_train_state(jax.random.PRNGKey(0), model, tx, input_size=32, mesh=mesh)
+    created = state.create_train_state(jax.random.PRNGKey(0), model, tx, input_size=32, mesh=mesh, compiler_options=kernels.init_compiler_options)
     assert jax.tree_util.tree_structure(abstract) == jax.tree_util.tree_structure(created)
     for a, c in zip(jax.tree_util.tree_leaves(abstract), jax.tree_util.tree_leaves(created)):
         assert isinstance(a, jax.ShapeDtypeStruct)

@@ -56,7 +56,7 @@ def test_tiny_batch_overfit():
     """
     mesh = make_mesh()
     tx = _overfit_optimizer()
-    ts = state.create_train_state(jax.random.PRNGKey(0), TINY, tx, input_size=32, mesh=mesh)
+    ts = state.create_train_state(jax.random.PRNGKey(0), TINY, tx, input_size=32, mesh=mesh, compiler_options=KERNELS.init_compiler_options)
     step = train.make_train_step(mesh, TINY, tx, kernels=KERNELS, temperature=2.0, weight=2.0, sigma=0.05)
     flow, label = global_batch(mesh, *_random_batch(0))
     ts, first, last = _steps_on_one_batch(step, ts, flow, label, 300)
@@ -71,7 +71,7 @@ def test_bfloat16_compute_trains():
     model = TINY.clone(dtype=jnp.bfloat16)
     mesh = make_mesh()
     tx = _overfit_optimizer()
-    ts = state.create_train_state(jax.random.PRNGKey(0), model, tx, input_size=32, mesh=mesh)
+    ts = state.create_train_state(jax.random.PRNGKey(0), model, tx, input_size=32, mesh=mesh, compiler_options=KERNELS.init_compiler_options)
     flow, label = global_batch(mesh, *_random_batch(0))
     variables = {"params": ts.params, "batch_stats": ts.batch_stats}
     jaxpr = str(jax.make_jaxpr(lambda v, x: models.apply_heads(model, v, x, train=True, strategy=KERNELS.strategy))(variables, flow))
@@ -91,7 +91,7 @@ def test_bfloat16_compute_trains():
 def test_step_is_traced_once():
     mesh = make_mesh()
     tx = _overfit_optimizer()  # the overfit test's program: the compilation cache serves both
-    ts = state.create_train_state(jax.random.PRNGKey(0), TINY, tx, input_size=32, mesh=mesh)
+    ts = state.create_train_state(jax.random.PRNGKey(0), TINY, tx, input_size=32, mesh=mesh, compiler_options=KERNELS.init_compiler_options)
     step = train.make_train_step(mesh, TINY, tx, kernels=KERNELS, temperature=2.0, weight=2.0, sigma=0.05)
     for seed in range(2):
         ts, _ = step(ts, *global_batch(mesh, *_random_batch(seed)))

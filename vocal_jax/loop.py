@@ -254,7 +254,9 @@ def _train(config: ml_collections.ConfigDict, workdir: Path, mesh: Mesh, *, rest
         train_reader, batch_size=batch_size, seed=seed, fraction=fraction,
         process_index=jax.process_index(), process_count=jax.process_count(), mirror=float(config.data.mirror),
     )
-    state = create_train_state(jax.random.PRNGKey(seed), model, tx, input_size=window.size, mesh=mesh)
+    state = create_train_state(
+        jax.random.PRNGKey(seed), model, tx, input_size=window.size, mesh=mesh, compiler_options=kernels.init_compiler_options
+    )
     manager = make_manager(workdir, keep=config.train.keep_checkpoints)
     iterator = pipeline.train_iterator(dataset, workers=config.data.loader_workers)
     start = 0

@@ -198,6 +198,8 @@ class Kernels:
       strategy: how :func:`vocal_jax.models.apply_heads` runs the stacked heads.
       compiler_options: XLA options for the programs that run the model (``jax.jit(...,
         compiler_options=…)``), or None.
+      init_compiler_options: XLA options for the initialiser, which runs once (None: the
+        defaults).
     """
 
     name: LoweringName
@@ -205,15 +207,20 @@ class Kernels:
     pool: Pool
     strategy: HeadStrategy
     compiler_options: dict[str, str] | None
+    init_compiler_options: dict[str, str] | None = None
 
 
 XLA = Kernels("xla", conv=nn.Conv, pool=xla_max_pool, strategy="vmap", compiler_options=None)
+# LLVM at -O0 for the initialiser: it runs once, and on the CPU its threefry draws for every
+# parameter of six heads take ~20 s to compile at the default level against ~3 s at -O0
+# (the default model, 2-core AMD EPYC; benchmarks/RESULTS.md, "Tests").
 CPU = Kernels(
     "cpu",
     conv=partial(nn.Conv, conv_general_dilated=cpu_conv_general_dilated),
     pool=max_pool,
     strategy="unroll",
     compiler_options={"xla_cpu_experimental_ynn_fusion_type": CPU_YNN_FUSIONS},
+    init_compiler_options={"xla_backend_optimization_level": "0"},
 )
 
 

@@ -121,10 +121,15 @@ def abstract_train_state(model: VocalHead, tx: optax.GradientTransformation, *, 
     return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=replicated(mesh)), abstract)
 
 
-def create_train_state(key: jax.Array, model: VocalHead, tx: optax.GradientTransformation, *, input_size: int, mesh: Mesh) -> TrainState:
+def create_train_state(
+    key: jax.Array, model: VocalHead, tx: optax.GradientTransformation, *, input_size: int, mesh: Mesh, compiler_options: dict[str, str] | None = None
+) -> TrainState:
     """Initialise the stacked model and optimizer, replicated over ``mesh``.
 
     Shapes come from ``jax.eval_shape`` first, so the state is allocated once, already placed.
+    ``compiler_options`` go to the initialiser's ``jax.jit`` (the kernels' ``init_compiler_options``,
+    :class:`vocal_jax.lowering.Kernels`).
     """
     abstract = abstract_train_state(model, tx, input_size=input_size, mesh=mesh)
-    return jax.jit(_initialiser(model, tx, input_size), out_shardings=jax.tree.map(lambda x: x.sharding, abstract))(key)
+    shardings = jax.tree.map(lambda x: x.sharding, abstract)
+    return jax.jit(_initialiser(model, tx, input_size), out_shardings=shardings, compiler_options=compiler_options)(key)
