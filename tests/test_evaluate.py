@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from tests.conftest import TrainedRun, one_line_error
-from vocal_jax import DOF_NAMES, baselines, cli, geometry, metrics
+from vocal_jax import DOF_NAMES, baselines, cli, geometry, metrics, pair_errors
 from vocal_jax.data import kitti
 from vocal_jax.evaluate import evaluate_run, score_results
 
@@ -47,8 +47,17 @@ def test_evaluate_run_writes_everything(trained_run: TrainedRun, tmp_path: Path)
         manual.append(manual[-1] @ step)
     const = metrics.kitti_drift(gt, np.stack(manual))
     assert saved["baselines"]["constant_mean"]["kitti"]["02"]["t_rel"] == pytest.approx(const["t_rel"], rel=1e-6)
+    # Per-pair errors (docs/conventions.md §12) of every method, recomputed from the written poses.
+    by_hand = pair_errors.pair_summary(pair_errors.pair_errors(gt, est))
+    assert saved["pairs"]["02"]["pairs"] == len(gt) - 1 and saved["pairs"]["02"] == pytest.approx(saved["pairs"]["all"])
+    for key in ("forward_error_pct", "speed_ratio", "path_ratio", "rotation_deg", "heading_deg"):
+        assert saved["pairs"]["02"][key] == pytest.approx(by_hand[key], rel=1e-6), key
+    assert saved["baselines"]["constant_mean"]["pairs"]["02"]["speed_ratio"] == pytest.approx(
+        pair_errors.pair_summary(pair_errors.pair_errors(gt, np.stack(manual)))["speed_ratio"], rel=1e-9
+    )
+    assert saved["baselines"]["classical"]["pairs"]["02"]["path_ratio"] == pytest.approx(1.0, abs=1e-6)  # its scale is the ground truth's
     text = (out / "report.md").read_text()
-    for needle in ("| VOCAL (this run) |", "| Classical VO (essential matrix, GT scale) |", "| Constant mean motion |", "x r_s", "pitch r_k", "Sim(3)", "ground truth"):
+    for needle in ("| VOCAL (this run) |", "| Classical VO (essential matrix, GT scale) |", "| Constant mean motion |", "x r_s", "pitch r_k", "Sim(3)", "ground truth", "## Per-pair errors", "| 02 | VOCAL (this run) | 99 |"):
         assert needle in text
     for name in ("trajectory_02", "latent_02", "predictions_02", "drift_vs_length", "drift_vs_speed"):
         assert _png_ok(out / "figures" / f"{name}.png"), name
@@ -90,6 +99,7 @@ def test_score_a_results_folder(tmp_path, capsys):
     expected = metrics.kitti_drift(kitti.read_poses(tmp_path / "gt" / "09.txt"), kitti.read_poses(results / "09.txt"))
     assert saved["kitti"]["09"]["t_rel"] == pytest.approx(expected["t_rel"], rel=1e-9)
     assert saved["kitti"]["09"]["t_rel"] == pytest.approx(5.0, abs=0.3)
+    assert saved["pairs"]["09"]["speed_ratio"] == pytest.approx(1.05, abs=1e-3) and saved["pairs"]["all"]["pairs"] == 300
     assert "ranking" not in saved
     assert _png_ok(results / "eval" / "figures" / "trajectory_09.png")
     # A pose-count mismatch names both files.

@@ -6,7 +6,7 @@ Two modes:
   from the flow cache (the run's own, or for a foreign ``--data`` root, ``OUT/flow_cache`` or
   ``--cache``: never inside the data root); the prediction is :mod:`vocal_jax.predict`'s
   (``OUT/poses/NN.txt``, ``.tum``, ``_motion.csv``); then the trajectories are scored with the
-  devkit's drift, ATE and RPE, beside two baselines, and the features are ranked against the
+  devkit's drift, per-pair errors (any clip length), ATE and RPE, beside two baselines, and the features are ranked against the
   ground truth (paper Table 1) along the principal directions the checkpoint stores (fitted on
   training pairs).
 - ``score_results(RESULTS, GT)``: score any KITTI-format results folder against ground truth.
@@ -23,7 +23,7 @@ from typing import Any
 import ml_collections
 import numpy as np
 
-from vocal_jax import DOF_NAMES, baselines, metrics, plots, report
+from vocal_jax import DOF_NAMES, baselines, metrics, pair_errors, plots, ranking, report
 from vocal_jax.data import cache, kitti, pipeline
 from vocal_jax.synth import dataset
 from vocal_jax.predict import LoadedRun, Trajectory, load_run, predict_trajectory, write_sequence
@@ -77,9 +77,10 @@ def evaluate_run(
     meta = run.meta
     directions = [(meta.ranking_mean[h], meta.ranking_direction[h]) for h in range(len(DOF_NAMES))]
 
-    results: dict[str, Any] = {"checkpoint": {"run": str(run_dir), "step": run.step}, "kitti": {}, "ate": {}, "rpe": {}, "ranking": {}}
-    methods: dict[str, dict[str, Any]] = {m: {"kitti": {}, "ate": {}} for m in (("classical", "constant_mean") if classical else ("constant_mean",))}
+    results: dict[str, Any] = {"checkpoint": {"run": str(run_dir), "step": run.step}, "kitti": {}, "pairs": {}, "ate": {}, "rpe": {}, "ranking": {}}
+    methods: dict[str, dict[str, Any]] = {m: {"kitti": {}, "pairs": {}, "ate": {}} for m in (("classical", "constant_mean") if classical else ("constant_mean",))}
     segments: dict[str, list] = {"vocal": [], **{m: [] for m in methods}}
+    pairs: dict[str, list[pair_errors.PairErrors]] = {method: [] for method in segments}
     for name in progress_bar(names, desc="eval", unit="seq", enabled=progress):
         seq = opened[name]
         trajectory = predict_trajectory(run, pipeline.eval_batches(cache_path, name, batch_size=run.batch_size))
@@ -89,17 +90,21 @@ def evaluate_run(
         for method, est in estimates.items():
             seg, scores = _score(seq.poses, est)
             segments[method].append(seg)
+            pairs[method].append(pair_errors.pair_errors(seq.poses, est))
             target = results if method == "vocal" else methods[method]
             target["kitti"][name], target["ate"][name] = scores["kitti"], scores["ate"]
+            target["pairs"][name] = pair_errors.pair_summary(pairs[method][-1])
         results["rpe"][name] = metrics.relative_pose_error(seq.poses, trajectory.poses)
         rows = trajectory.rows
         results["ranking"][name] = {
-            dof: metrics.rank_correlations(rows["features"][h], rows["labels"][:, h], *directions[h]) for h, dof in enumerate(DOF_NAMES)
+            dof: ranking.rank_correlations(rows["features"][h], rows["labels"][:, h], *directions[h]) for h, dof in enumerate(DOF_NAMES)
         }
         _figures(out / "figures", name, seq.poses, estimates, trajectory)
     results["kitti"]["all"] = metrics.drift_summary(segments["vocal"])
+    results["pairs"]["all"] = pair_errors.pair_summary(pairs["vocal"])
     for method in methods:
         methods[method]["kitti"]["all"] = metrics.drift_summary(segments[method])
+        methods[method]["pairs"]["all"] = pair_errors.pair_summary(pairs[method])
     results["baselines"] = methods
     by_world = world_groups(c, own_root, root, names, segments)
     if by_world is not None:
@@ -170,17 +175,20 @@ def score_results(results_dir: str | Path, gt_dir: str | Path, *, sequences: lis
         sequences = sorted(p.stem for p in results_dir.glob("*.txt") if (gt_dir / p.name).is_file())
         if not sequences:
             raise FileNotFoundError(f"{results_dir}: no NN.txt with a matching ground-truth file in {gt_dir}")
-    results: dict[str, Any] = {"kitti": {}, "ate": {}, "rpe": {}}
-    segments = []
+    results: dict[str, Any] = {"kitti": {}, "pairs": {}, "ate": {}, "rpe": {}}
+    segments, pairs = [], []
     for name in sequences:
         gt, est = metrics.read_pose_pair(gt_dir / f"{name}.txt", results_dir / f"{name}.txt")
         seg = metrics.segment_errors(gt, est)
         segments.append(seg)
         results["kitti"][name] = metrics.drift_summary(seg)
+        pairs.append(pair_errors.pair_errors(gt, est))
+        results["pairs"][name] = pair_errors.pair_summary(pairs[-1])
         results["ate"][name] = _safe_ate(gt, est)
         results["rpe"][name] = metrics.relative_pose_error(gt, est)
         plots.trajectory(gt, {"estimate": est}, out / "figures" / f"trajectory_{name}.png", title=f"sequence {name}")
     results["kitti"]["all"] = metrics.drift_summary(segments)
+    results["pairs"]["all"] = pair_errors.pair_summary(pairs)
     plots.drift_vs_length({"estimate": results["kitti"]["all"]}, out / "figures" / "drift_vs_length.png")
     plots.drift_vs_speed({"estimate": results["kitti"]["all"]}, out / "figures" / "drift_vs_speed.png")
     report.write(out, results, notes=[f"Results: {results_dir}; ground truth: {gt_dir}."], method="estimate")

@@ -21,13 +21,14 @@ import optax
 import orbax.checkpoint as ocp
 from jax.sharding import Mesh
 
-from vocal_jax import DOF_NAMES, lowering, metrics
+from vocal_jax import DOF_NAMES, lowering
 from vocal_jax.config import ConfigError, check_devices, flow_window, parse_size, synthetic_worlds, to_json, validate
 from vocal_jax.data import cache, kitti, pipeline
 from vocal_jax.flow import FarnebackParams, FlowWindow
 from vocal_jax.inference import Predict, make_predict, predict_rows
 from vocal_jax.parallel import global_batch, make_mesh, sync_processes
 from vocal_jax.progress import bar as progress_bar
+from vocal_jax.ranking import fit_principal_direction, rank_correlations
 from vocal_jax.state import build_model, create_train_state
 from vocal_jax.synth.dataset import RenderOptions, centred_window, ensure_rendered
 from vocal_jax.train import head_losses, make_train_step
@@ -48,7 +49,7 @@ def fit_ranking(predict: Predict, variables: Any, mesh: Mesh, fit: Callable[[], 
       never needs the training data again.
     """
     fitted = predict_rows(predict, variables, mesh, fit())
-    pairs = [metrics.fit_principal_direction(fitted["features"][h], fitted["labels"][:, h]) for h in range(len(DOF_NAMES))]
+    pairs = [fit_principal_direction(fitted["features"][h], fitted["labels"][:, h]) for h in range(len(DOF_NAMES))]
     return np.stack([m for m, _ in pairs]), np.stack([d for _, d in pairs])
 
 
@@ -88,7 +89,7 @@ def validate_model(
         out[f"val/loss/{name}"] = float(losses["loss"][h])
         out[f"val/mae/{name}"] = float(error[:, h].mean())
         out[f"val/mae_mean/{name}"] = float(np.abs(truth[:, h] - labels.mean[h]).mean())
-        out[f"val/spearman/{name}"] = metrics.rank_correlations(rows["features"][h], truth[:, h], ranking[0][h], ranking[1][h])["spearman"]
+        out[f"val/spearman/{name}"] = rank_correlations(rows["features"][h], truth[:, h], ranking[0][h], ranking[1][h])["spearman"]
     return out
 
 

@@ -17,6 +17,7 @@ import numpy as np
 
 from vocal_jax import DOF_NAMES, atomic
 from vocal_jax.metrics import DEVKIT_MIN_SEGMENTS, DEVKIT_SPEED_HALF_WIDTH
+from vocal_jax.pair_errors import MIN_FORWARD_M
 
 METHOD_NAMES = {
     "vocal": "VOCAL (this run)",
@@ -41,6 +42,14 @@ ATE_NOTE = "ATE: RMSE of positions after the best rigid SE(3) alignment (Umeyama
 CLASSICAL_NOTE = (
     "The classical baseline is monocular (corners, essential matrix, recoverPose): it cannot see "
     "metric scale, so each pair's translation length is taken from the ground truth."
+)
+
+PAIR_NOTE = (
+    "Per-pair errors (defined on any clip, also one shorter than the devkit's 100 m): forward "
+    "speed = z of each pair's relative motion; its error |z_est − z_true| / |z_true| (median over "
+    f"pairs whose true z ≥ {MIN_FORWARD_M:g} m) and the median of z_est / z_true; path ratio = Σ‖t_est‖ / "
+    "Σ‖t_true‖; rotation = angle of inv(R_true)·R_est; heading = |pitch_est − pitch_true| (the turn "
+    "about the camera's vertical axis); medians over pairs, degrees."
 )
 
 
@@ -98,6 +107,21 @@ def speed_table(rows: dict[str, dict[str, dict]]) -> str:
     return head + body
 
 
+def pair_table(rows: dict[str, dict[str, dict]], sequences: list[str]) -> str:
+    """Markdown: one row per sequence (and all) and method, the :func:`vocal_jax.pair_errors.pair_summary` figures."""
+    head = ("| Sequence | Method | pairs | forward-speed error % | speed ratio | path ratio | rotation deg | heading deg |\n"
+            "|---|---|---|---|---|---|---|---|\n")
+    body = ""
+    for s in [*sequences, "all"]:
+        for method, pairs in rows.items():
+            if s not in pairs:
+                continue
+            p = pairs[s]
+            body += (f"| {s} | {METHOD_NAMES.get(method, method)} | {p['pairs']} | {_fmt(p['forward_error_pct'], 1)} | "
+                     f"{_fmt(p['speed_ratio'], 3)} | {_fmt(p['path_ratio'], 3)} | {_fmt(p['rotation_deg'], 3)} | {_fmt(p['heading_deg'], 3)} |\n")
+    return head + body
+
+
 def ranking_tables(ranking: dict[str, dict[str, dict]]) -> str:
     """Markdown: paper Table 1, two halves (x, y, z; roll, pitch, yaw), r_s and r_k per DoF."""
     out = ""
@@ -141,6 +165,9 @@ def write(out: str | Path, results: dict[str, Any], *, notes: list[str], method:
     text += (f"Bins of ±{DEVKIT_SPEED_HALF_WIDTH:g} m/s around each centre (they overlap: a segment counts in one or two); "
              f"† fewer than {DEVKIT_MIN_SEGMENTS} segments, a bin the devkit does not write; bins without segments are left out.\n\n")
     text += speed_table({m: k["all"]["per_speed"] for m, k in rows.items()}) + "\n"
+    if "pairs" in results:
+        prows = {method: results["pairs"], **{m: r["pairs"] for m, r in results.get("baselines", {}).items() if "pairs" in r}}
+        text += "## Per-pair errors (any clip length)\n\n" + pair_table(prows, sequences) + "\n"
     if "by_world" in results:
         text += world_table(results["by_world"], method)
     text += "## Absolute trajectory error (m)\n\n| Sequence | ATE after SE(3) alignment |\n|---|---|\n"
@@ -151,7 +178,7 @@ def write(out: str | Path, results: dict[str, Any], *, notes: list[str], method:
         text += "## Feature ranking (Spearman r_s, Kendall r_k), paper Table 1 layout\n\n"
         text += "Between each DoF and the first principal component of its head's features, fitted on training pairs (sign: positive training correlation).\n\n"
         text += ranking_tables(results["ranking"])
-    text += "## What was computed\n\n" + f"- {DRIFT_NOTE}\n" + f"- {SPEED_NOTE}\n" + f"- {ATE_NOTE}\n"
+    text += "## What was computed\n\n" + f"- {DRIFT_NOTE}\n" + f"- {SPEED_NOTE}\n" + (f"- {PAIR_NOTE}\n" if "pairs" in results else "") + f"- {ATE_NOTE}\n"
     if "classical" in results.get("baselines", {}):
         text += f"- {CLASSICAL_NOTE}\n"
     speed_png = ", drift_vs_speed.png" if (out / "figures" / "drift_vs_speed.png").is_file() else ""

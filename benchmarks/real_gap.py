@@ -1,0 +1,202 @@
+"""Where Farneback's errors on real KITTI frames differ from its errors on our renders, by region.
+
+The model sees only Farneback's flow, so what matters about a rendered world is whether
+Farneback errs on it as it errs on real frames. For each real clip (the KITTI-layout root
+``--kitti``, by default ``../shared/data/kitti-real``: 01, a highway on-ramp; 06, a residential
+street) and for renders of the same motion (its ground-truth poses replayed by the simulator in
+each of ``--worlds``, depth maps on), every pair's flow (the paper's Farneback values, the full
+frame) is compared with the true flow region by region:
+
+- **road**: the region in front of the car, rows cy+50 … cy+150 and columns cx ± 120. On real
+  frames its true flow is the ground plane's, 1.65 m under the camera (KITTI's mounting), moved
+  by the ground-truth motion; on renders it is the depth map's (cars in the region included).
+- **sky**: on real frames, pixels above the horizon (row < cy − 30) brighter than 170 of 255 with
+  no edge nearby, whose true flow is the rotation's alone (points at infinity); on renders, the
+  pixels with infinite depth.
+- **sides**: renders only (their depth is known): the columns outside cx ± 240, every depth.
+
+Per region and pair: the median endpoint error (px), the median ratio of Farneback's magnitude
+to the true one, the true magnitude; and what drives Farneback there: the median gradient
+magnitude (Sobel, grey levels per pixel), texture (standard deviation of the Laplacian),
+brightness, and the share of saturated pixels (≥ 250 or ≤ 5). Medians over pairs are reported.
+
+Run::
+
+    python benchmarks/real_gap.py --json benchmarks/results/real_gap.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import pathlib
+import sys
+import tempfile
+from collections.abc import Sequence
+from typing import Any
+
+import cv2
+import numpy as np
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+import harness  # noqa: E402
+
+from vocal_jax import geometry  # noqa: E402
+from vocal_jax.data import kitti  # noqa: E402
+from vocal_jax.flow import farneback  # noqa: E402
+from vocal_jax.synth.dataset import synthesize  # noqa: E402
+from vocal_jax.synth.road import CAMERA_HEIGHT  # noqa: E402
+
+KITTI_REAL = pathlib.Path(__file__).resolve().parents[2] / "shared" / "data" / "kitti-real"
+ROAD_ROWS = (50, 150)  # below the principal point
+ROAD_HALF_WIDTH = 120
+SIDE_HALF_WIDTH = 240
+SKY_ABOVE = 30
+SKY_BRIGHT = 170
+SKY_EDGE = 20.0  # Sobel magnitude: an edge (a tree, a pole) within the 5-pixel neighbourhood
+SATURATED = (5, 250)
+
+
+def _pixels(h: int, w: int) -> tuple[np.ndarray, np.ndarray]:
+    return np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+
+
+def _project(k: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """(…, 3) camera points → (…, 2) pixels."""
+    uvw = points @ k.T
+    return uvw[..., :2] / uvw[..., 2:3]
+
+
+def true_flow(k: np.ndarray, motion: np.ndarray, depth: np.ndarray) -> np.ndarray:
+    """(H, W, 2) flow of pixels at z-depth ``depth`` (inf: at infinity) under ``motion``.
+
+    ``motion`` is the pair's relative motion T (camera i+1 in camera i's frame, docs/conventions.md
+    §2): a point X of camera i is ``Rᵀ (X − t)`` in camera i+1.
+    """
+    h, w = depth.shape
+    u, v = _pixels(h, w)
+    rays = np.stack([(u - k[0, 2]) / k[0, 0], (v - k[1, 2]) / k[1, 1], np.ones_like(u)], -1)
+    r, t = motion[:3, :3], motion[:3, 3]
+    finite = np.isfinite(depth)
+    points = rays * np.where(finite, depth, 1.0)[..., None]
+    moved = np.where(finite[..., None], (points - t) @ r, rays @ r)  # Rᵀ(X − t), row-vector form
+    return _project(k, moved) - np.stack([u, v], -1)
+
+
+def ground_depth(k: np.ndarray, h: int, w: int, height: float = CAMERA_HEIGHT) -> np.ndarray:
+    """(H, W) z-depth of the ground plane ``height`` below the camera (inf above the horizon)."""
+    _, v = _pixels(h, w)
+    dy = (v - k[1, 2]) / k[1, 1]
+    with np.errstate(divide="ignore"):
+        return np.where(dy > 1e-6, height / np.maximum(dy, 1e-12), np.inf)
+
+
+def texture(img: np.ndarray) -> dict[str, np.ndarray]:
+    """Per-pixel gradient magnitude and Laplacian of a grey frame (float32)."""
+    f = img.astype(np.float32)
+    gx, gy = cv2.Sobel(f, cv2.CV_32F, 1, 0, ksize=3), cv2.Sobel(f, cv2.CV_32F, 0, 1, ksize=3)
+    return {"grad": np.hypot(gx, gy) / 8.0, "lap": cv2.Laplacian(f, cv2.CV_32F, ksize=3)}
+
+
+def region_masks(k: np.ndarray, img: np.ndarray, depth: np.ndarray | None, grad: np.ndarray) -> dict[str, np.ndarray]:
+    """Boolean (H, W) masks of the regions this benchmark scores (module docstring)."""
+    h, w = img.shape
+    u, v = _pixels(h, w)
+    cx, cy = k[0, 2], k[1, 2]
+    road = (v >= cy + ROAD_ROWS[0]) & (v < cy + ROAD_ROWS[1]) & (np.abs(u - cx) <= ROAD_HALF_WIDTH)
+    if depth is None:
+        edges = cv2.dilate((grad > SKY_EDGE).astype(np.uint8), np.ones((11, 11), np.uint8)) > 0
+        sky = (v < cy - SKY_ABOVE) & (img >= SKY_BRIGHT) & ~edges
+        return {"road": road, "sky": sky}
+    return {"road": road & np.isfinite(depth), "sky": ~np.isfinite(depth), "sides": (np.abs(u - cx) > SIDE_HALF_WIDTH) & np.isfinite(depth)}
+
+
+def pair_rows(k: np.ndarray, prev: np.ndarray, nxt: np.ndarray, motion: np.ndarray, depth: np.ndarray | None) -> dict[str, dict[str, float]]:
+    """Per region: the figures of one pair (module docstring)."""
+    h, w = prev.shape
+    truth = true_flow(k, motion, ground_depth(k, h, w) if depth is None else depth)
+    est = farneback(prev, nxt).astype(np.float64)
+    feats = texture(prev)
+    out = {}
+    for name, mask in region_masks(k, prev, depth, feats["grad"]).items():
+        if mask.sum() < 50:
+            continue
+        t, e = truth[mask], est[mask]
+        tm = np.linalg.norm(t, axis=1)
+        moving = tm > 0.5  # a ratio of sub-pixel flow says little
+        out[name] = {
+            "pixels": int(mask.sum()),
+            "epe_px": float(np.median(np.linalg.norm(e - t, axis=1))),
+            "ratio": float(np.median(np.linalg.norm(e[moving], axis=1) / tm[moving])) if moving.sum() >= 50 else float("nan"),
+            "true_px": float(np.median(tm)),
+            "grad": float(np.median(feats["grad"][mask])),
+            "texture": float(np.std(feats["lap"][mask])),
+            "brightness": float(np.mean(prev[mask])),
+            "saturated_pct": 100.0 * float(np.mean((prev[mask] <= SATURATED[0]) | (prev[mask] >= SATURATED[1]))),
+        }
+    return out
+
+
+def clip_rows(label: str, seq: kitti.KittiSequence, *, depth_dir: pathlib.Path | None, step: int) -> list[dict[str, Any]]:
+    """Medians over the pairs of one clip (every ``step``-th pair), one row per region."""
+    frames = [kitti.read_image(p) for p in seq.images]
+    motions = geometry.relative_motions(seq.poses)
+    per: dict[str, list[dict[str, float]]] = {}
+    for i in range(0, len(frames) - 1, step):
+        depth = None if depth_dir is None else np.load(depth_dir / f"{i:06d}.npy")
+        for region, fig in pair_rows(seq.intrinsics, frames[i], frames[i + 1], motions[i], depth).items():
+            per.setdefault(region, []).append(fig)
+    rows = []
+    for region, figs in per.items():
+        row: dict[str, Any] = {"clip": label, "region": region, "pairs": len(figs)}
+        for key in figs[0]:
+            row[key] = float(np.nanmedian([f[key] for f in figs]))
+        rows.append(row)
+    return rows
+
+
+def run(args: argparse.Namespace) -> dict[str, Any]:
+    cv2.setNumThreads(1)
+    rows: list[dict[str, Any]] = []
+    with tempfile.TemporaryDirectory(prefix="vocal-real-gap-") as tmp:
+        for name in args.sequences:
+            real = kitti.open_sequence(args.kitti, name)
+            rows += clip_rows(f"{name} real", real, depth_dir=None, step=args.step)
+            print(f"{name} real done", flush=True)
+            h, w = kitti.read_image(real.images[0]).shape
+            for world in args.worlds:
+                root = pathlib.Path(tmp) / f"{name}-{world}"
+                synthesize(root, [name], frames=None, poses=real.poses, seed=args.seed, size=(w, h), depth=True, progress=False, worlds=world)
+                rendered = kitti.open_sequence(root, name)
+                rows += clip_rows(f"{name} render {world}", rendered, depth_dir=root / "sequences" / name / "depth", step=args.step)
+                print(f"{name} render {world} done", flush=True)
+    return {"config": {"kitti": str(args.kitti), "sequences": args.sequences, "worlds": args.worlds, "step": args.step, "seed": args.seed}, "rows": rows}
+
+
+COLUMNS = [
+    ("clip", "clip", "s"), ("region", "region", "s"), ("pairs", "pairs", "d"), ("epe_px", "EPE px", ".2f"), ("ratio", "|F|/|true|", ".2f"),
+    ("true_px", "true px", ".1f"), ("grad", "gradient", ".1f"), ("texture", "texture", ".1f"), ("brightness", "brightness", ".0f"),
+    ("saturated_pct", "saturated %", ".1f"),
+]
+
+
+def report(payload: dict[str, Any]) -> str:
+    m = payload["machine"]
+    return f"{m['cpu']} (commit {m.get('git_commit')})\n" + harness.format_table(payload["rows"], COLUMNS)
+
+
+def options() -> argparse.ArgumentParser:
+    p = harness.parser(__doc__)
+    p.add_argument("--kitti", type=pathlib.Path, default=KITTI_REAL, help="KITTI-layout root of the real clips")
+    p.add_argument("--sequences", nargs="+", default=["01", "06"])
+    p.add_argument("--worlds", nargs="+", default=["street", "suburb"], help="families to render each clip's motion in")
+    p.add_argument("--step", type=int, default=1, help="every STEP-th pair")
+    p.add_argument("--seed", type=int, default=0)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
+    return harness.main(options(), run, report, argv, packages=("numpy", "opencv-python-headless"))
+
+
+if __name__ == "__main__":
+    main()

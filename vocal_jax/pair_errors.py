@@ -1,0 +1,135 @@
+"""Per-pair errors: what is defined on a clip of any length (docs/conventions.md §12).
+
+KITTI's drift needs 100 m of path at least (:mod:`vocal_jax.metrics`); a real clip of 50 frames
+has none. Each frame pair's relative motion is compared with the ground truth's instead: the
+forward motion (relative error and ratio), the rotation angle, the heading (pitch: the turn
+about the camera's vertical axis, docs/conventions.md §2) and the path length. Nothing is
+aligned: the model predicts metric motion.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Iterable
+
+import numpy as np
+
+from vocal_jax import geometry
+
+_PERCENT = 100.0
+
+
+def _check_poses(gt_poses: np.ndarray, est_poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    gt = np.asarray(gt_poses, dtype=np.float64)
+    est = np.asarray(est_poses, dtype=np.float64)
+    for name, p in (("gt_poses", gt), ("est_poses", est)):
+        if p.ndim != 3 or p.shape[1:] != (4, 4) or p.shape[0] < 2:
+            raise ValueError(f"{name} must have shape (n, 4, 4) with n ≥ 2; got {p.shape}")
+        if not np.isfinite(p).all():
+            raise ValueError(f"{name} holds non-finite numbers")
+    if gt.shape[0] != est.shape[0]:
+        raise ValueError(f"ground truth has {gt.shape[0]} poses but the estimate has {est.shape[0]}; they must match frame for frame")
+    return gt, est
+
+
+MIN_FORWARD_M = 0.1
+"""Pairs whose true forward motion is below this (1 m/s at 10 Hz) have no relative speed error."""
+
+
+@dataclasses.dataclass(frozen=True)
+class PairErrors:
+    """Errors of each frame pair's relative motion (docs/conventions.md §12).
+
+    Attributes:
+      forward_true, forward_est: (m,) forward motion ``z`` of each pair, metres (the camera's
+        z axis: a car's forward speed times the frame interval).
+      length_true, length_est: (m,) translation length ``‖t‖`` of each pair, metres.
+      rotation_deg: (m,) angle of ``inv(R_true) · R_est``, degrees.
+      heading_deg: (m,) ``|pitch_est − pitch_true|``, degrees (pitch turns about the camera's
+        vertical axis: the car's heading change).
+    """
+
+    forward_true: np.ndarray
+    forward_est: np.ndarray
+    length_true: np.ndarray
+    length_est: np.ndarray
+    rotation_deg: np.ndarray
+    heading_deg: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.forward_true.shape[0])
+
+    @staticmethod
+    def concatenate(parts: Iterable[PairErrors]) -> PairErrors:
+        """The pairs of several sequences in one."""
+        fields = [f.name for f in dataclasses.fields(PairErrors)]
+        parts = list(parts)
+        return PairErrors(**{k: np.concatenate([getattr(p, k) for p in parts]) if parts else np.zeros(0) for k in fields})
+
+
+def pair_errors(gt_poses: np.ndarray, est_poses: np.ndarray) -> PairErrors:
+    """Per-pair errors of an estimated trajectory against the ground truth (no alignment).
+
+    Args:
+      gt_poses, est_poses: (n, 4, 4) world-from-camera poses, frame for frame.
+
+    Returns:
+      :class:`PairErrors` of the n − 1 consecutive pairs.
+
+    >>> import numpy as np
+    >>> from vocal_jax import geometry
+    >>> gt = geometry.chain(geometry.se3_from_6dof(np.tile([0, 0, 1.0, 0, 0.01, 0], (4, 1))))
+    >>> est = geometry.chain(geometry.se3_from_6dof(np.tile([0, 0, 0.9, 0, 0.01, 0], (4, 1))))
+    >>> e = pair_errors(gt, est)
+    >>> np.round(e.forward_est / e.forward_true, 3).tolist(), np.round(e.heading_deg, 6).tolist()
+    ([0.9, 0.9, 0.9, 0.9], [0.0, 0.0, 0.0, 0.0])
+    """
+    gt, est = _check_poses(gt_poses, est_poses)
+    g, p = geometry.relative_motions(gt), geometry.relative_motions(est)
+    g6, p6 = geometry.sixdof_from_se3(g), geometry.sixdof_from_se3(p)
+    rotation = geometry.rotation_angle(np.swapaxes(g[:, :3, :3], -1, -2) @ p[:, :3, :3])
+    return PairErrors(
+        forward_true=g6[:, 2], forward_est=p6[:, 2],
+        length_true=np.linalg.norm(g[:, :3, 3], axis=1), length_est=np.linalg.norm(p[:, :3, 3], axis=1),
+        rotation_deg=np.degrees(rotation),
+        heading_deg=np.degrees(np.abs(p6[:, 4] - g6[:, 4])),
+    )
+
+
+def pair_summary(errors: PairErrors | Iterable[PairErrors], *, min_forward: float = MIN_FORWARD_M) -> dict[str, float | int]:
+    """Medians (and means) of per-pair errors, over one sequence or the pairs of several.
+
+    Args:
+      errors: one :class:`PairErrors` or several (pooled pair by pair).
+      min_forward: pairs whose true forward motion is below this (metres) are left out of the
+        forward-speed figures (a relative error of a standing car is undefined).
+
+    Returns:
+      ``pairs``; ``speed_pairs`` (those with a forward-speed figure); ``forward_error_pct``
+      (median ``|z_est − z_true| / |z_true|``, %) and its mean ``forward_error_pct_mean``;
+      ``speed_ratio`` (median ``z_est / z_true``); ``path_ratio`` (``Σ‖t_est‖ / Σ‖t_true‖``);
+      ``rotation_deg`` and ``heading_deg`` (medians, degrees) and their means; NaN where no
+      pair qualifies.
+    """
+    e = errors if isinstance(errors, PairErrors) else PairErrors.concatenate(errors)
+    moving = np.abs(e.forward_true) >= min_forward
+    rel = np.abs(e.forward_est[moving] - e.forward_true[moving]) / np.abs(e.forward_true[moving])
+    ratio = e.forward_est[moving] / e.forward_true[moving]
+
+    def stat(f, x: np.ndarray) -> float:
+        return float(f(x)) if x.size else math.nan
+
+    path = float(e.length_true.sum())
+    return {
+        "pairs": len(e),
+        "speed_pairs": int(moving.sum()),
+        "forward_error_pct": _PERCENT * stat(np.median, rel),
+        "forward_error_pct_mean": _PERCENT * stat(np.mean, rel),
+        "speed_ratio": stat(np.median, ratio),
+        "path_ratio": float(e.length_est.sum()) / path if path > 0 else math.nan,
+        "rotation_deg": stat(np.median, e.rotation_deg),
+        "rotation_deg_mean": stat(np.mean, e.rotation_deg),
+        "heading_deg": stat(np.median, e.heading_deg),
+        "heading_deg_mean": stat(np.mean, e.heading_deg),
+    }
