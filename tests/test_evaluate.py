@@ -80,6 +80,22 @@ def test_eval_cli_with_a_chosen_step(trained_run: TrainedRun, tmp_path: Path, ca
     assert "no checkpoint of step 3" in capsys.readouterr().err
 
 
+def test_a_clip_shorter_than_100_m_is_scored_pair_by_pair(tmp_path, capsys):
+    """No drift segment exists on 30 m of path: the command says so and gives the per-pair figures."""
+    rel = np.zeros((30, 6))
+    rel[:, 2] = 1.0
+    (tmp_path / "gt").mkdir()
+    (tmp_path / "results").mkdir()
+    kitti.write_poses(tmp_path / "gt" / "01.txt", geometry.chain(geometry.se3_from_6dof(rel)))
+    kitti.write_poses(tmp_path / "results" / "01.txt", geometry.chain(geometry.se3_from_6dof(rel * [1, 1, 0.8, 1, 1, 1])))
+    assert cli.main(["eval", "--results", str(tmp_path / "results"), "--gt-poses", str(tmp_path / "gt")]) == 0
+    out = capsys.readouterr().out
+    assert "no 100 m segment for KITTI drift; over 30 pairs: forward-speed error 20.0 % (median), path ratio 0.800" in out
+    saved = json.loads((tmp_path / "results" / "eval" / "metrics.json").read_text())
+    assert saved["kitti"]["01"]["segments"] == 0 and saved["pairs"]["01"]["speed_ratio"] == pytest.approx(0.8)
+    assert "| 01 | Estimate | 30 | 20.0 | 0.800 | 0.800 |" in (tmp_path / "results" / "eval" / "report.md").read_text()
+
+
 def test_score_a_results_folder(tmp_path, capsys):
     rng = np.random.default_rng(0)
     rel = np.zeros((300, 6))

@@ -181,8 +181,12 @@ def _eval(args: argparse.Namespace) -> None:
         check_output_dir(out, inputs=[args.data] if args.data else [])  # never over the data it reads
         res = evaluate_run(args.run_dir, data_root=args.data, cache_dir=args.cache, sequences=args.sequences, out=out, step=args.step,
                            classical=not args.no_classical, progress=not args.no_progress)
-    overall = res["kitti"]["all"]
-    print(f"t_rel {overall['t_rel']:.2f} %  r_rel {overall['r_rel']:.2f} deg/100 m over {overall['segments']} segments")
+    overall, pairs = res["kitti"]["all"], res["pairs"]["all"]
+    if overall["segments"]:
+        print(f"t_rel {overall['t_rel']:.2f} %  r_rel {overall['r_rel']:.2f} deg/100 m over {overall['segments']} segments")
+    else:  # clips shorter than the devkit's 100 m: the per-pair errors are what is defined
+        print(f"no 100 m segment for KITTI drift; over {pairs['pairs']} pairs: forward-speed error {pairs['forward_error_pct']:.1f} % (median), "
+              f"path ratio {pairs['path_ratio']:.3f}, heading error {pairs['heading_deg']:.3f} deg (median)")
     print(f"report: {out / 'report.md'}  figures: {out / 'figures'}  metrics: {out / 'metrics.json'}")
 
 
