@@ -17,7 +17,7 @@ Run::
 Expected on a 2-core CPU: the whole first run (rendering, flow, training, eval) in about ten
 minutes; on the validation drive the mean |error| of z and of pitch at most a fifth of that of
 predicting the training mean (``runs/synthetic/metrics.jsonl``); over the four test drives
-t_rel about 15 % and r_rel about 14 deg/100 m, most of it made in the sharpest intersection
+t_rel about 13–15 % and r_rel about 12–14 deg/100 m, most of it made in the sharpest intersection
 turns of the in-family drives. Each measured run (stage times, drift, machine, commit) is in
 benchmarks/RESULTS.md, "First run"; ``configs/synthetic_worlds.py`` trains on more.
 
