@@ -6,9 +6,9 @@ Two modes:
   from the flow cache (the run's own, or for a foreign ``--data`` root, ``OUT/flow_cache`` or
   ``--cache``: never inside the data root); the prediction is :mod:`vocal_jax.predict`'s
   (``OUT/poses/NN.txt``, ``.tum``, ``_motion.csv``); then the trajectories are scored with the
-  devkit's drift, per-pair errors (any clip length), ATE and RPE, beside two baselines, and the features are ranked against the
-  ground truth (paper Table 1) along the principal directions the checkpoint stores (fitted on
-  training pairs).
+  devkit's drift, per-pair errors (any clip length), ATE and RPE, beside two baselines, and the
+  features are ranked against the ground truth (paper Table 1) along the principal directions
+  the checkpoint stores (fitted on training pairs).
 - ``score_results(RESULTS, GT)``: score any KITTI-format results folder against ground truth.
 
 Both write ``OUT/metrics.json``, ``OUT/report.md`` and ``OUT/figures/*.png``
