@@ -60,28 +60,6 @@ def _pixels(h: int, w: int) -> tuple[np.ndarray, np.ndarray]:
     return np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
 
 
-def _project(k: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """(…, 3) camera points → (…, 2) pixels."""
-    uvw = points @ k.T
-    return uvw[..., :2] / uvw[..., 2:3]
-
-
-def true_flow(k: np.ndarray, motion: np.ndarray, depth: np.ndarray) -> np.ndarray:
-    """(H, W, 2) flow of pixels at z-depth ``depth`` (inf: at infinity) under ``motion``.
-
-    ``motion`` is the pair's relative motion T (camera i+1 in camera i's frame, docs/conventions.md
-    §2): a point X of camera i is ``Rᵀ (X − t)`` in camera i+1.
-    """
-    h, w = depth.shape
-    u, v = _pixels(h, w)
-    rays = np.stack([(u - k[0, 2]) / k[0, 0], (v - k[1, 2]) / k[1, 1], np.ones_like(u)], -1)
-    r, t = motion[:3, :3], motion[:3, 3]
-    finite = np.isfinite(depth)
-    points = rays * np.where(finite, depth, 1.0)[..., None]
-    moved = np.where(finite[..., None], (points - t) @ r, rays @ r)  # Rᵀ(X − t), row-vector form
-    return _project(k, moved) - np.stack([u, v], -1)
-
-
 def ground_depth(k: np.ndarray, h: int, w: int, height: float = CAMERA_HEIGHT) -> np.ndarray:
     """(H, W) z-depth of the ground plane ``height`` below the camera (inf above the horizon)."""
     _, v = _pixels(h, w)
@@ -113,7 +91,7 @@ def region_masks(k: np.ndarray, img: np.ndarray, depth: np.ndarray | None, grad:
 def pair_rows(k: np.ndarray, prev: np.ndarray, nxt: np.ndarray, motion: np.ndarray, depth: np.ndarray | None) -> dict[str, dict[str, float]]:
     """Per region: the figures of one pair (module docstring)."""
     h, w = prev.shape
-    truth = true_flow(k, motion, ground_depth(k, h, w) if depth is None else depth)
+    truth = geometry.rigid_flow(ground_depth(k, h, w) if depth is None else depth, motion, k)[0]
     est = farneback(prev, nxt).astype(np.float64)
     feats = texture(prev)
     out = {}

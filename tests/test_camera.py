@@ -96,18 +96,6 @@ def test_a_gain_change_between_frames_moves_farneback_error_as_brightness_consta
     assert abs(common - same) < 0.1 * same, (same, common)  # a common gain is not motion
 
 
-def _true_flow(depth: np.ndarray, pose0: np.ndarray, pose1: np.ndarray, k: np.ndarray) -> np.ndarray:
-    h, w = depth.shape
-    u, v = np.meshgrid(np.arange(w), np.arange(h))
-    ray = np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(k).T
-    finite = np.isfinite(depth)
-    x = ray * np.where(finite, depth, 1.0)[..., None]
-    to_next = geometry.invert_se3(pose1) @ pose0
-    x = x @ to_next[:3, :3].T + np.where(finite[..., None], to_next[:3, 3], 0.0)
-    p = x @ k.T
-    return p[..., :2] / p[..., 2:] - np.stack([u, v], -1)
-
-
 def test_pose_at_interpolates_and_the_shutter_is_centred() -> None:
     rel = np.tile([0.02, 0.0, 1.0, 0.0, 0.04, 0.0], (3, 1))
     poses = geometry.chain(geometry.se3_from_6dof(rel))
@@ -131,7 +119,7 @@ def test_motion_blur_smears_where_the_image_moves_fast() -> None:
     sharp = dataset.Frames(world, poses, k, SIZE, family=fam, effects=camera.CameraEffects(), seed=5)
     blurred = dataset.Frames(world, poses, k, SIZE, family=fam, effects=camera.CameraEffects(shutter=0.02), seed=5)
     (a, depth, _), (b, _, _) = sharp(10), blurred(10)
-    flow = np.linalg.norm(_true_flow(depth, poses[10], poses[11], k), axis=-1)
+    flow = np.linalg.norm(geometry.rigid_flow(depth, geometry.relative_motions(poses[10:12])[0], k)[0], axis=-1)
     change = np.abs(a.astype(float) - b.astype(float))
     slow, fast = change[flow < 1.0].mean(), change[(flow > 15) & (flow < 60)].mean()
     assert slow < 1.0 and fast > 4 * max(slow, 0.5), (slow, fast)
@@ -155,7 +143,7 @@ def test_lens_distortion_is_rectified_away_leaving_only_resampling() -> None:
     lens0, lens1 = camera.through_lens(img0, maps), camera.through_lens(img1, maps)
     inner = (slice(10, h - 10), slice(10, w - 10))
     assert np.median(np.abs(lens0.astype(float) - img0)[inner]) < 4
-    truth = _true_flow(d0, poses[15], poses[16], k)
+    truth = geometry.rigid_flow(d0, geometry.relative_motions(poses[15:17])[0], k)[0]
     ok = np.zeros((h, w), bool)
     ok[inner] = True
     ok &= np.linalg.norm(truth, axis=-1) < 15

@@ -83,19 +83,6 @@ def test_bad_input_messages(tmp_path: Path) -> None:
 # --------------------------------------------------------------------------- physics
 
 
-def _true_flow(depth: np.ndarray, rel: np.ndarray, k: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Flow of each pixel of frame i from its depth and T_rel = inv(T_i) T_{i+1}; its depth in i+1."""
-    h, w = depth.shape
-    u, v = np.meshgrid(np.arange(w), np.arange(h))
-    ray = np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(k).T
-    to_next = geometry.invert_se3(rel)
-    finite = np.isfinite(depth)[..., None]
-    # Points at infinity (the sky) move by the rotation alone.
-    x = np.where(finite, (ray * np.where(finite, depth[..., None], 1.0)) @ to_next[:3, :3].T + to_next[:3, 3], ray @ to_next[:3, :3].T)
-    p = x @ k.T
-    return p[..., :2] / p[..., 2:] - np.stack([u, v], -1), np.where(finite[..., 0], x[..., 2], np.inf)
-
-
 def _flow_errors(seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
     """Farneback against the true flow on frames 20 → 21 of a 0.6 m/frame, 0.01 rad/frame turn.
 
@@ -109,7 +96,7 @@ def _flow_errors(seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
     k, size = dataset.kitti_intrinsics(), dataset.KITTI_SIZE
     (img0, d0), (img1, d1) = render(world, poses[20], k, size), render(world, poses[21], k, size)
     flow = farneback(img0, img1)
-    truth, z_next = _true_flow(d0, geometry.relative_motions(poses[20:22])[0], k)
+    truth, z_next = geometry.rigid_flow(d0, geometry.relative_motions(poses[20:22])[0], k)
 
     h, w = d0.shape
     u, v = np.meshgrid(np.arange(w), np.arange(h))

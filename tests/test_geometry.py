@@ -109,3 +109,18 @@ def test_mirror_changes_the_labels_as_the_matrices_say():
     # A whole trajectory: mirroring every pose mirrors every label, and chaining commutes with it.
     poses = geometry.chain(geometry.se3_from_6dof(v[:20] * 0.1))
     np.testing.assert_allclose(geometry.relative_6dof(geometry.MIRROR @ poses @ geometry.MIRROR), geometry.mirror_6dof(geometry.relative_6dof(poses)), atol=1e-12)
+
+
+def test_rigid_flow_of_a_plane_approached_and_of_the_sky():
+    """A fronto-parallel plane at 10 m, the camera 2 m closer: each pixel moves away from the
+    principal point by 10 / 8; its depth becomes 8 m. At infinity a translation moves nothing."""
+    k = np.array([[50.0, 0, 10.0], [0, 60.0, 7.0], [0, 0, 1]])
+    forward = geometry.se3_from_6dof(np.array([0, 0, 2.0, 0, 0, 0]))
+    flow, next_depth = geometry.rigid_flow(np.full((15, 21), 10.0), forward, k)
+    u, v = np.meshgrid(np.arange(21.0), np.arange(15.0))
+    np.testing.assert_allclose(flow[..., 0], (u - 10.0) * (10.0 / 8.0 - 1.0), atol=1e-9)
+    np.testing.assert_allclose(flow[..., 1], (v - 7.0) * (10.0 / 8.0 - 1.0), atol=1e-9)
+    np.testing.assert_allclose(next_depth, 8.0)
+    sky, sky_depth = geometry.rigid_flow(np.full((15, 21), np.inf), forward, k)
+    np.testing.assert_allclose(sky, 0.0, atol=1e-12)
+    assert np.isinf(sky_depth).all()

@@ -1,4 +1,6 @@
-"""The 6-DoF camera-state convention (docs/conventions.md §2) and the SE(3) helpers built on it.
+"""The 6-DoF camera-state convention (docs/conventions.md §2) and the SE(3) helpers built on it,
+up to the rigid flow of a depth map under a camera motion (the true flow the tests and
+benchmarks compare Farneback with).
 
 A pose is a 4×4 world-from-camera matrix ``T_w←c`` (KITTI: world = camera 0; camera frame x
 right, y down, z forward). The label of the pair (i, i+1) is the relative motion
@@ -14,7 +16,8 @@ Gimbal lock: at pitch = ±π/2 only ``roll ∓ yaw`` is defined. Where ``cos(pit
 ``se3_from_6dof(relative_6dof(...))`` still reproduces the matrix exactly; away from the
 singularity the angles themselves round-trip (their error grows like 1e-16 / cos(pitch)).
 
-All functions take and return float64 numpy arrays and accept any leading batch shape.
+All functions take and return float64 numpy arrays and, except :func:`rigid_flow` (one
+frame), accept any leading batch shape.
 """
 
 from __future__ import annotations
@@ -201,3 +204,33 @@ def rotation_angle(r: np.ndarray) -> np.ndarray:
     sin_t = 0.5 * np.linalg.norm(skew, axis=-1)
     cos_t = 0.5 * (np.trace(r, axis1=-2, axis2=-1) - 1.0)
     return np.arctan2(sin_t, cos_t)
+
+
+def rigid_flow(depth: np.ndarray, motion: np.ndarray, intrinsics: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The flow of a static scene of known depth under a camera motion.
+
+    Args:
+      depth: (H, W) z-depth of each pixel of frame i, metres; inf for points at infinity (the
+        sky), which move by the rotation alone.
+      motion: (4, 4) relative motion ``inv(T_i) · T_{i+1}`` (camera i+1 in camera i's frame).
+      intrinsics: (3, 3) camera matrix of both frames.
+
+    Returns:
+      ``(flow (H, W, 2), next_depth (H, W))``: each pixel's displacement from frame i to frame
+      i+1 in pixels (dx, dy), and its z-depth in camera i+1 (inf where ``depth`` is).
+
+    >>> k = np.array([[100.0, 0, 2], [0, 100.0, 2], [0, 0, 1]])
+    >>> flow, _ = rigid_flow(np.full((5, 5), 10.0), se3_from_6dof(np.array([1.0, 0, 0, 0, 0, 0])), k)
+    >>> flow[2, 2].tolist()  # one metre to the right at 10 m: the scene moves 10 px left
+    [-10.0, 0.0]
+    """
+    depth = np.asarray(depth, dtype=np.float64)
+    k = np.asarray(intrinsics, dtype=np.float64)
+    h, w = depth.shape
+    u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+    ray = np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(k).T
+    to_next = invert_se3(np.asarray(motion, dtype=np.float64))
+    finite = np.isfinite(depth)[..., None]
+    x = np.where(finite, (ray * np.where(finite, depth[..., None], 1.0)) @ to_next[:3, :3].T + to_next[:3, 3], ray @ to_next[:3, :3].T)
+    p = x @ k.T
+    return p[..., :2] / p[..., 2:] - np.stack([u, v], -1), np.where(finite[..., 0], x[..., 2], np.inf)
