@@ -100,7 +100,9 @@ class SegmentErrors:
         return SegmentErrors(**{k: np.concatenate([getattr(p, k) for p in parts]) for k in fields})
 
 
-def _check_pair(gt_poses: np.ndarray, est_poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def check_pose_pair(gt_poses: np.ndarray, est_poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Both trajectories as float64 (n, 4, 4), finite, within the arithmetic's range and frame for
+    frame; a ValueError in words otherwise."""
     gt = np.asarray(gt_poses, dtype=np.float64)
     est = np.asarray(est_poses, dtype=np.float64)
     for name, p in (("gt_poses", gt), ("est_poses", est)):
@@ -183,7 +185,7 @@ def segment_errors(
     >>> int(seg.last_frame[0]), round(float(seg.speed[0]), 4)   # 100 m in frames 0…101: 102 frames
     (101, 9.8039)
     """
-    gt, est = _check_pair(gt_poses, est_poses)
+    gt, est = check_pose_pair(gt_poses, est_poses)
     if int(step) != step or step < 1:
         raise ValueError(f"step must be a positive integer; got {step!r}")
     lengths = np.asarray(lengths, dtype=np.float64).reshape(-1)
@@ -320,7 +322,7 @@ def read_pose_pair(gt_path: str | os.PathLike, est_path: str | os.PathLike) -> t
 def _evo_paths(gt_poses: np.ndarray, est_poses: np.ndarray):
     from evo.core.trajectory import PosePath3D
 
-    gt, est = _check_pair(gt_poses, est_poses)
+    gt, est = check_pose_pair(gt_poses, est_poses)
     return PosePath3D(poses_se3=list(gt)), PosePath3D(poses_se3=list(est))
 
 

@@ -15,22 +15,9 @@ from collections.abc import Iterable
 
 import numpy as np
 
-from vocal_jax import geometry
+from vocal_jax import geometry, metrics
 
 _PERCENT = 100.0
-
-
-def _check_poses(gt_poses: np.ndarray, est_poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    gt = np.asarray(gt_poses, dtype=np.float64)
-    est = np.asarray(est_poses, dtype=np.float64)
-    for name, p in (("gt_poses", gt), ("est_poses", est)):
-        if p.ndim != 3 or p.shape[1:] != (4, 4) or p.shape[0] < 2:
-            raise ValueError(f"{name} must have shape (n, 4, 4) with n ≥ 2; got {p.shape}")
-        if not np.isfinite(p).all():
-            raise ValueError(f"{name} holds non-finite numbers")
-    if gt.shape[0] != est.shape[0]:
-        raise ValueError(f"ground truth has {gt.shape[0]} poses but the estimate has {est.shape[0]}; they must match frame for frame")
-    return gt, est
 
 
 MIN_FORWARD_M = 0.1
@@ -78,14 +65,16 @@ def pair_errors(gt_poses: np.ndarray, est_poses: np.ndarray) -> PairErrors:
       :class:`PairErrors` of the n − 1 consecutive pairs.
 
     >>> import numpy as np
-    >>> from vocal_jax import geometry
+    >>> from vocal_jax import geometry, metrics
     >>> gt = geometry.chain(geometry.se3_from_6dof(np.tile([0, 0, 1.0, 0, 0.01, 0], (4, 1))))
     >>> est = geometry.chain(geometry.se3_from_6dof(np.tile([0, 0, 0.9, 0, 0.01, 0], (4, 1))))
     >>> e = pair_errors(gt, est)
     >>> np.round(e.forward_est / e.forward_true, 3).tolist(), np.round(e.heading_deg, 6).tolist()
     ([0.9, 0.9, 0.9, 0.9], [0.0, 0.0, 0.0, 0.0])
     """
-    gt, est = _check_poses(gt_poses, est_poses)
+    gt, est = metrics.check_pose_pair(gt_poses, est_poses)
+    if gt.shape[0] < 2:
+        raise ValueError(f"poses must have shape (n, 4, 4) with n ≥ 2 (one pair at least); got {gt.shape}")
     g, p = geometry.relative_motions(gt), geometry.relative_motions(est)
     g6, p6 = geometry.sixdof_from_se3(g), geometry.sixdof_from_se3(p)
     rotation = geometry.rotation_angle(np.swapaxes(g[:, :3, :3], -1, -2) @ p[:, :3, :3])
