@@ -56,6 +56,10 @@ def test_evaluate_run_writes_everything(trained_run: TrainedRun, tmp_path: Path)
         pair_errors.pair_summary(pair_errors.pair_errors(gt, np.stack(manual)))["speed_ratio"], rel=1e-9
     )
     assert saved["baselines"]["classical"]["pairs"]["02"]["path_ratio"] == pytest.approx(1.0, abs=1e-6)  # its scale is the ground truth's
+    # The classical row (computed on the eval's workers) is classical_vo on the sequence's frames.
+    seq = kitti.open_sequence(root, "02")
+    direct, _ = baselines.classical_vo([kitti.read_image(p) for p in seq.images], seq.intrinsics, seq.poses)
+    assert saved["baselines"]["classical"]["kitti"]["02"]["t_rel"] == pytest.approx(metrics.kitti_drift(gt, direct)["t_rel"], rel=1e-9)
     text = (out / "report.md").read_text()
     for needle in ("| VOCAL (this run) |", "| Classical VO (essential matrix, GT scale) |", "| Constant mean motion |", "x r_s", "pitch r_k", "Sim(3)", "ground truth", "## Per-pair errors", "| 02 | VOCAL (this run) | 99 |"):
         assert needle in text

@@ -4,11 +4,15 @@ workers never outlive the command, whether it is killed or asked to stop."""
 from __future__ import annotations
 
 import os
+import shutil
 import signal
 import subprocess
 import sys
 import time
+from functools import partial
 from pathlib import Path
+
+from vocal_jax.workers import WorkerPool
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -88,3 +92,23 @@ def test_sigterm_stops_the_command_and_its_workers_in_one_line(toy_root, tmp_pat
     err = proc.stderr.read()
     assert err.strip() == "vocal-jax: interrupted (SIGTERM); stopped", err
     assert not _wait_gone(children), "workers left running"
+
+
+def test_started_calls_run_before_their_results_are_asked(tmp_path):
+    """`WorkerPool.started` (eval's classical baseline beside the model): every call is on the
+    workers at once, before any result is read, and the results come back in submission order;
+    with one worker they run here, in order, when asked."""
+    src = tmp_path / "src"
+    src.write_text("x")
+    with WorkerPool(2) as pool:
+        results = pool.started([partial(shutil.copyfile, src, tmp_path / f"copy{k}") for k in range(3)])
+        deadline = time.time() + 60
+        while time.time() < deadline and not all((tmp_path / f"copy{k}").exists() for k in range(3)):
+            time.sleep(0.05)
+        assert all((tmp_path / f"copy{k}").exists() for k in range(3)), "the calls did not start before their results were asked"
+        assert list(results) == [tmp_path / f"copy{k}" for k in range(3)]
+    with WorkerPool(1) as pool:
+        results = pool.started([partial(shutil.copyfile, src, tmp_path / f"here{k}") for k in range(2)])
+        assert not (tmp_path / "here0").exists()  # lazily, in this process
+        assert next(results) == tmp_path / "here0" and not (tmp_path / "here1").exists()
+        assert list(results) == [tmp_path / "here1"]

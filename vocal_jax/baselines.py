@@ -20,6 +20,7 @@ import cv2
 import numpy as np
 
 from vocal_jax import geometry
+from vocal_jax.data import kitti
 
 # Shi–Tomasi and LK settings sized for KITTI-like 1241×376 frames.
 MAX_CORNERS = 1000
@@ -110,6 +111,12 @@ def classical_vo(frames: Sequence[np.ndarray], intrinsics: np.ndarray, gt_poses:
         motions.append(m)
         previous, prev = m, nxt
     return geometry.chain(np.stack(motions)), {"pairs": len(motions), "failed_pairs": failed}
+
+
+def classical_vo_files(images: Sequence[str], intrinsics: np.ndarray, gt_poses: np.ndarray) -> tuple[np.ndarray, dict]:
+    """:func:`classical_vo` on image files, read one at a time: a worker's call (paths pickle
+    cheaply, frames do not)."""
+    return classical_vo((kitti.read_image(p) for p in images), intrinsics, gt_poses)
 
 
 def constant_motion(mean_6dof: np.ndarray, pairs: int) -> np.ndarray:

@@ -17,6 +17,8 @@ Both write ``OUT/metrics.json``, ``OUT/report.md`` and ``OUT/figures/*.png``
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -29,6 +31,7 @@ from vocal_jax.synth import dataset
 from vocal_jax.predict import LoadedRun, Trajectory, load_run, predict_trajectory, write_sequence
 from vocal_jax.progress import bar as progress_bar
 from vocal_jax.workdir import check_output_dir
+from vocal_jax.workers import WorkerPool
 
 def _score(gt: np.ndarray, est: np.ndarray) -> tuple[metrics.SegmentErrors, dict[str, Any]]:
     seg = metrics.segment_errors(gt, est)
@@ -73,7 +76,23 @@ def evaluate_run(
     cache_path = Path(cache_dir or (out / "flow_cache" if foreign else c.data.cache)).expanduser()
     names = list(sequences or c.data.test_sequences)
     opened = {name: kitti.open_sequence(root, name) for name in names}  # checked before any work
-    cache.prepare(root, cache_path, names, window=run.window, workers=c.data.prepare_workers, progress=progress)
+    with WorkerPool(c.data.prepare_workers) as pool:
+        cache.prepare(root, cache_path, names, window=run.window, workers=pool, progress=progress)
+        # The classical baseline (one OpenCV thread per sequence) runs on the workers while the
+        # model predicts here: on 2 cores it was two thirds of eval's time, run after the model.
+        vo = pool.started(partial(baselines.classical_vo_files, [str(p) for p in opened[n].images], opened[n].intrinsics, opened[n].poses)
+                          for n in names) if classical else None
+        results = _evaluate_sequences(run, run_dir, root, own_root, cache_path, opened, vo, step=step, out=out, progress=progress)
+    return results
+
+
+def _evaluate_sequences(
+    run: LoadedRun, run_dir: str | Path, root: Path, own_root: Path, cache_path: Path, opened: dict[str, kitti.KittiSequence],
+    vo: Iterator[tuple[np.ndarray, dict]] | None, *, step: str | int, out: Path, progress: bool,
+) -> dict[str, Any]:
+    """:func:`evaluate_run` once the flow is cached: ``vo`` yields the classical baseline of
+    each sequence in turn (None: no classical baseline)."""
+    c, names, classical = run.config, list(opened), vo is not None
     meta = run.meta
     directions = [(meta.ranking_mean[h], meta.ranking_direction[h]) for h in range(len(DOF_NAMES))]
 
@@ -86,7 +105,7 @@ def evaluate_run(
         trajectory = predict_trajectory(run, pipeline.eval_batches(cache_path, name, batch_size=run.batch_size))
         times = seq.times if seq.times is not None else np.arange(len(seq)) / 10.0
         write_sequence(out / "poses", name, trajectory, times)
-        estimates = _baselines(run, seq, trajectory, methods, classical=classical)
+        estimates = _baselines(run, seq, trajectory, methods, vo)
         for method, est in estimates.items():
             seg, scores = _score(seq.poses, est)
             segments[method].append(seg)
@@ -143,12 +162,11 @@ def world_groups(c: ml_collections.ConfigDict, own_root: Path, root: Path, names
     return groups
 
 
-def _baselines(run: LoadedRun, seq: kitti.KittiSequence, trajectory: Trajectory, methods: dict, *, classical: bool) -> dict[str, np.ndarray]:
-    """VOCAL's poses beside the constant-mean-motion and (optionally) classical-VO baselines."""
+def _baselines(run: LoadedRun, seq: kitti.KittiSequence, trajectory: Trajectory, methods: dict, vo: Iterator | None) -> dict[str, np.ndarray]:
+    """VOCAL's poses beside the constant-mean-motion and (``vo``: this sequence's next) classical-VO baselines."""
     estimates = {"vocal": trajectory.poses, "constant_mean": baselines.constant_motion(run.meta.label_mean, len(seq) - 1)}
-    if classical:
-        frames = (kitti.read_image(p) for p in seq.images)
-        estimates["classical"], info = baselines.classical_vo(frames, seq.intrinsics, seq.poses)
+    if vo is not None:
+        estimates["classical"], info = next(vo)
         methods["classical"].setdefault("info", {})[seq.name] = info
     return estimates
 

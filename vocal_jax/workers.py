@@ -3,8 +3,9 @@
 A :class:`WorkerPool` of ``n`` processes runs zero-argument calls (``functools.partial`` of
 module-level functions) and hands back their results, either as each finishes
 (:meth:`WorkerPool.unordered`) or in submission order with a bounded number in flight
-(:meth:`WorkerPool.ordered`, for streams whose memory must not grow). With ``n ≤ 1`` the calls
-run in this process, so a 1-core machine pays no hand-off.
+(:meth:`WorkerPool.ordered`, for streams whose memory must not grow), or started at once and
+collected later (:meth:`WorkerPool.started`). With ``n ≤ 1`` the calls run in this process, so
+a 1-core machine pays no hand-off.
 
 Every worker runs OpenCV on one thread (one process per core; OpenCV's own pool would
 oversubscribe them), ignores Ctrl-C (the parent stops the pool, so there is no traceback per
@@ -121,6 +122,27 @@ class WorkerPool:
                     yield pending.popleft().result()
             while pending:
                 yield pending.popleft().result()
+        except BaseException:
+            self.stop()
+            raise
+
+    def started(self, calls: Iterable[Call]) -> Iterator[Any]:
+        """Start every call now; the returned iterator yields their results in submission order.
+
+        The workers compute while this process goes on with other work (e.g. ``eval``'s
+        classical baseline beside the model's predictions). With ``workers ≤ 1`` each call runs
+        here, when its result is asked for.
+        """
+        calls = list(calls)
+        if self.workers <= 1:
+            return self.ordered(calls, in_flight=1)
+        futures = [self._executor().submit(call) for call in calls]
+        return self._in_order(futures)
+
+    def _in_order(self, futures: list[cf.Future]) -> Iterator[Any]:
+        try:
+            for fut in futures:
+                yield fut.result()
         except BaseException:
             self.stop()
             raise

@@ -28,8 +28,11 @@ drifts until the frames saturate)."""
 AUTO_EXPOSURE_RHO = math.exp(-0.1 / AUTO_EXPOSURE_TAU)
 MAX_SHUTTER = 0.05
 """Longest exposure time (s): half the frame interval at 10 Hz."""
-SHUTTER_STEP = 0.0025
-"""One render per this much exposure time (s), so sub-frame steps stay small."""
+SHUTTER_STEP = 0.005
+"""One render per this much exposure time (s). Every render costs a whole frame (the
+countryside's 10 ms shutter at 2.5 ms made its test drive 41 % of the default's rendering); at
+5 ms the ghosts of the fastest road pixels (~40 px/frame at the frame's bottom) stay 2 px apart,
+finer than Farneback's 5-px polynomial neighbourhood."""
 
 
 @dataclasses.dataclass(frozen=True)
