@@ -57,9 +57,11 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     # Width 8 (64-d features): on a 2-core CPU a step of six width-16 heads costs ~2×, and the
     # narrow heads already meet the learning target (z, pitch |error| < 0.5 × the mean's).
     c.model.update(width=8, input_size=64, decoder=(64, 32))
+    # Validation with every checkpoint (200 steps), not twice as often: in the measured runs the
+    # lowest validation loss was the last step's, and each validation costs seconds on 2 cores.
     c.train.update(
         steps=800, batch_size=32, learning_rate=2e-3, warmup_steps=50, checkpoint_every=200,
-        log_every=20, eval_every=100, keep_checkpoints=2, val_pairs=512, pca_fit_pairs=512,
+        log_every=20, eval_every=200, keep_checkpoints=2, val_pairs=512, pca_fit_pairs=512,
     )
     if arg == "runlocal":
         c.data.synthetic.update(name="synthetic-runlocal", frames=40, size="621x188")
