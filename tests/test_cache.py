@@ -111,9 +111,9 @@ def test_resume_after_kill_9(toy_root, tmp_path, monkeypatch):
     computed = []
     real = cache._compute_chunk
 
-    def recording(images, window, params, out_path):
+    def recording(images, window, params, out_path, resample=None):
         computed.append(Path(out_path).name)
-        return real(images, window, params, out_path)
+        return real(images, window, params, out_path, resample)
 
     monkeypatch.setattr(cache, "_compute_chunk", recording)
     cache.prepare(toy_root, out, ["00", "01"], window=SMALL, chunk=2, progress=False)
@@ -205,3 +205,62 @@ def test_a_window_larger_than_the_frames_is_refused_before_any_flow(toy_root, tm
     assert cli.main(["prepare", "--data", str(toy_root), "--cache", str(tmp_path / "c"), "--workers", "1"]) == 2
     one_line_error(capsys, "000000.png: frames are 240×120", "224×224 flow window")
     assert not (tmp_path / "c").exists()
+
+
+def _render_drive(root: Path, name: str, k: np.ndarray, size: tuple[int, int], poses: np.ndarray, world) -> None:
+    """One rendered drive (``poses`` through ``world``) seen by camera ``k``, in the KITTI layout."""
+    from vocal_jax.synth import dataset, worlds
+    from vocal_jax.synth.camera import CameraEffects
+
+    frames = dataset.Frames(world, poses, k, size, family=worlds.family("street"), effects=CameraEffects(), seed=3)
+    seq = root / "sequences" / name
+    kitti.write_calib(seq / "calib.txt", k)
+    kitti.write_poses(root / "poses" / f"{name}.txt", poses)
+    for i in range(len(poses)):
+        kitti.write_image(seq / "image_0" / f"{i:06d}.png", frames(i)[0])
+
+
+def test_another_focal_length_is_resampled_to_the_models_camera(tmp_path, capsys):
+    """One drive (1.5 m and 1.7° of turn a frame) rendered by the model's camera (fx 300), by a
+    wider (fx 255) and by a narrower one (fx 345), their principal points 6 px off: without
+    resampling their windows see other rays and the flow is off by 1–2 px (of ~9); resampled to
+    the model's camera (docs/conventions.md §3) it is the model camera's own flow within a
+    quarter pixel, its magnitude within 1 % (seen: 2.31 / 1.39 px → 0.29 / 0.25 px, ratios 1.002 /
+    0.997). The manifest records both cameras and one line each says so; the model camera's own
+    frames, and a crop of them like the rendered training windows, are used as they are."""
+    from vocal_jax.flow import Camera
+    from vocal_jax.synth import dataset, scene
+
+    size = (320, 160)
+    drive = geometry.chain(geometry.se3_from_6dof(np.tile([0.0, 0.0, 1.5, 0.0, 0.03, 0.0], (19, 1))))
+    world, poses = scene.build_world(drive, seed=2), drive[10:14]
+    model_k = np.array([[300.0, 0, 159.5], [0, 300.0, 79.5], [0, 0, 1]])
+    root = tmp_path / "data"
+    _render_drive(root, "00", model_k, size, poses, world)
+    for name, fx in (("01", 255.0), ("02", 345.0)):
+        _render_drive(root, name, np.array([[fx, 0, 165.5], [0, fx, 77.5], [0, 0, 1]]), size, poses, world)
+    crop = dataset.window_intrinsics(model_k, (48, 0, 224, 160))
+    _render_drive(root, "03", crop, (224, 160), poses, world)  # a window of the model's camera, rendered alone
+    window = FlowWindow("crop", crop=128, size=128)
+    names = ["00", "01", "02", "03"]
+    cache.prepare(root, tmp_path / "as_is", names, window=window, progress=False)
+    capsys.readouterr()
+    cache.prepare(root, tmp_path / "resampled", names, window=window, progress=False, camera=Camera.from_matrix(model_k, size))
+    notes = capsys.readouterr().err.strip().splitlines()
+    assert [n.split(":")[2].strip() for n in notes] == ["01", "02"], notes
+    assert notes[0].startswith("vocal-jax: note: 01: fx 255.00") and "resampled to the model's camera" in notes[0]
+    flows = lambda folder, name: cache.load_sequence(tmp_path / folder, name)[0].astype(np.float32)  # noqa: E731
+    own = flows("as_is", "00")
+    moving = np.linalg.norm(own, axis=-1) > 1.0
+    assert moving.mean() > 0.5
+    error = lambda f: float(np.median(np.linalg.norm(f - own, axis=-1)[moving]))  # noqa: E731
+    ratio = lambda f: float(np.median(np.linalg.norm(f, axis=-1)[moving] / np.linalg.norm(own, axis=-1)[moving]))  # noqa: E731
+    for name in ("01", "02"):
+        before, after = flows("as_is", name), flows("resampled", name)
+        assert error(before) > 1.0, (name, error(before))
+        assert error(after) < 0.35 and error(after) < 0.25 * error(before) and abs(ratio(after) - 1) < 0.01, (name, error(after), ratio(after))
+    np.testing.assert_array_equal(flows("resampled", "00"), own)
+    np.testing.assert_allclose(flows("resampled", "03"), own, atol=0.05)
+    manifests = {n: json.loads((tmp_path / "resampled" / n / "manifest.json").read_text())["camera"] for n in names}
+    assert manifests["00"] is None and manifests["03"] is None
+    assert manifests["01"]["from"]["fx"] == 255.0 and manifests["01"]["to"] == {"fx": 300.0, "fy": 300.0, "cx": 159.5, "cy": 79.5, "width": 320, "height": 160}

@@ -9,12 +9,13 @@ import pytest
 
 from vocal_jax import checkpoints
 from vocal_jax.checkpoints import CheckpointError, Meta
+from vocal_jax.flow import Camera
 
 
 def _meta(step: int) -> Meta:
     rng = np.random.default_rng(step)
     return Meta(step=step, label_mean=np.zeros(6), label_std=np.ones(6), ranking_mean=rng.normal(size=(6, 4)),
-                ranking_direction=rng.normal(size=(6, 4)), ranking_pairs=12, frame_size=(96, 32))
+                ranking_direction=rng.normal(size=(6, 4)), ranking_pairs=12, camera=Camera(60.0, 60.0, 47.5, 15.5, 96, 32))
 
 
 def _tree(step: int) -> dict:
@@ -41,7 +42,7 @@ def test_checkpoints_choose_and_restore(tmp_path):
     assert int(state["n"]) == 6 and state["w"].dtype == jnp.float32
     assert loader == {"position": 6} and meta.step == 6
     np.testing.assert_array_equal(meta.ranking_direction, _meta(6).ranking_direction)
-    assert meta.frame_size == (96, 32) and meta.ranking_pairs == 12 and meta.label_std.tolist() == [1.0] * 6
+    assert meta.frame_size == (96, 32) and meta.camera == Camera(60.0, 60.0, 47.5, 15.5, 96, 32) and meta.ranking_pairs == 12 and meta.label_std.tolist() == [1.0] * 6
     manager.close()
     # Evaluation's read-only view of the same folder.
     reader = checkpoints.make_manager(tmp_path, keep=1, read_only=True)

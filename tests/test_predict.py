@@ -212,3 +212,42 @@ def test_memory_does_not_grow_with_the_length_of_the_footage(run, tmp_path):
     growth_mb = (peaks[1] - peaks[0]) / 1024
     frames_mb = (lengths[1] - lengths[0]) * 320 * 240 / 2**20
     assert growth_mb < 0.3 * frames_mb, f"peak RSS grew {growth_mb:.0f} MB from {lengths[0]} to {lengths[1]} frames ({peaks} kB)"
+
+
+def test_frames_of_another_camera_are_resampled_to_the_models(run, tmp_path, capsys):
+    """An image folder given its camera (`--fx`, `--cx`, `--cy`; docs/conventions.md §3): the
+    model's own camera predicts as without it, silently; a camera with another focal length is
+    resampled, saying so in one line, and predicts exactly what the frames resampled by hand
+    (`flow.to_camera`) predict; the camera flags are refused with `--data`, as are `--fy`
+    without `--fx`, in one line each."""
+    from vocal_jax.flow import Camera, to_camera
+    from vocal_jax.predict import load_run
+
+    run_dir, foreign = run
+    model = load_run(run_dir).meta.camera
+    frames = [kitti.read_image(p) for p in kitti.list_images(foreign / "sequences" / "02" / "image_0")[:12]]
+    assert frames[0].shape[::-1] == (model.width, model.height)
+    images, by_hand = tmp_path / "frames", tmp_path / "by_hand"
+    images.mkdir(), by_hand.mkdir()
+    other = Camera(0.9 * model.fx, 0.9 * model.fy, model.cx + 3.0, model.cy - 2.0, model.width, model.height)
+    for k, f in enumerate(frames):
+        kitti.write_image(images / f"{k:04d}.png", f)
+        kitti.write_image(by_hand / f"{k:04d}.png", to_camera(f, other, model))
+    motion = lambda out, name: np.loadtxt(out / f"{name}_motion.csv", delimiter=",", skiprows=1)  # noqa: E731
+    assert _predict(run_dir, "--images", str(images), "--out", str(tmp_path / "plain")) == 0
+    own = ["--fx", str(model.fx), "--fy", str(model.fy), "--cx", str(model.cx), "--cy", str(model.cy)]
+    capsys.readouterr()
+    assert _predict(run_dir, "--images", str(images), "--out", str(tmp_path / "own"), *own) == 0
+    assert "resampled" not in capsys.readouterr().err
+    np.testing.assert_array_equal(motion(tmp_path / "own", "frames"), motion(tmp_path / "plain", "frames"))
+    wide = ["--fx", str(other.fx), "--fy", str(other.fy), "--cx", str(other.cx), "--cy", str(other.cy)]
+    assert _predict(run_dir, "--images", str(images), "--out", str(tmp_path / "wide"), *wide) == 0
+    notes = [line for line in capsys.readouterr().err.splitlines() if "resampled to the model's camera" in line]
+    assert len(notes) == 1 and f"fx {other.fx:.2f}" in notes[0] and f"the model's fx {model.fx:.2f}" in notes[0]
+    assert _predict(run_dir, "--images", str(by_hand), "--out", str(tmp_path / "hand")) == 0
+    np.testing.assert_allclose(motion(tmp_path / "wide", "frames"), motion(tmp_path / "hand", "by_hand"), atol=1e-6)
+    assert not np.allclose(motion(tmp_path / "wide", "frames"), motion(tmp_path / "plain", "frames"), atol=1e-6)
+    for bad, fragment in ((["--data", str(foreign), "--fx", "300"], "--calib/--fx/--fy/--cx/--cy go with --images or --video"),
+                          (["--images", str(images), "--fy", "300"], "--fy/--cx/--cy need --fx")):
+        assert _predict(run_dir, *bad, "--out", str(tmp_path / "bad")) == 2
+        assert fragment in capsys.readouterr().err

@@ -30,6 +30,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 
 from vocal_jax.data.pipeline import LabelScale
+from vocal_jax.flow import Camera
 
 BEST_METRIC = "val_loss"
 DAMAGED_DIR = "checkpoints-damaged"
@@ -58,7 +59,8 @@ class Meta:
         fitted on (docs/conventions.md §7).
       ranking_direction: (6, D) per head, the first principal direction of those features.
       ranking_pairs: how many training pairs they were fitted on.
-      frame_size: (width, height) of the training frames.
+      camera: the camera the model is trained for (its full frame: rendered training drives may
+        hold only the flow window of it); other cameras' frames are resampled to it.
     """
 
     step: int
@@ -67,7 +69,12 @@ class Meta:
     ranking_mean: np.ndarray
     ranking_direction: np.ndarray
     ranking_pairs: int
-    frame_size: tuple[int, int]
+    camera: Camera
+
+    @property
+    def frame_size(self) -> tuple[int, int]:
+        """(width, height) of the training camera's frames."""
+        return self.camera.width, self.camera.height
 
     @property
     def labels(self) -> LabelScale:
@@ -79,18 +86,17 @@ class Meta:
         return {
             "step": int(self.step), "label_mean": np.asarray(self.label_mean).tolist(), "label_std": np.asarray(self.label_std).tolist(),
             "ranking": {"mean": np.asarray(self.ranking_mean).tolist(), "direction": np.asarray(self.ranking_direction).tolist(), "pairs": int(self.ranking_pairs)},
-            "frame_size": [int(v) for v in self.frame_size],
+            "camera": dataclasses.asdict(self.camera),
         }
 
     @classmethod
     def from_json(cls, record: dict[str, Any]) -> Meta:
         """The record :meth:`to_json` wrote."""
         ranking = record["ranking"]
-        width, height = record["frame_size"]
         return cls(
             step=int(record["step"]), label_mean=np.asarray(record["label_mean"], np.float64), label_std=np.asarray(record["label_std"], np.float64),
             ranking_mean=np.asarray(ranking["mean"], np.float64), ranking_direction=np.asarray(ranking["direction"], np.float64),
-            ranking_pairs=int(ranking["pairs"]), frame_size=(int(width), int(height)),
+            ranking_pairs=int(ranking["pairs"]), camera=Camera(**record["camera"]),
         )
 
 

@@ -21,6 +21,7 @@ unless ``--verbose``.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import os
 import signal
@@ -31,7 +32,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 
 from vocal_jax.config import DEFAULT_CONFIG, ConfigError, apply_overrides, flow_window, load_config, parse_size, resolve_paths, user_cache, validate
-from vocal_jax.flow import CROP_SIZE, FLOW_MODES
+from vocal_jax.flow import CROP_SIZE, FLOW_MODES, Camera
 
 EXIT_USAGE = 2
 EXIT_INTERRUPTED = 130  # the shell's 128 + SIGINT
@@ -127,16 +128,19 @@ def _prepare(args: argparse.Namespace) -> None:
         data, cache_dir = args.data or Path(cfg.data.root).expanduser(), args.cache or Path(cfg.data.cache).expanduser()
         default_names = list(dict.fromkeys([*cfg.data.train_sequences, *cfg.data.val_sequences, *cfg.data.test_sequences]))
         workers = args.workers or cfg.data.prepare_workers
+        # The camera that config trains for (its first training sequence's): the same resampling as `train`'s.
+        camera = cache.sequence_camera(kitti.open_sequence(data, cfg.data.train_sequences[0]))
     else:
         if args.data is None or args.cache is None:
             args.parser.error("give --data ROOT --cache DIR (and --mode/--crop/--size), or --config/--set to prepare what that config trains on")
         mode, crop = args.mode or "crop", args.crop or CROP_SIZE
         window = FlowWindow(mode, crop, (args.size or CROP_SIZE) if mode != "crop" else crop)
         data, cache_dir, default_names, workers = args.data, args.cache, None, args.workers or os.cpu_count() or 1
+        camera = None
     names = args.sequences or default_names or [n for n in kitti.list_sequences(data) if (data / "poses" / f"{n}.txt").is_file()]
     if not names:
         raise kitti.KittiFormatError(f"{data}: no sequence with a pose file under poses/")
-    status = cache.prepare(data, cache_dir, names, window=window, workers=workers, progress=not args.no_progress)
+    status = cache.prepare(data, cache_dir, names, window=window, workers=workers, progress=not args.no_progress, camera=camera)
     for name, what in status.items():
         print(f"{name}: {what} → {cache_dir / name}")
 
@@ -255,6 +259,11 @@ def _predict(args: argparse.Namespace) -> None:
         footages = [footage.image_footage(args.images, fps=args.fps or footage.DEFAULT_FPS)]
     else:
         footages = [footage.video_footage(args.video, every=args.every, fps=args.fps)]
+    camera_given = args.calib is not None or any(v is not None for v in (args.fx, args.fy, args.cx, args.cy))
+    if camera_given:
+        if args.data:
+            args.parser.error("--calib/--fx/--fy/--cx/--cy go with --images or --video (a KITTI sequence's camera is its calib.txt)")
+        footages = [dataclasses.replace(f, camera=_footage_camera(args, f.size)) for f in footages]
     check_output_dir(args.out, inputs=[args.data] if args.data else [])  # never over a data root's poses/ or sequences/
     run = load_run(args.run_dir, step=args.step)
     with WorkerPool(args.workers) as pool:  # one pool for every sequence of the command
@@ -267,6 +276,22 @@ def _predict(args: argparse.Namespace) -> None:
         if missing:
             print(f"vocal-jax: note: the KITTI server expects all of 11–21; missing here: {', '.join(missing)}", file=sys.stderr)
         print(f"submission: {write_submission(args.out, names)} ({len(names)} sequences)")
+
+
+def _footage_camera(args: argparse.Namespace, size: tuple[int, int]) -> Camera:
+    """The camera of an image folder or video, from --calib (a KITTI calib.txt: P0) or --fx … --cy."""
+    from vocal_jax.data import kitti
+
+    if args.calib is not None:
+        if any(v is not None for v in (args.fx, args.fy, args.cx, args.cy)):
+            args.parser.error("give the camera as --calib or as --fx/--fy/--cx/--cy, not both")
+        return Camera.from_matrix(kitti.read_calib(args.calib)["P0"][:, :3], size)
+    if args.fx is None:
+        args.parser.error("--fy/--cx/--cy need --fx (the focal length in pixels)")
+    if args.fx <= 0 or (args.fy is not None and args.fy <= 0):
+        args.parser.error("--fx and --fy are focal lengths in pixels and must be positive")
+    width, height = size
+    return Camera(args.fx, args.fy or args.fx, (width - 1) / 2 if args.cx is None else args.cx, (height - 1) / 2 if args.cy is None else args.cy, width, height)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -339,6 +364,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--every", type=int, default=1, help="with --video: keep every N-th frame (default 1)")
     p.add_argument("--fps", type=float, default=None, help="frame rate for the TUM timestamps (default: times.txt, the video's own, else 10)")
     p.add_argument("--resize", type=_size, default=None, metavar="WxH", help="resize frames to WxH before the flow (e.g. to the training size)")
+    g = p.add_argument_group("camera of --images/--video (frames of another camera than the model's are resampled to it; KITTI: calib.txt)")
+    g.add_argument("--calib", type=Path, default=None, help="a KITTI calib.txt whose P0 is the camera")
+    g.add_argument("--fx", type=float, default=None, help="focal length in pixels")
+    g.add_argument("--fy", type=float, default=None, help="vertical focal length in pixels (default: --fx)")
+    g.add_argument("--cx", type=float, default=None, help="principal point column (default: the frame's centre)")
+    g.add_argument("--cy", type=float, default=None, help="principal point row (default: the frame's centre)")
     p.add_argument("--submission", action="store_true", help="also write OUT/submission.zip for the KITTI odometry server (11.txt … 21.txt)")
     p.add_argument("--workers", type=int, default=max(2, (os.cpu_count() or 2) - 1),
                    help="flow worker processes (default: cores − 1, at least 2, so the flow of the next batch is computed while the model runs)")

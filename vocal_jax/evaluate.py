@@ -77,7 +77,7 @@ def evaluate_run(
     names = list(sequences or c.data.test_sequences)
     opened = {name: kitti.open_sequence(root, name) for name in names}  # checked before any work
     with WorkerPool(c.data.prepare_workers) as pool:
-        cache.prepare(root, cache_path, names, window=run.window, workers=pool, progress=progress)
+        cache.prepare(root, cache_path, names, window=run.window, workers=pool, progress=progress, camera=run.meta.camera)
         # The classical baseline (one OpenCV thread per sequence) runs on the workers while the
         # model predicts here: on 2 cores it was two thirds of eval's time, run after the model.
         vo = pool.started(partial(baselines.classical_vo_files, [str(p) for p in opened[n].images], opened[n].intrinsics, opened[n].poses)

@@ -116,6 +116,77 @@ class WindowError(ValueError):
     """Frames smaller than the flow window they must be cut from."""
 
 
+@dataclasses.dataclass(frozen=True)
+class Camera:
+    """A pinhole camera: focal lengths and principal point (pixels) and its frame size.
+
+    A model is trained for one camera (:class:`vocal_jax.checkpoints.Meta` stores it): a
+    camera with another focal length scales every translation flow, and one whose principal
+    point sits elsewhere in its frame shows the centre window other rays (docs/conventions.md §3).
+    """
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    width: int
+    height: int
+
+    @classmethod
+    def from_matrix(cls, k: np.ndarray, size: tuple[int, int]) -> Camera:
+        """From a (3, 3) camera matrix and the (width, height) of its frames."""
+        k = np.asarray(k, np.float64)
+        return cls(float(k[0, 0]), float(k[1, 1]), float(k[0, 2]), float(k[1, 2]), int(size[0]), int(size[1]))
+
+    @property
+    def matrix(self) -> np.ndarray:
+        """The (3, 3) camera matrix."""
+        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+    def window_rays(self, window: FlowWindow) -> tuple[float, ...]:
+        """What fixes the rays the network window sees: the focal lengths, and the window's
+        top-left corner relative to the principal point (the whole frame in ``"resize"``
+        mode, whose size then matters too)."""
+        if window.mode == "resize":
+            return self.fx, self.fy, -self.cx, -self.cy, self.width, self.height
+        left, top = (self.width - window.crop) // 2, (self.height - window.crop) // 2
+        return self.fx, self.fy, left - self.cx, top - self.cy
+
+    def scaled(self, size: tuple[int, int]) -> Camera:
+        """This camera's frames resized to ``size`` (width, height)."""
+        sx, sy = size[0] / self.width, size[1] / self.height
+        # Pixel centres: x' + 0.5 = (x + 0.5)·s (OpenCV's resize).
+        return Camera(self.fx * sx, self.fy * sy, (self.cx + 0.5) * sx - 0.5, (self.cy + 0.5) * sy - 0.5, int(size[0]), int(size[1]))
+
+
+CAMERA_TOL_PX = 0.01
+"""Window rays that differ by less than this (pixels, or focal length × relative change) are the same."""
+
+
+def needs_resampling(source: Camera, target: Camera, window: FlowWindow) -> bool:
+    """Whether frames of ``source`` must be resampled to ``target`` before the flow: their
+    windows see other rays (a cropped frame of the same camera whose window is the same, such
+    as the rendered training windows, needs none).
+
+    >>> full = Camera(718.856, 718.856, 607.19, 185.22, 1241, 376)
+    >>> crop = Camera(718.856, 718.856, 607.19 - 472, 185.22 - 40, 296, 296)
+    >>> needs_resampling(crop, full, FlowWindow()), needs_resampling(dataclasses.replace(full, fx=707.09, fy=707.09), full, FlowWindow())
+    (False, True)
+    """
+    a, b = source.window_rays(window), target.window_rays(window)
+    return len(a) != len(b) or any(abs(x - y) > CAMERA_TOL_PX for x, y in zip(a, b))
+
+
+def to_camera(frame: np.ndarray, source: Camera, target: Camera) -> np.ndarray:
+    """A frame of ``source`` as ``target`` would see it: (target.height, target.width) uint8.
+
+    Every target pixel looks along its ray into the source frame (``K_target · K_source⁻¹``,
+    bilinear); rays outside the source frame take its nearest edge pixel.
+    """
+    h = target.matrix @ np.linalg.inv(source.matrix)
+    return cv2.warpPerspective(frame, h, (target.width, target.height), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+
+
 def farneback(prev: np.ndarray, nxt: np.ndarray, params: FarnebackParams = FarnebackParams()) -> np.ndarray:
     """Dense Farneback flow from frame ``prev`` to frame ``nxt``.
 

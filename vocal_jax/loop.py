@@ -24,13 +24,13 @@ from jax.sharding import Mesh
 from vocal_jax import DOF_NAMES, lowering
 from vocal_jax.config import ConfigError, check_devices, flow_window, parse_size, synthetic_worlds, to_json, validate
 from vocal_jax.data import cache, kitti, pipeline
-from vocal_jax.flow import FarnebackParams, FlowWindow
+from vocal_jax.flow import Camera, FarnebackParams, FlowWindow
 from vocal_jax.inference import Predict, make_predict, predict_rows
 from vocal_jax.parallel import global_batch, make_mesh, sync_processes
 from vocal_jax.progress import bar as progress_bar
 from vocal_jax.ranking import fit_principal_direction, rank_correlations
 from vocal_jax.state import build_model, create_train_state
-from vocal_jax.synth.dataset import RenderOptions, centred_window, ensure_rendered
+from vocal_jax.synth.dataset import RenderOptions, centred_window, ensure_rendered, kitti_intrinsics
 from vocal_jax.train import head_losses, make_train_step
 from vocal_jax.workers import WorkerPool
 from vocal_jax.checkpoints import BEST_METRIC, Meta, abstract_like, finish, make_manager, restore_latest_intact, save
@@ -200,17 +200,27 @@ def render_options(config: ml_collections.ConfigDict) -> RenderOptions | None:
     return RenderOptions(synth.frames, size, synth.seed, synthetic_worlds(config), str(synth.drives), windows)
 
 
+def trained_camera(root: Path, first_train: str, synthetic: RenderOptions | None) -> Camera:
+    """The camera a run trains for: the renders' full frame, or the first training sequence's
+    camera (the frames of any other are resampled to it, docs/conventions.md §3)."""
+    if synthetic is not None:
+        return Camera.from_matrix(kitti_intrinsics(synthetic.size), synthetic.size)
+    return cache.sequence_camera(kitti.open_sequence(root, first_train))
+
+
 def prepare_data(
-    root: Path, cache_dir: Path, names: tuple[str, ...], *, synthetic: RenderOptions | None, window: FlowWindow, workers: int, progress: bool
+    root: Path, cache_dir: Path, names: tuple[str, ...], *, synthetic: RenderOptions | None, window: FlowWindow, workers: int, progress: bool,
+    camera: Camera | None,
 ) -> None:
     """Render the synthetic sequences that are missing or drawn otherwise (when asked), then
-    bring their flow cache up to date, on one pool of worker processes."""
+    bring their flow cache up to date (frames resampled to ``camera``, when given), on one pool
+    of worker processes."""
     if synthetic is not None:
         window.check_frames(synthetic.size, "data.synthetic.size")  # before an hour of rendering
     with WorkerPool(workers) as pool:
         if synthetic is not None:
             ensure_rendered(root, names, synthetic, workers=pool, progress=progress)
-        cache.prepare(root, cache_dir, names, window=window, workers=pool, progress=progress)
+        cache.prepare(root, cache_dir, names, window=window, workers=pool, progress=progress, camera=camera)
 
 
 def _check_batch(reader: pipeline.PairReader, fraction: float, batch_size: int) -> None:
@@ -242,13 +252,15 @@ def _train(config: ml_collections.ConfigDict, workdir: Path, mesh: Mesh, *, rest
     config_json = to_json(config)
 
     if primary:
-        prepare_data(root, cache_dir, all_names, synthetic=synthetic, window=window, workers=config.data.prepare_workers, progress=progress)
+        camera = trained_camera(root, train_names[0], synthetic)
+        prepare_data(root, cache_dir, all_names, synthetic=synthetic, window=window, workers=config.data.prepare_workers, progress=progress, camera=camera)
         train_reader = pipeline.PairReader(str(cache_dir), train_names)
         _check_batch(train_reader, fraction, batch_size)
         resume = prepare_run_dir(workdir, config_json, restart=restart)
     sync_processes("data")
     if not primary:
         resume = (workdir / "checkpoints").is_dir()
+        camera = trained_camera(root, train_names[0], synthetic)
         train_reader = pipeline.PairReader(str(cache_dir), train_names)
     labels = pipeline.LabelScale.fit(train_reader, fraction)
     dataset = pipeline.train_dataset(
@@ -267,8 +279,6 @@ def _train(config: ml_collections.ConfigDict, workdir: Path, mesh: Mesh, *, rest
         start, state, loader_state, _ = restored
         iterator.set_state(loader_state)
     log = MetricsLog(workdir, enabled=primary, start=start)
-    # The camera's full frame: rendered training drives may hold only the flow window of it.
-    frame_size = synthetic.size if synthetic is not None else kitti.read_image(kitti.list_images(root / "sequences" / kitti.split_skip(train_names[0])[0] / "image_0")[0]).shape[::-1]
     step_fn = make_train_step(mesh, model, tx, kernels=kernels, temperature=temperature, weight=weight, sigma=sigma)
     predict = make_predict(mesh, model, kernels=kernels)
     fit_idx = pipeline.spread_indices(len(train_reader), fit_pairs)
@@ -302,7 +312,7 @@ def _train(config: ml_collections.ConfigDict, workdir: Path, mesh: Mesh, *, rest
                     )
                     tracker.last.update(log.validation(done, scores))
                 meta = Meta(step=done, label_mean=labels.mean, label_std=labels.std, ranking_mean=ranking[0], ranking_direction=ranking[1],
-                            ranking_pairs=len(fit_idx), frame_size=frame_size)
+                            ranking_pairs=len(fit_idx), camera=camera)
                 save(manager, done, state, loader=iterator.get_state(), meta=meta, metrics={BEST_METRIC: scores["val_loss"]} if scores else None)
                 log.plot()
         tracker.settle()

@@ -40,7 +40,7 @@ from vocal_jax.config import flow_window
 from vocal_jax.data import footage as footage_lib
 from vocal_jax.data import kitti
 from vocal_jax.data.pipeline import Batch
-from vocal_jax.flow import FlowWindow
+from vocal_jax.flow import Camera, FlowWindow, needs_resampling
 from vocal_jax.inference import Predict, make_predict, predict_rows
 from vocal_jax.parallel import make_mesh
 from vocal_jax.progress import bar as progress_bar
@@ -197,12 +197,30 @@ def write_submission(out: Path, names: list[str]) -> Path:
 # The command.
 
 
-def check_frames(run: LoadedRun, footage: footage_lib.Footage, resize: tuple[int, int] | None) -> str | None:
-    """Refuse frames the window cannot be cut from; a one-line note when their size is not the training size."""
-    width, height = resize or footage.size
+def footage_resample(run: LoadedRun, footage: footage_lib.Footage, resize: tuple[int, int] | None) -> tuple[Camera, Camera] | None:
+    """(the footage's camera after ``resize``, the model's) when its frames must be resampled to
+    the model's camera (:func:`vocal_jax.flow.needs_resampling`); None when they need not be or
+    the footage's camera is unknown."""
+    if footage.camera is None:
+        return None
+    source = footage.camera if resize is None else footage.camera.scaled(resize)
+    return (source, run.meta.camera) if needs_resampling(source, run.meta.camera, run.window) else None
+
+
+def camera_note(footage: footage_lib.Footage, resample: tuple[Camera, Camera]) -> str:
+    """The one line that says the frames are resampled."""
+    (a, b) = resample
+    return (f"{footage.source}: camera fx {a.fx:.2f} fy {a.fy:.2f} cx {a.cx:.2f} cy {a.cy:.2f} ({a.width}×{a.height}); the model's "
+            f"fx {b.fx:.2f} fy {b.fy:.2f} cx {b.cx:.2f} cy {b.cy:.2f} ({b.width}×{b.height}): frames resampled to the model's camera before the flow")
+
+
+def check_frames(run: LoadedRun, footage: footage_lib.Footage, resize: tuple[int, int] | None, resample: tuple[Camera, Camera] | None = None) -> str | None:
+    """Refuse frames the window cannot be cut from; a one-line note when their size is not the
+    training size and their camera is unknown (frames resampled to the model's camera need none)."""
+    width, height = (resample[1].width, resample[1].height) if resample else resize or footage.size
     trained = run.meta.frame_size
     run.window.check_frames((width, height), str(footage.source), hint=f"the model's; --resize {trained[0]}x{trained[1]} brings them to the training size")
-    if trained != (width, height) and resize is None:
+    if trained != (width, height) and resize is None and footage.camera is None:
         return (
             f"{footage.source}: frames are {width}×{height}, the model was trained on {trained[0]}×{trained[1]} "
             f"(flow is in source pixels; --resize {trained[0]}x{trained[1]} brings them to the training size)"
@@ -225,14 +243,17 @@ def predict_footage(
       ``{"name", "frames", "pairs", "length_m", "files"}``.
     """
     out = Path(out)
-    note = check_frames(run, footage, resize)
+    resample = footage_resample(run, footage, resize)
+    note = check_frames(run, footage, resize, resample)
     if note:
         print(f"vocal-jax: note: {note}", file=sys.stderr)
+    if resample:
+        print(f"vocal-jax: note: {camera_note(footage, resample)}", file=sys.stderr)
     stamps: list[float | None] = []
     pool_size = workers.workers if isinstance(workers, WorkerPool) else max(1, workers)
     # A batch of flow in flight beyond the one the model is running: the workers never wait for it.
     in_flight = run.batch_size + footage_lib.PAIRS_PER_WORKER * pool_size
-    flows = footage_lib.stream_flows(footage, window=run.window, workers=workers, resize=resize, times=stamps, in_flight=in_flight)
+    flows = footage_lib.stream_flows(footage, window=run.window, workers=workers, resize=resize, resample=resample, times=stamps, in_flight=in_flight)
     flows = progress_bar(flows, total=max(footage.count - 1, 0) or None, desc=f"predict {footage.name}", unit="frame", enabled=progress)
     trajectory = predict_trajectory(run, flow_batches(flows, run.batch_size), keep_features=False)
     if any(s is None for s in stamps):

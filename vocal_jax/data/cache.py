@@ -14,6 +14,10 @@ SIGKILL) leaves nothing that reads as valid; the next run keeps the finished chu
 key and computes the rest. A changed Farneback parameter, window, or source file (size or
 mtime of any image, the poses or the calibration) changes the key and forces a recompute.
 
+Frames of a camera other than the one the model is trained for (``camera``) are resampled to
+it before the flow (:func:`vocal_jax.flow.to_camera`, docs/conventions.md §3); the manifest
+records both cameras.
+
 The flow is computed on :mod:`vocal_jax.workers` processes, which exit with their parent.
 """
 
@@ -34,12 +38,13 @@ import numpy as np
 
 from vocal_jax import atomic, geometry
 from vocal_jax.data import kitti
-from vocal_jax.flow import FarnebackParams, FlowWindow, pair_flow
+from vocal_jax.flow import Camera, FarnebackParams, FlowWindow, needs_resampling, pair_flow, to_camera
 from vocal_jax.progress import bar as progress_bar
 from vocal_jax.workers import WorkerPool
 
-CACHE_VERSION = 3  # 2: the manifest records the arrays' byte sizes; 3: flow on the window plus a margin
-# (FlowWindow.margin, in the manifest's window), not on the whole frame (docs/conventions.md §3)
+CACHE_VERSION = 4  # 2: the manifest records the arrays' byte sizes; 3: flow on the window plus a margin
+# (FlowWindow.margin, in the manifest's window), not on the whole frame (docs/conventions.md §3);
+# 4: the manifest records the camera the frames were resampled to (or null)
 FLOW_DTYPE = np.float16
 # Pairs per work item: large enough to amortise process hand-off, small enough that an
 # interrupted run loses little and progress moves smoothly.
@@ -55,7 +60,16 @@ def _fingerprint(path: Path) -> list[int]:
     return [st.st_size, st.st_mtime_ns]
 
 
-def build_manifest(seq: kitti.KittiSequence, window: FlowWindow, params: FarnebackParams) -> dict:
+Resample = tuple[Camera, Camera]
+"""(the frames' camera, the camera they are resampled to)."""
+
+
+def sequence_camera(seq: kitti.KittiSequence) -> Camera:
+    """A sequence's camera: its ``calib.txt`` intrinsics and its first frame's size."""
+    return Camera.from_matrix(seq.intrinsics, kitti.read_image(seq.images[0]).shape[::-1])
+
+
+def build_manifest(seq: kitti.KittiSequence, window: FlowWindow, params: FarnebackParams, resample: Resample | None = None) -> dict:
     """The manifest that a cache of ``seq`` made with these settings must carry."""
     base = kitti.split_skip(seq.name)[0]  # NN@K reads NN's files
     seq_dir = seq.root / "sequences" / base
@@ -66,6 +80,7 @@ def build_manifest(seq: kitti.KittiSequence, window: FlowWindow, params: Farneba
         "dtype": np.dtype(FLOW_DTYPE).name,
         "farneback": dataclasses.asdict(params),
         "window": dataclasses.asdict(window),
+        "camera": None if resample is None else {"from": dataclasses.asdict(resample[0]), "to": dataclasses.asdict(resample[1])},
         "sources": {
             "images": [_fingerprint(p) for p in seq.images],
             "poses": _fingerprint(seq.root / "poses" / f"{base}.txt"),
@@ -110,14 +125,20 @@ def _chunks(n_pairs: int, chunk: int) -> list[tuple[int, int]]:
     return [(s, min(s + chunk, n_pairs)) for s in range(0, n_pairs, chunk)]
 
 
-def _compute_chunk(images: Sequence[str], window: FlowWindow, params: FarnebackParams, out: str) -> int:
+def _compute_chunk(images: Sequence[str], window: FlowWindow, params: FarnebackParams, out: str, resample: Resample | None = None) -> int:
     """Worker: flows of pairs (images[k], images[k+1]) into ``out`` (atomic). Returns pairs done."""
-    prev = kitti.read_image(images[0])
+
+    def read(path: str) -> np.ndarray:
+        frame = kitti.read_image(path)
+        if frame.shape != first:
+            raise kitti.KittiFormatError(f"{path}: frame size {frame.shape[::-1]} differs from the previous frame's {first[::-1]}")
+        return frame if resample is None else to_camera(frame, *resample)
+
+    first = kitti.read_image(images[0]).shape
+    prev = read(images[0])
     flows = np.empty((len(images) - 1, window.size, window.size, 2), FLOW_DTYPE)
     for k, path in enumerate(images[1:]):
-        nxt = kitti.read_image(path)
-        if nxt.shape != prev.shape:
-            raise kitti.KittiFormatError(f"{path}: frame size {nxt.shape[::-1]} differs from the previous frame's {prev.shape[::-1]}")
+        nxt = read(path)
         flows[k] = pair_flow(prev, nxt, window, params)
         prev = nxt
     atomic.save_npy(out, flows)
@@ -134,6 +155,7 @@ def prepare(
     workers: int | WorkerPool = 1,
     chunk: int = CHUNK_PAIRS,
     progress: bool = True,
+    camera: Camera | None = None,
 ) -> dict[str, str]:
     """Compute (or reuse) the flow cache of ``sequences``.
 
@@ -151,19 +173,29 @@ def prepare(
       workers: worker processes (1 computes in this process), or a pool to share.
       chunk: pairs per work item.
       progress: show a progress bar.
+      camera: the camera the model is trained for; a sequence whose window sees other rays
+        (:func:`vocal_jax.flow.needs_resampling`) is resampled to it, saying so in one line.
+        None: every sequence as it is.
 
     Returns:
       ``{name: "cached" | "computed"}``.
     """
     data_root, cache_dir = Path(data_root), Path(cache_dir)
     opened = [kitti.open_sequence(data_root, name) for name in sequences]
+    resamples: list[Resample | None] = []
     for seq in opened:
-        window.check_frames(kitti.read_image(seq.images[0]).shape[::-1], str(seq.images[0]))
-    manifests = [build_manifest(seq, window, params) for seq in opened]
+        source = sequence_camera(seq)
+        size = (source.width, source.height)
+        resamples.append((source, camera) if camera is not None and needs_resampling(source, camera, window) else None)
+        window.check_frames(size if resamples[-1] is None else (camera.width, camera.height), str(seq.images[0]))
+    manifests = [build_manifest(seq, window, params, r) for seq, r in zip(opened, resamples)]
+    for seq, r in zip(opened, resamples):
+        if r is not None:
+            print(f"vocal-jax: note: {seq.name}: {_camera_text(r[0])}, the model's {_camera_text(r[1])}: frames resampled to the model's camera before the flow", file=sys.stderr)
     status = {seq.name: "cached" for seq, m in zip(opened, manifests) if is_current(cache_dir, m)}
-    todo = [(seq, m) for seq, m in zip(opened, manifests) if seq.name not in status]
+    todo = [(seq, m, r) for seq, m, r in zip(opened, manifests, resamples) if seq.name not in status]
     jobs = []  # (sequence, chunk index, image paths, output path)
-    for seq, manifest in todo:
+    for seq, manifest, resample in todo:
         seq_cache = cache_dir / seq.name
         work = seq_cache / f".work-{_key(manifest)}"
         if (seq_cache / "manifest.json").exists():
@@ -179,18 +211,22 @@ def prepare(
         for c, (start, stop) in enumerate(_chunks(len(seq) - 1, chunk)):
             out = work / f"chunk_{c:06d}.npy"
             if not out.exists():
-                jobs.append((seq.name, [str(p) for p in seq.images[start : stop + 1]], str(out)))
-    total = sum(len(seq) - 1 for seq, _ in todo)
-    done_already = total - sum(len(images) - 1 for _, images, _ in jobs)
+                jobs.append((seq.name, [str(p) for p in seq.images[start : stop + 1]], str(out), resample))
+    total = sum(len(seq) - 1 for seq, _, _ in todo)
+    done_already = total - sum(len(images) - 1 for _, images, _, _ in jobs)
     with progress_bar(total=total, initial=done_already, unit="pair", desc="flow", enabled=progress and bool(total)) as bar:
-        calls = [partial(_compute_chunk, images, window, params, out) for _, images, out in jobs]
+        calls = [partial(_compute_chunk, images, window, params, out, resample) for _, images, out, resample in jobs]
         with contextlib.nullcontext(workers) if isinstance(workers, WorkerPool) else WorkerPool(workers) as pool:
             for pairs in pool.unordered(calls):
                 bar.update(pairs)
-    for seq, manifest in todo:
+    for seq, manifest, _ in todo:
         _assemble(seq, manifest, cache_dir / seq.name, chunk)
         status[seq.name] = "computed"
     return {name: status[name] for name in sequences}
+
+
+def _camera_text(camera: Camera) -> str:
+    return f"fx {camera.fx:.2f} fy {camera.fy:.2f} cx {camera.cx:.2f} cy {camera.cy:.2f} ({camera.width}×{camera.height})"
 
 
 def _window_text(window: dict) -> str:

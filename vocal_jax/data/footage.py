@@ -22,7 +22,7 @@ import cv2
 import numpy as np
 
 from vocal_jax.data import kitti
-from vocal_jax.flow import FarnebackParams, FlowWindow, pair_flow
+from vocal_jax.flow import Camera, FarnebackParams, FlowWindow, pair_flow, to_camera
 from vocal_jax.workers import WorkerPool
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
@@ -51,6 +51,8 @@ class Footage:
       fps: frames per second for timestamps when ``times`` is None.
       times: (count,) timestamps in seconds, or None (then the stream's or index ÷ fps).
       frames: a fresh iterator of ``(grey frame (H, W) uint8, timestamp or None)``.
+      camera: its camera (KITTI: ``calib.txt``; image folders and videos: as the command line
+        gives it, else None: unknown).
     """
 
     name: str
@@ -60,6 +62,7 @@ class Footage:
     fps: float
     times: np.ndarray | None
     frames: Callable[[], Iterator[tuple[Frame, float | None]]]
+    camera: Camera | None = None
 
 
 def _grey(image: np.ndarray) -> Frame:
@@ -103,7 +106,8 @@ def kitti_footage(root: str | os.PathLike, name: str, *, fps: float = DEFAULT_FP
     """``ROOT/sequences/NAME/image_0`` (poses not needed), timed by its ``times.txt`` if present."""
     seq = kitti.open_sequence(root, name, require_poses=False)
     size = _check_sizes(seq.images, seq.root / "sequences" / name)
-    return Footage(name, seq.root / "sequences" / name, size, len(seq), fps, seq.times, lambda: _read_images(seq.images, seq.times))
+    return Footage(name, seq.root / "sequences" / name, size, len(seq), fps, seq.times, lambda: _read_images(seq.images, seq.times),
+                   Camera.from_matrix(seq.intrinsics, size))
 
 
 def image_footage(folder: str | os.PathLike, *, fps: float = DEFAULT_FPS, name: str | None = None) -> Footage:
@@ -173,6 +177,7 @@ def stream_flows(
     params: FarnebackParams = FarnebackParams(),
     workers: int | WorkerPool = 1,
     resize: tuple[int, int] | None = None,
+    resample: tuple[Camera, Camera] | None = None,
     times: list[float] | None = None,
     in_flight: int | None = None,
 ) -> Iterator[np.ndarray]:
@@ -188,6 +193,8 @@ def stream_flows(
         that works on batches (the model) asks for a batch more, so the workers compute the
         next batch while it runs.
       resize: (width, height) to resize every frame to before the flow, or None.
+      resample: (the frames' camera after ``resize``, the model's): every frame is resampled
+        to the model's camera before the flow (:func:`vocal_jax.flow.to_camera`), or None.
       times: if given, each frame's timestamp (or None) is appended to it as it is read.
 
     Yields:
@@ -199,6 +206,8 @@ def stream_flows(
         prev = None
         for frame, stamp in frames:
             frame = _resize(frame, resize)
+            if resample is not None:
+                frame = to_camera(frame, *resample)
             if times is not None:
                 times.append(stamp)
             if prev is not None:
