@@ -210,7 +210,7 @@ def trained_camera(root: Path, first_train: str, synthetic: RenderOptions | None
 
 def prepare_data(
     root: Path, cache_dir: Path, names: tuple[str, ...], *, synthetic: RenderOptions | None, window: FlowWindow, workers: int, progress: bool,
-    camera: Camera | None,
+    camera: Camera | None = None,
 ) -> None:
     """Render the synthetic sequences that are missing or drawn otherwise (when asked), then
     bring their flow cache up to date (frames resampled to ``camera``, when given), on one pool
