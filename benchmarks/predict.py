@@ -54,7 +54,8 @@ from vocal_jax.inference import predict_rows  # noqa: E402
 from vocal_jax.parallel import global_batch, make_mesh  # noqa: E402
 from vocal_jax.predict import LoadedRun, Trajectory, flow_batches, load_run, predict_footage, predict_trajectory, write_sequence  # noqa: E402
 from vocal_jax.state import build_model, create_train_state  # noqa: E402
-from vocal_jax.synth.dataset import synthesize  # noqa: E402
+from vocal_jax.flow import Camera  # noqa: E402
+from vocal_jax.synth.dataset import kitti_intrinsics, synthesize  # noqa: E402
 
 PACKAGES = ("jax", "jaxlib", "flax", "orbax-checkpoint", "numpy", "opencv-python-headless", "torch")
 FRAME_SIZE = (1241, 376)  # KITTI's grey camera, (width, height)
@@ -92,7 +93,8 @@ def make_run(folder: pathlib.Path, setting: Setting, dtype: str, size: tuple[int
     state = create_train_state(jax.random.PRNGKey(SEED), model, tx, input_size=cfg.model.input_size, mesh=make_mesh())
     dim = 8 * int(cfg.model.width)  # the encoder's feature width (vocal_jax.models); prediction ignores the ranking
     meta = Meta(step=1, label_mean=np.array(LABEL_MEAN), label_std=np.array(LABEL_STD), ranking_mean=np.zeros((models.NUM_HEADS, dim)),
-                ranking_direction=np.eye(1, dim).repeat(models.NUM_HEADS, axis=0), ranking_pairs=0, frame_size=size)
+                ranking_direction=np.eye(1, dim).repeat(models.NUM_HEADS, axis=0), ranking_pairs=0,
+                camera=Camera.from_matrix(kitti_intrinsics(size), size))  # the footage's own camera: nothing resampled
     manager = make_manager(folder, keep=1)
     save(manager, meta.step, state, loader={}, meta=meta)
     finish(manager)
