@@ -4,15 +4,15 @@
 *whole* path (:mod:`vocal_jax.synth.road`), so that no path, however long or looped, runs
 through geometry: a ground height field ``CAMERA_HEIGHT`` below the camera, blocks beside the
 path (buildings, fences, hedges, openings), objects along it (parked cars, poles, kiosks,
-trees), and a textured sky box at infinity. A polygon within ``CLEARANCE`` of any point of the
+trees), and a sky box at infinity. A polygon within ``CLEARANCE`` of any point of the
 path (the ground: within ``GROUND_CLEARANCE``) is dropped, and facades are cut where the inner
 side of a tight turn folds over.
 
 Surfaces are textured by world coordinates (the two levelled axes across a polygon's dominant
-normal axis) with tileable 1/f noise, so flow is well posed at every scale and coplanar pieces
-look alike where they meet. A family with a sun shades each polygon by Lambert's law (its
-brightness is fixed in the world, so shading moves with the scene as texture does; cast
-shadows are not drawn). Everything is a function of the family and the seed; what a family
+normal axis) with tileable 1/f noise (the ground faint, as real asphalt is), so coplanar pieces
+look alike where they meet; the sky is bright and nearly flat, as real skies are. A family with
+a sun shades each polygon by Lambert's law (its brightness is fixed in the world, so shading
+moves with the scene as texture does; cast shadows are not drawn). Everything is a function of the family and the seed; what a family
 adds beyond the original street world draws from its own random streams, so ``street``
 worlds are the same as before families existed.
 """
@@ -59,9 +59,11 @@ SKY_SIZE = 1024
 WINDOW_GRID, WINDOW_SHADE = 16, 0.45
 """Facade windows per texture period in each direction (a 3.2 m grid); panes keep this
 fraction of the wall's brightness."""
-# Sky grey: above the horizon 150 + 60·sqrt(sin elevation), below it 105 + 20·sin elevation;
-# clouds of contrast 24 at the horizon to 40 at the zenith, spectral slope 0.9.
-SKY_LOOK = {"above": (150.0, 60.0), "below": (105.0, 20.0), "clouds": (24.0, 16.0, 0.9)}
+# Sky grey: above the horizon 235 + 40·sqrt(sin elevation), below it 105 + 20·sin elevation;
+# clouds of contrast 5 at the horizon to 9 at the zenith, spectral slope 0.9. Real KITTI skies are
+# 80–88 % saturated and all but textureless (benchmarks/RESULTS.md, "Real gap"); a textured sky
+# gave Farneback rotation-only flow that a real sky never gives.
+SKY_LOOK = {"above": (235.0, 40.0), "below": (105.0, 20.0), "clouds": (5.0, 4.0, 0.9)}
 GROUND_NEIGHBOURS = 64
 """Stations averaged into the height of each ground-grid corner."""
 SUN_PEAK = 1.3
