@@ -37,7 +37,8 @@ def drive(tmp_path_factory) -> kitti.KittiSequence:
     poses = geometry.invert_se3(drive[start]) @ drive[start : start + window + 1]
     assert np.abs(geometry.relative_6dof(poses)[:, 4]).max() > 0.02  # it turns
     root = tmp_path_factory.mktemp("drive")
-    dataset.synthesize(root, ["00"], frames=None, seed=3, poses=poses, progress=False)
+    # The textured world: corners everywhere, so the test is of the pipeline, not of the texture.
+    dataset.synthesize(root, ["00"], frames=None, seed=3, poses=poses, progress=False, worlds="textured")
     return kitti.open_sequence(root, "00")
 
 

@@ -212,7 +212,7 @@ def _render_drive(root: Path, name: str, k: np.ndarray, size: tuple[int, int], p
     from vocal_jax.synth import dataset, worlds
     from vocal_jax.synth.camera import CameraEffects
 
-    frames = dataset.Frames(world, poses, k, size, family=worlds.family("street"), effects=CameraEffects(), seed=3)
+    frames = dataset.Frames(world, poses, k, size, family=worlds.family("textured"), effects=CameraEffects(), seed=3)
     seq = root / "sequences" / name
     kitti.write_calib(seq / "calib.txt", k)
     kitti.write_poses(root / "poses" / f"{name}.txt", poses)
@@ -233,7 +233,7 @@ def test_another_focal_length_is_resampled_to_the_models_camera(tmp_path, capsys
 
     size = (320, 160)
     drive = geometry.chain(geometry.se3_from_6dof(np.tile([0.0, 0.0, 1.5, 0.0, 0.03, 0.0], (19, 1))))
-    world, poses = scene.build_world(drive, seed=2), drive[10:14]
+    world, poses = scene.build_world(drive, seed=2, family=scene.FAMILIES["textured"]), drive[10:14]
     model_k = np.array([[300.0, 0, 159.5], [0, 300.0, 79.5], [0, 0, 1]])
     root = tmp_path / "data"
     _render_drive(root, "00", model_k, size, poses, world)

@@ -70,7 +70,7 @@ def test_a_gain_change_between_frames_moves_farneback_error_as_brightness_consta
     rel = np.tile([0.0, 0.0, 0.6, 0.0, 0.01, 0.0], (30, 1))
     poses = geometry.chain(geometry.se3_from_6dof(rel))
     k = dataset.kitti_intrinsics((620, 188))
-    world = scene.build_world(poses, seed=13)
+    world = scene.build_world(poses, seed=13, family=scene.FAMILIES["textured"])  # texture on every pixel
     (img0, d0), (img1, _) = render(world, poses[15], k, (620, 188)), render(world, poses[16], k, (620, 188))
     h, w = d0.shape
     u, v = np.meshgrid(np.arange(w), np.arange(h))
@@ -134,7 +134,7 @@ def test_lens_distortion_is_rectified_away_leaving_only_resampling() -> None:
     rel = np.tile([0.0, 0.0, 0.6, 0.0, 0.01, 0.0], (30, 1))
     poses = geometry.chain(geometry.se3_from_6dof(rel))
     k = dataset.kitti_intrinsics((620, 188))
-    world = scene.build_world(poses, seed=13)
+    world = scene.build_world(poses, seed=13, family=scene.FAMILIES["textured"])  # texture on every pixel
     (img0, d0), (img1, _) = render(world, poses[15], k, (620, 188)), render(world, poses[16], k, (620, 188))
     maps = camera.lens_maps(k, (-0.25, 0.08), (620, 188))
     h, w = d0.shape

@@ -92,7 +92,7 @@ def _flow_errors(seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
     """
     rel = np.tile([0.0, 0.0, 0.6, 0.001, 0.01, -0.001], (40, 1))
     poses = geometry.chain(geometry.se3_from_6dof(rel))
-    world = scene.build_world(poses, seed=seed)
+    world = scene.build_world(poses, seed=seed, family=scene.FAMILIES["textured"])  # well posed on every pixel
     k, size = dataset.kitti_intrinsics(), dataset.KITTI_SIZE
     (img0, d0), (img1, d1) = render(world, poses[20], k, size), render(world, poses[21], k, size)
     flow = farneback(img0, img1)

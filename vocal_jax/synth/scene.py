@@ -59,11 +59,6 @@ SKY_SIZE = 1024
 WINDOW_GRID, WINDOW_SHADE = 16, 0.45
 """Facade windows per texture period in each direction (a 3.2 m grid); panes keep this
 fraction of the wall's brightness."""
-# Sky grey: above the horizon 235 + 40·sqrt(sin elevation), below it 105 + 20·sin elevation;
-# clouds of contrast 5 at the horizon to 9 at the zenith, spectral slope 0.9. Real KITTI skies are
-# 80–88 % saturated and all but textureless (benchmarks/RESULTS.md, "Real gap"); a textured sky
-# gave Farneback rotation-only flow that a real sky never gives.
-SKY_LOOK = {"above": (235.0, 40.0), "below": (105.0, 20.0), "clouds": (5.0, 4.0, 0.9)}
 GROUND_NEIGHBOURS = 64
 """Stations averaged into the height of each ground-grid corner."""
 SUN_PEAK = 1.3
@@ -118,7 +113,7 @@ def make_materials(rng: np.random.Generator, family: Family = FAMILIES["street"]
     materials = [Material(mip_pyramid(_to_uint8(t)), texel=s) for t, s in zip(textures, TEXEL)]
     a = (np.arange(SKY_SIZE, dtype=f32) + 0.5) / SKY_SIZE * 2 - 1
     grid = np.stack([*np.meshgrid(a, a, indexing="xy"), np.ones((SKY_SIZE, SKY_SIZE), f32)], -1)
-    (hi_mean, hi_rise), (lo_mean, lo_rise), (c0, c1, beta) = SKY_LOOK["above"], SKY_LOOK["below"], SKY_LOOK["clouds"]
+    (hi_mean, hi_rise), (lo_mean, lo_rise), (c0, c1, beta) = family.sky.above, family.sky.below, family.sky.clouds
     faces = []
     for face in SKY_FACES:
         d = grid @ face.astype(f32)

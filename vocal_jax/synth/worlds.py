@@ -4,15 +4,17 @@ A :class:`Family` says what a world of its kind is made of: the kinds of street 
 the path (buildings, setbacks, fences, hedges, openings) and their odds, the objects along it
 (parked cars, poles, kiosks, trees) and their spacing, the look of each material (mean grey,
 contrast and spectral slope of its 1/f noise: the texture family), whether facades have
-windows, the light (a sun whose direction shades each surface by Lambert's law, or none), the
+windows, the sky, the light (a sun whose direction shades each surface by Lambert's law, or none), the
 other traffic (a car ahead that keeps a varying gap, oncoming cars in the left lane) and the
 camera (exposure changes, vignetting, noise, shutter time, lens distortion). Every world is a
 function of its family and its seed.
 
-``street`` is the original world (the same pixels as before families existed): urban blocks,
-uniform light, no traffic, an ideal camera. The others change layout, textures, light, traffic
-and camera together, so that a model trained on some families can be tested on families it
-never saw (``configs/synthetic_worlds.py``, docs/conventions.md §10).
+``street`` is the original world: urban blocks, uniform light, no traffic, an ideal camera. The
+others change layout, textures, light, traffic and camera together, so that a model trained on
+some families can be tested on families it never saw (``configs/synthetic_worlds.py``,
+docs/conventions.md §10). Every family's ground is as faint and its sky as bright and flat as
+real KITTI's; ``textured`` is ``street`` with the ground and sky textured everywhere, as all
+worlds were before renderer 4, for the tests that check geometry on well-posed pixels.
 """
 
 from __future__ import annotations
@@ -62,6 +64,25 @@ class Look:
 
 
 @dataclasses.dataclass(frozen=True)
+class Sky:
+    """The sky box's grey: ``above`` the horizon ``mean + rise·sqrt(sin elevation)``, ``below`` it
+    ``mean + rise·sin elevation``; ``clouds`` of 1/f noise (contrast at the horizon, its rise to
+    the zenith, spectral slope)."""
+
+    above: tuple[float, float]
+    below: tuple[float, float]
+    clouds: tuple[float, float, float]
+
+
+REAL_SKY = Sky(above=(235.0, 40.0), below=(105.0, 20.0), clouds=(5.0, 4.0, 0.9))
+"""Bright and nearly flat: real KITTI skies are 80–88 % saturated and all but textureless
+(benchmarks/RESULTS.md, "Real gap"); a textured sky gave Farneback a rotation-only flow that a
+real sky never gives."""
+TEXTURED_SKY = Sky(above=(150.0, 60.0), below=(105.0, 20.0), clouds=(24.0, 16.0, 0.9))
+"""Clouds of contrast 24–40, where flow and corners are well posed (the ``textured`` family)."""
+
+
+@dataclasses.dataclass(frozen=True)
 class Traffic:
     """Other vehicles, which move on their own (the motion that flow-based VO must ignore).
 
@@ -93,6 +114,7 @@ class Family:
     ambient: float = 0.45  # share of the light that is not direct sunlight
     traffic: Traffic = Traffic()
     camera: CameraEffects = CameraEffects()
+    sky: Sky = REAL_SKY
 
     @property
     def uses_foliage(self) -> bool:
@@ -193,6 +215,12 @@ FAMILIES: dict[str, Family] = {
         camera=dataclasses.replace(CAR_CAMERA, exposure=0.05, noise=2.5, shutter=0.01),
     ),
 }
+# The street world as it was before renderer 4: ground and sky textured everywhere, so flow and
+# corners are well posed on every pixel. For tests of the geometry (flow against depth and pose,
+# the classical baseline) and for upper bounds, not for training a model meant for real frames.
+FAMILIES["textured"] = dataclasses.replace(
+    FAMILIES["street"], name="textured", looks=(Look(110.0, 34.0, 0.9, 10.0), *FAMILIES["street"].looks[1:]), sky=TEXTURED_SKY
+)
 """The built-in families, by name."""
 
 
