@@ -78,8 +78,8 @@ def evaluate_run(
     opened = {name: kitti.open_sequence(root, name) for name in names}  # checked before any work
     with WorkerPool(c.data.prepare_workers) as pool:
         cache.prepare(root, cache_path, names, window=run.window, workers=pool, progress=progress, camera=run.meta.camera)
-        # The classical baseline (one OpenCV thread per sequence) runs on the workers while the
-        # model predicts here: on 2 cores it was two thirds of eval's time, run after the model.
+        # The classical baseline (two thirds of eval's CPU time) runs on the workers, one OpenCV
+        # thread per sequence, while the model predicts here, instead of after it.
         vo = pool.started(partial(baselines.classical_vo_files, [str(p) for p in opened[n].images], opened[n].intrinsics, opened[n].poses)
                           for n in names) if classical else None
         results = _evaluate_sequences(run, run_dir, root, own_root, cache_path, opened, vo, step=step, out=out, progress=progress)
