@@ -1,4 +1,4 @@
-"""Optical flow: Farneback between consecutive frames, the 224×224 window, the noise view.
+"""Optical flow: Farneback between consecutive frames, the 224×224 window, the camera, the noise view.
 
 docs/conventions.md §3: OpenCV Gunnar–Farneback with the paper's values, two channels (dx, dy) in pixels of
 the source image; then the centre 224×224 window (top-left at row (H − 224) // 2, column
@@ -6,6 +6,8 @@ the source image; then the centre 224×224 window (top-left at row (H − 224) /
 flow on the window grown by :data:`FLOW_MARGIN` px on each side (snapped to the pyramid's grid,
 clipped to the frame: :meth:`FlowWindow.region`), not on the whole frame. The second view for the
 contrastive loss is the flow plus N(0, σ²) noise in the units the network sees, drawn on device.
+Frames of another camera than the one a model is trained for are resampled to it first
+(:class:`Camera`, :func:`needs_resampling`, :func:`to_camera`).
 """
 
 from __future__ import annotations
@@ -152,6 +154,10 @@ class Camera:
         left, top = (self.width - window.crop) // 2, (self.height - window.crop) // 2
         return self.fx, self.fy, left - self.cx, top - self.cy
 
+    def describe(self) -> str:
+        """One line: ``fx … fy … cx … cy … (W×H)``."""
+        return f"fx {self.fx:.2f} fy {self.fy:.2f} cx {self.cx:.2f} cy {self.cy:.2f} ({self.width}×{self.height})"
+
     def scaled(self, size: tuple[int, int]) -> Camera:
         """This camera's frames resized to ``size`` (width, height)."""
         sx, sy = size[0] / self.width, size[1] / self.height
@@ -175,6 +181,11 @@ def needs_resampling(source: Camera, target: Camera, window: FlowWindow) -> bool
     """
     a, b = source.window_rays(window), target.window_rays(window)
     return len(a) != len(b) or any(abs(x - y) > CAMERA_TOL_PX for x, y in zip(a, b))
+
+
+def resampling_note(where: str, source: Camera, target: Camera) -> str:
+    """The one line that says frames of ``where`` are resampled from ``source`` to ``target``."""
+    return f"{where}: {source.describe()}, the model's {target.describe()}: frames resampled to the model's camera before the flow"
 
 
 def to_camera(frame: np.ndarray, source: Camera, target: Camera) -> np.ndarray:

@@ -40,7 +40,7 @@ from vocal_jax.config import flow_window
 from vocal_jax.data import footage as footage_lib
 from vocal_jax.data import kitti
 from vocal_jax.data.pipeline import Batch
-from vocal_jax.flow import Camera, FlowWindow, needs_resampling
+from vocal_jax.flow import Camera, FlowWindow, needs_resampling, resampling_note
 from vocal_jax.inference import Predict, make_predict, predict_rows
 from vocal_jax.parallel import make_mesh
 from vocal_jax.progress import bar as progress_bar
@@ -207,13 +207,6 @@ def footage_resample(run: LoadedRun, footage: footage_lib.Footage, resize: tuple
     return (source, run.meta.camera) if needs_resampling(source, run.meta.camera, run.window) else None
 
 
-def camera_note(footage: footage_lib.Footage, resample: tuple[Camera, Camera]) -> str:
-    """The one line that says the frames are resampled."""
-    (a, b) = resample
-    return (f"{footage.source}: camera fx {a.fx:.2f} fy {a.fy:.2f} cx {a.cx:.2f} cy {a.cy:.2f} ({a.width}×{a.height}); the model's "
-            f"fx {b.fx:.2f} fy {b.fy:.2f} cx {b.cx:.2f} cy {b.cy:.2f} ({b.width}×{b.height}): frames resampled to the model's camera before the flow")
-
-
 def check_frames(run: LoadedRun, footage: footage_lib.Footage, resize: tuple[int, int] | None, resample: tuple[Camera, Camera] | None = None) -> str | None:
     """Refuse frames the window cannot be cut from; a one-line note when their size is not the
     training size and their camera is unknown (frames resampled to the model's camera need none)."""
@@ -248,7 +241,7 @@ def predict_footage(
     if note:
         print(f"vocal-jax: note: {note}", file=sys.stderr)
     if resample:
-        print(f"vocal-jax: note: {camera_note(footage, resample)}", file=sys.stderr)
+        print(f"vocal-jax: note: {resampling_note(str(footage.source), *resample)}", file=sys.stderr)
     stamps: list[float | None] = []
     pool_size = workers.workers if isinstance(workers, WorkerPool) else max(1, workers)
     # A batch of flow in flight beyond the one the model is running: the workers never wait for it.

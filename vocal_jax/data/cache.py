@@ -38,7 +38,7 @@ import numpy as np
 
 from vocal_jax import atomic, geometry
 from vocal_jax.data import kitti
-from vocal_jax.flow import Camera, FarnebackParams, FlowWindow, needs_resampling, pair_flow, to_camera
+from vocal_jax.flow import Camera, FarnebackParams, FlowWindow, needs_resampling, pair_flow, resampling_note, to_camera
 from vocal_jax.progress import bar as progress_bar
 from vocal_jax.workers import WorkerPool
 
@@ -128,17 +128,17 @@ def _chunks(n_pairs: int, chunk: int) -> list[tuple[int, int]]:
 def _compute_chunk(images: Sequence[str], window: FlowWindow, params: FarnebackParams, out: str, resample: Resample | None = None) -> int:
     """Worker: flows of pairs (images[k], images[k+1]) into ``out`` (atomic). Returns pairs done."""
 
-    def read(path: str) -> np.ndarray:
-        frame = kitti.read_image(path)
-        if frame.shape != first:
-            raise kitti.KittiFormatError(f"{path}: frame size {frame.shape[::-1]} differs from the previous frame's {first[::-1]}")
+    def as_model_sees(frame: np.ndarray) -> np.ndarray:
         return frame if resample is None else to_camera(frame, *resample)
 
-    first = kitti.read_image(images[0]).shape
-    prev = read(images[0])
+    first = kitti.read_image(images[0])
+    prev = as_model_sees(first)
     flows = np.empty((len(images) - 1, window.size, window.size, 2), FLOW_DTYPE)
     for k, path in enumerate(images[1:]):
-        nxt = read(path)
+        frame = kitti.read_image(path)
+        if frame.shape != first.shape:
+            raise kitti.KittiFormatError(f"{path}: frame size {frame.shape[::-1]} differs from the previous frame's {first.shape[::-1]}")
+        nxt = as_model_sees(frame)
         flows[k] = pair_flow(prev, nxt, window, params)
         prev = nxt
     atomic.save_npy(out, flows)
@@ -191,7 +191,7 @@ def prepare(
     manifests = [build_manifest(seq, window, params, r) for seq, r in zip(opened, resamples)]
     for seq, r in zip(opened, resamples):
         if r is not None:
-            print(f"vocal-jax: note: {seq.name}: {_camera_text(r[0])}, the model's {_camera_text(r[1])}: frames resampled to the model's camera before the flow", file=sys.stderr)
+            print(f"vocal-jax: note: {resampling_note(seq.name, *r)}", file=sys.stderr)
     status = {seq.name: "cached" for seq, m in zip(opened, manifests) if is_current(cache_dir, m)}
     todo = [(seq, m, r) for seq, m, r in zip(opened, manifests, resamples) if seq.name not in status]
     jobs = []  # (sequence, chunk index, image paths, output path)
@@ -223,10 +223,6 @@ def prepare(
         _assemble(seq, manifest, cache_dir / seq.name, chunk)
         status[seq.name] = "computed"
     return {name: status[name] for name in sequences}
-
-
-def _camera_text(camera: Camera) -> str:
-    return f"fx {camera.fx:.2f} fy {camera.fy:.2f} cx {camera.cx:.2f} cy {camera.cy:.2f} ({camera.width}×{camera.height})"
 
 
 def _window_text(window: dict) -> str:

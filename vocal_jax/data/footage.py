@@ -5,7 +5,8 @@ one size) and then read lazily, one frame at a time; :func:`stream_flows` comput
 consecutive frames on worker processes with a bounded number of pairs in flight. So memory
 does not grow with the length of the footage, and nothing is cached on disk.
 
-Frames are grey uint8 (colour is converted). Timestamps, in seconds: ``times.txt`` (KITTI),
+Frames are grey uint8 (colour is converted), resampled to the model's camera when
+:func:`stream_flows` is given one (docs/conventions.md §3). Timestamps, in seconds: ``times.txt`` (KITTI),
 the video's own (``CAP_PROP_POS_MSEC``), or frame index ÷ ``fps``.
 """
 
