@@ -215,13 +215,13 @@ FAMILIES: dict[str, Family] = {
         camera=dataclasses.replace(CAR_CAMERA, exposure=0.05, noise=2.5, shutter=0.01),
     ),
 }
+"""The built-in families, by name."""
 # The street world as it was before renderer 4: ground and sky textured everywhere, so flow and
 # corners are well posed on every pixel. For tests of the geometry (flow against depth and pose,
 # the classical baseline) and for upper bounds, not for training a model meant for real frames.
 FAMILIES["textured"] = dataclasses.replace(
     FAMILIES["street"], name="textured", looks=(Look(110.0, 34.0, 0.9, 10.0), *FAMILIES["street"].looks[1:]), sky=TEXTURED_SKY
 )
-"""The built-in families, by name."""
 
 
 def family(name: str) -> Family:
