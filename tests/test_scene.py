@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 from scipy.spatial import cKDTree
@@ -10,6 +12,7 @@ from vocal_jax import geometry
 from vocal_jax.synth import dataset, road, scene
 from vocal_jax.synth.paths import car_path
 from vocal_jax.synth.render import render
+from vocal_jax.synth.worlds import FAMILIES
 
 
 def test_same_seed_same_world() -> None:
@@ -45,7 +48,8 @@ def _loop_path() -> np.ndarray:
 
 
 def test_no_geometry_near_a_tight_loop() -> None:
-    """Every polygon, sampled on a 60×60 grid, keeps the clearance from the densified path."""
+    """Every polygon, sampled on a 60×60 grid, keeps the clearance from the densified path (the
+    ground and its markings the ground's)."""
     poses = _loop_path()
     world = scene.build_world(poses, seed=3)
     steps = np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1)
@@ -59,7 +63,7 @@ def test_no_geometry_near_a_tight_loop() -> None:
         pts = (1 - u) * (1 - v) * a + u * (1 - v) * b + u * v * c + (1 - u) * v * d
         nearest.append(tree.query(pts)[0].min())
     nearest = np.array(nearest)
-    ground = world.material == scene.GROUND
+    ground = np.isin(world.material, (scene.GROUND, scene.PAINT))  # road markings lie on the ground
     assert (~ground).sum() > 30  # there are facades and objects to check
     # Grid spacing on the largest polygon (a 25 m facade) bounds the sampling error.
     tol = np.linalg.norm(world.vertices[:, 0] - world.vertices[:, 2], axis=1).max() / 59
@@ -89,3 +93,43 @@ def test_depth_varies_from_road_to_sky() -> None:
     depths = np.concatenate([render(world, poses[i], k, dataset.KITTI_SIZE)[1].ravel() for i in (0, 60, 120)])
     bins = np.histogram(np.where(np.isinf(depths), 1e9, depths), bins=[0, 10, 30, 1e5, np.inf])[0] / depths.size
     assert (bins > 0.05).all(), bins  # near road and objects, facades, far geometry, sky
+
+
+def test_road_markings_are_painted_where_the_family_puts_them() -> None:
+    """On a straight road, the countryside's solid right edge line (1.75 m right of the path,
+    MARKING_LIFT above the ground) shows at u = cx + fx·1.75/z on the row whose paint depth is z,
+    at the paint's grey, with bare asphalt a lane's width further out; its depth is the paint's."""
+    fam = dataclasses.replace(FAMILIES["countryside"], sun=None)
+    edge = next(m for m in fam.markings if m.dash is None and m.lateral > 0)
+    poses = geometry.chain(geometry.se3_from_6dof(np.tile([0, 0, 1.0, 0, 0, 0], (60, 1))))
+    world = scene.build_world(poses, seed=1, family=fam)
+    paint = world.material == scene.PAINT
+    assert paint.sum() >= len(fam.markings)
+    k = dataset.kitti_intrinsics()
+    image, depth = render(world, poses[20], k, dataset.KITTI_SIZE)
+    fx, cx, fy, cy = k[0, 0], k[0, 2], k[1, 1], k[1, 2]
+    on, off = [], []
+    for v in range(int(cy) + 30, int(cy) + 120, 10):
+        z = (road.CAMERA_HEIGHT - scene.MARKING_LIFT) * fy / (v - cy)
+        u = int(round(cx + fx * edge.lateral / z))
+        on.append(image[v, u])
+        off.append(image[v, u + int(fx * 1.5 / z)])
+        assert depth[v, u] == pytest.approx(z, rel=0.01)
+    grey = edge.grey / scene.PAINT_GREY * scene.PAINT_GREY
+    assert abs(np.median(on) - grey) <= scene.MARKING_JITTER + 1
+    assert np.median(off) < fam.looks[0].mean + 30
+
+
+def test_ground_height_is_the_ground_polygons_height() -> None:
+    """ground_height interpolates the height field on the cells' own triangles: points sampled on
+    every ground polygon get that polygon's plane height back."""
+    poses = car_path(120, seed=4)
+    r = road.road(poses)
+    cells, height = scene._ground_heights(r.stations)
+    polys = np.stack(scene._ground(cells, height))
+    rng = np.random.default_rng(0)
+    a, b = rng.uniform(0, 1, (2, len(polys), 1))
+    # A point inside each polygon (a triangle repeats its last vertex): barycentric in v0, v1, v2.
+    w0, w1 = np.minimum(a, 1 - b), b * (1 - np.minimum(a, 1 - b))
+    pts = w0 * polys[:, 0] + w1 * polys[:, 1] + (1 - w0 - w1) * polys[:, 2]
+    np.testing.assert_allclose(scene.ground_height(pts[:, [0, 2]], height), pts[:, 1], atol=scene.PLANAR_TOL)

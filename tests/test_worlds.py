@@ -28,7 +28,7 @@ def test_families_differ_in_what_they_build() -> None:
     for name, w in worlds.items():
         has_foliage = bool((w.material == scene.FOLIAGE).any())
         assert has_foliage == FAMILIES[name].uses_foliage, name
-        assert len(w.materials) == (4 if FAMILIES[name].uses_foliage else 3)
+        assert len(w.materials) == (5 if FAMILIES[name].uses_foliage else 4)
 
     def facade_height(w) -> float:
         facades = w.vertices[w.material == scene.FACADE]

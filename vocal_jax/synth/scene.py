@@ -24,7 +24,7 @@ import scipy.fft
 from scipy.spatial import cKDTree
 
 from vocal_jax.synth.render import SKY_FACES, Material, Polygons, make_polygons, mip_pyramid
-from vocal_jax.synth.road import STATION_STEP, road
+from vocal_jax.synth.road import STATION_STEP, Road, road
 from vocal_jax.synth.worlds import FAMILIES, Family
 
 CLEARANCE = 3.0
@@ -47,13 +47,16 @@ LANE_MARGIN = 1.5
 """Extra lateral clearance (m) of objects on the left where oncoming traffic drives."""
 FACADE_GAIN, OBJECT_GAIN = ((0.7, 1.25), (-25.0, 25.0)), ((0.6, 1.3), (-30.0, 30.0))
 """Ranges of the brightness gain and offset drawn per facade block and per object."""
-GROUND, FACADE, OBJECT, FOLIAGE = 0, 1, 2, 3
-"""Material indices."""
+GROUND, FACADE, OBJECT, PAINT, FOLIAGE = 0, 1, 2, 3, 4
+"""Material indices (foliage only in the families that use it)."""
 MATERIAL_OF = {"facade": FACADE, "object": OBJECT, "foliage": FOLIAGE}
-TEXTURE_SIZE = (2048, 2048, 1024, 1024)
-"""Texture side (texels) of the ground, facade, object and foliage materials."""
-TEXEL = (0.015, 0.025, 0.01, 0.02)
-"""Texel size (m) at mip level 0 of the ground, facade, object and foliage materials."""
+TEXTURE_SIZE = (2048, 2048, 1024, 8, 1024)
+"""Texture side (texels) of the ground, facade, object, paint and foliage materials."""
+TEXEL = (0.015, 0.025, 0.01, 0.05, 0.02)
+"""Texel size (m) at mip level 0 of the ground, facade, object, paint and foliage materials."""
+PAINT_GREY = 200
+"""The paint material's one grey: road markings are flat (one mip level, so a marking is drawn
+in one piece at any depth), each marking's gain sets its own grey."""
 SKY_SIZE = 1024
 """Texture side of a sky-box face (a face spans 90°, about 1400 pixels at KITTI's focal)."""
 WINDOW_GRID, WINDOW_SHADE = 16, 0.45
@@ -61,10 +64,17 @@ WINDOW_GRID, WINDOW_SHADE = 16, 0.45
 fraction of the wall's brightness."""
 GROUND_NEIGHBOURS = 64
 """Stations averaged into the height of each ground-grid corner."""
+_CELL_CORNERS = ((0, 0), (1, 0), (1, 1), (0, 1))
+MARKING_PIECE, MARKING_TOL, MARKING_LIFT = 12.0, 0.01, 0.02
+"""Longest straight piece (m) of a road marking, its largest deviation (m) from the curve and
+the ground it follows, and its height (m) above the ground (paint, raised so that it never
+z-fights with the ground it lies on)."""
+MARKING_JITTER = 15.0
+"""A marking's grey varies by up to this much from world to world (drawn per world)."""
 SUN_PEAK = 1.3
 """Brightness factor of a surface facing the sun squarely (one facing away: SUN_PEAK · ambient)."""
 # The extra features of a family draw from their own streams of the seed.
-FOLIAGE_STREAM, TREE_STREAM, SUN_STREAM = 0xF01, 0x7EE, 0x5A9
+FOLIAGE_STREAM, TREE_STREAM, SUN_STREAM, MARKING_STREAM = 0xF01, 0x7EE, 0x5A9, 0x11E
 
 
 def pink_noise(rng: np.random.Generator, n: int, *, beta: float = 1.0) -> np.ndarray:
@@ -102,7 +112,7 @@ def _texture(rng: np.random.Generator, n: int, look, *, windows: bool) -> np.nda
 
 
 def make_materials(rng: np.random.Generator, family: Family = FAMILIES["street"], *, seed: int = 0) -> tuple[tuple[Material, ...], tuple[np.ndarray, ...]]:
-    """The ground, facade, object (and foliage) textures with mip levels, and the six sky-box faces.
+    """The ground, facade, object, paint (and foliage) textures with mip levels, and the six sky-box faces.
 
     The sky is brighter above the horizon and a hazy, ground-like grey below it (what shows
     through gaps beyond the ground's edge), with clouds of 1/f noise: points at infinity. The
@@ -111,6 +121,7 @@ def make_materials(rng: np.random.Generator, family: Family = FAMILIES["street"]
     f32 = np.float32
     textures = [_texture(rng, n, look, windows=m == FACADE and family.windows) for m, (n, look) in enumerate(zip(TEXTURE_SIZE[:3], family.looks[:3]))]
     materials = [Material(mip_pyramid(_to_uint8(t)), texel=s) for t, s in zip(textures, TEXEL)]
+    materials.append(Material(mip_pyramid(np.full((TEXTURE_SIZE[PAINT],) * 2, PAINT_GREY, np.uint8)), texel=TEXEL[PAINT]))
     a = (np.arange(SKY_SIZE, dtype=f32) + 0.5) / SKY_SIZE * 2 - 1
     grid = np.stack([*np.meshgrid(a, a, indexing="xy"), np.ones((SKY_SIZE, SKY_SIZE), f32)], -1)
     (hi_mean, hi_rise), (lo_mean, lo_rise), (c0, c1, beta) = family.sky.above, family.sky.below, family.sky.clouds
@@ -121,13 +132,14 @@ def make_materials(rng: np.random.Generator, family: Family = FAMILIES["street"]
         base = np.where(up > 0, hi_mean + hi_rise * np.sqrt(np.abs(up)), lo_mean + lo_rise * up)
         faces.append(_to_uint8(base + (c0 + c1 * np.clip(up, 0, 1)) * pink_noise(rng, SKY_SIZE, beta=beta)))
     if family.uses_foliage:
-        leaves = _texture(np.random.default_rng([seed, FOLIAGE_STREAM]), TEXTURE_SIZE[FOLIAGE], family.looks[FOLIAGE], windows=False)
+        leaves = _texture(np.random.default_rng([seed, FOLIAGE_STREAM]), TEXTURE_SIZE[FOLIAGE], family.looks[-1], windows=False)
         materials.append(Material(mip_pyramid(_to_uint8(leaves)), texel=TEXEL[FOLIAGE]))
     return tuple(materials), tuple(faces)
 
 
-def _ground(st: dict[str, np.ndarray]) -> list[np.ndarray]:
-    """Height-field cells (quads, or triangle pairs where not planar) within GROUND_RADIUS of the stations."""
+def _ground_heights(st: dict[str, np.ndarray]) -> tuple[np.ndarray, dict[tuple[int, int], float]]:
+    """The ground grid: (c, 2) integer cells within GROUND_RADIUS of the stations, and the
+    height (levelled y) of every cell corner."""
     xz = st["pos"][:, [0, 2]]
     lo = np.floor((xz.min(axis=0) - GROUND_RADIUS) / GROUND_CELL).astype(int)
     hi = np.ceil((xz.max(axis=0) + GROUND_RADIUS) / GROUND_CELL).astype(int)
@@ -135,15 +147,19 @@ def _ground(st: dict[str, np.ndarray]) -> list[np.ndarray]:
     cells = np.stack([ix.ravel(), iz.ravel()], axis=1)
     dist, _ = cKDTree(xz).query((cells + 0.5) * GROUND_CELL)
     cells = cells[dist <= GROUND_RADIUS]
-    corners = np.unique(np.concatenate([cells + d for d in ((0, 0), (1, 0), (1, 1), (0, 1))]), axis=0)
+    corners = np.unique(np.concatenate([cells + d for d in _CELL_CORNERS]), axis=0)
     k = min(GROUND_NEIGHBOURS, len(st["s"]))
-    d, nearest = cKDTree(st["pos"][:, [0, 2]]).query(corners * GROUND_CELL, k=k)
+    d, nearest = cKDTree(xz).query(corners * GROUND_CELL, k=k)
     d, nearest = d.reshape(len(corners), k), nearest.reshape(len(corners), k)
     w = np.exp(-(d**2 - d[:, :1] ** 2) / (2 * GROUND_SMOOTH**2))
-    height = {tuple(c): h for c, h in zip(corners.tolist(), (w * st["ground"][nearest]).sum(1) / w.sum(1))}
+    return cells, {tuple(c): h for c, h in zip(corners.tolist(), (w * st["ground"][nearest]).sum(1) / w.sum(1))}
+
+
+def _ground(cells: np.ndarray, height: dict[tuple[int, int], float]) -> list[np.ndarray]:
+    """Height-field cells (quads, or the triangle pairs (v0, v1, v2), (v0, v2, v3) where not planar)."""
     polys = []
     for cx, cz in cells.tolist():
-        v = [np.array([x * GROUND_CELL, height[(x, z)], z * GROUND_CELL]) for x, z in ((cx, cz), (cx + 1, cz), (cx + 1, cz + 1), (cx, cz + 1))]
+        v = [np.array([(cx + dx) * GROUND_CELL, height[(cx + dx, cz + dz)], (cz + dz) * GROUND_CELL]) for dx, dz in _CELL_CORNERS]
         if abs(v[0][1] + v[2][1] - v[1][1] - v[3][1]) < PLANAR_TOL:
             polys.append(np.stack(v))
         else:
@@ -151,8 +167,61 @@ def _ground(st: dict[str, np.ndarray]) -> list[np.ndarray]:
     return polys
 
 
-def _chords(q: np.ndarray) -> list[tuple[int, int]]:
-    """Greedy straight pieces (index pairs) of a polyline, within FACADE_TOL and FACADE_PIECE."""
+def ground_height(xz: np.ndarray, height: dict[tuple[int, int], float]) -> np.ndarray:
+    """(n,) height (levelled y) of the ground polygons of :func:`_ground` at points ``xz`` (n, 2).
+
+    A cell's triangles are (v0, v1, v2) where its local u ≥ w and (v0, v2, v3) elsewhere; on a
+    planar quad the two agree to within PLANAR_TOL.
+    """
+    cell = np.floor(xz / GROUND_CELL).astype(int)
+    u, w = (xz / GROUND_CELL - cell).T
+    h = np.array([[height[(cx + dx, cz + dz)] for dx, dz in _CELL_CORNERS] for cx, cz in cell.tolist()]).reshape(-1, 4)
+    lower = h[:, 0] + u * (h[:, 1] - h[:, 0]) + w * (h[:, 2] - h[:, 1])
+    upper = h[:, 0] + u * (h[:, 2] - h[:, 3]) + w * (h[:, 3] - h[:, 0])
+    return np.where(u >= w, lower, upper)
+
+
+def _markings(rng: np.random.Generator, r: Road, family: Family, height: dict[tuple[int, int], float]) -> tuple[list[np.ndarray], list[tuple[float, float]]]:
+    """The family's road markings: straight quads (at most MARKING_PIECE m, within MARKING_TOL of
+    the curve) MARKING_LIFT above the ground, of paint at each marking's grey (each world draws
+    its dash phases and its paint's grey ± MARKING_JITTER).
+
+    Returns:
+      polygons (4, 3), wound to face up, and their brightness gains.
+    """
+    polys, gains = [], []
+    end = r.stations["s"][-1]
+    for mark in family.markings:
+        gain = ((mark.grey + rng.uniform(-MARKING_JITTER, MARKING_JITTER)) / PAINT_GREY, 0.0)
+        if mark.dash is None:
+            spans = [(0.0, end)]
+        else:
+            period = mark.dash[0] + mark.dash[1]
+            starts = np.arange(rng.uniform(0.0, period), end - mark.dash[0], period)
+            spans = [(a, a + mark.dash[0]) for a in starts]
+        for a, b in spans:
+            s = np.append(np.arange(a, b, STATION_STEP), b)
+            st = r.at(s)
+            ok = 1.0 - mark.lateral * np.interp(s, r.stations["s"], r.stations["curvature"]) >= FOLD_MIN
+            centre = st["pos"] + mark.lateral * st["right"]
+            centre[:, 1] = ground_height(centre[:, [0, 2]], height) - MARKING_LIFT
+            half = 0.5 * mark.width * st["right"]
+            # Runs of consecutive stations where the offset line does not fold over (inner side of tight turns).
+            for run in np.split(np.arange(len(s)), np.flatnonzero(np.diff(ok.astype(int)) != 0) + 1):
+                if len(run) < 2 or not ok[run[0]]:
+                    continue
+                for i, j in (run[[p, q]] for p, q in _chords(centre[run], MARKING_TOL, MARKING_PIECE)):
+                    quad = np.stack([centre[i] - half[i], centre[i] + half[i], centre[j] + half[j], centre[j] - half[j]])
+                    quad[:, 1] = ground_height(quad[:, [0, 2]], height) - MARKING_LIFT
+                    normal = np.cross(quad, np.roll(quad, -1, axis=0)).sum(axis=0)
+                    polys.append(quad if normal[1] < 0 else quad[::-1].copy())  # y is down: face up
+                    gains.append(gain)
+    return polys, gains
+
+
+def _chords(q: np.ndarray, tol: float = FACADE_TOL, longest: float = FACADE_PIECE) -> list[tuple[int, int]]:
+    """Greedy straight pieces (index pairs) of a polyline (n, 2 or 3): each deviates at most
+    ``tol`` (m) from the points it skips and is at most ``longest`` (m) long."""
     out, a = [], 0
     while a < len(q) - 1:
         b = a + 1
@@ -161,7 +230,7 @@ def _chords(q: np.ndarray) -> list[tuple[int, int]]:
             length = np.linalg.norm(chord)
             off = q[a + 1 : b + 1] - q[a]
             dev = np.linalg.norm(off - np.outer(off @ chord / length**2, chord), axis=1).max()
-            if length > FACADE_PIECE or dev > FACADE_TOL:
+            if length > longest or dev > tol:
                 break
             b += 1
         out.append((a, b))
@@ -301,9 +370,9 @@ def _tex_axes(rng: np.random.Generator, polys: np.ndarray, material: np.ndarray)
     axes[rows, 0, pick[:, 0]] = 1.0
     axes[rows, 1, pick[:, 1]] = 1.0
     period = np.array([n * t for n, t in zip(TEXTURE_SIZE, TEXEL)])[material]
-    offsets = rng.uniform(0, 1, size=(3, 2))
+    offsets = np.concatenate([rng.uniform(0, 1, size=(3, 2)), np.zeros((2, 2))])  # paint is flat: no offset
     if (material == FOLIAGE).any():  # drawn last, so worlds without foliage keep their offsets
-        offsets = np.concatenate([offsets, rng.uniform(0, 1, size=(1, 2))])
+        offsets[FOLIAGE] = rng.uniform(0, 1, size=2)
     offset = offsets[material] * period[:, None]
     coord = np.einsum("pai,pi->pa", axes[:, :, :3], polys.mean(axis=1)) + offset
     axes[:, :, 3] = offset - period[:, None] * np.round(coord / period[:, None])
@@ -352,14 +421,16 @@ def build_world(poses: np.ndarray, *, seed: int, family: Family = FAMILIES["stre
     path_tree = cKDTree(path)
     materials, sky = make_materials(rng, family, seed=seed)
 
-    ground = _ground(st)
+    cells, height = _ground_heights(st)
+    ground = _ground(cells, height)
     facades, facade_material, facade_gain = _facades(rng, st, family)
     boxes = _objects(rng, st, family, seed=seed)
-    polys = ground + facades
-    keep = np.concatenate([_clear(ground, path_tree, path, GROUND_CLEARANCE), _clear(facades, path_tree, path, clearance)])
-    material = [GROUND] * len(ground) + facade_material
-    gain = [(1.0, 0.0)] * len(ground) + facade_gain
-    two_sided = [False] * len(ground) + [True] * len(facades)
+    marks, mark_gain = _markings(np.random.default_rng([seed, MARKING_STREAM]), r, family, height)
+    polys = ground + marks + facades
+    keep = np.concatenate([_clear(ground + marks, path_tree, path, GROUND_CLEARANCE), _clear(facades, path_tree, path, clearance)])
+    material = [GROUND] * len(ground) + [PAINT] * len(marks) + facade_material
+    gain = [(1.0, 0.0)] * len(ground) + mark_gain + facade_gain
+    two_sided = [False] * (len(ground) + len(marks)) + [True] * len(facades)
     for faces, mat, g in boxes:
         box_ok = _clear(faces, path_tree, path, clearance).all()
         polys += faces

@@ -4,7 +4,7 @@ A :class:`Family` says what a world of its kind is made of: the kinds of street 
 the path (buildings, setbacks, fences, hedges, openings) and their odds, the objects along it
 (parked cars, poles, kiosks, trees) and their spacing, the look of each material (mean grey,
 contrast and spectral slope of its 1/f noise: the texture family), whether facades have
-windows, the sky, the light (a sun whose direction shades each surface by Lambert's law, or none), the
+windows, the lines painted on the road, the sky, the light (a sun whose direction shades each surface by Lambert's law, or none), the
 other traffic (a car ahead that keeps a varying gap, oncoming cars in the left lane) and the
 camera (exposure changes, vignetting, noise, shutter time, lens distortion). Every world is a
 function of its family and its seed.
@@ -51,6 +51,18 @@ class Thing:
     probability: float
     size: tuple[Range, Range, Range]
     lateral: Range
+
+
+@dataclasses.dataclass(frozen=True)
+class Marking:
+    """A line painted on the road (or a kerb's light stone): its ``lateral`` offset (m, positive
+    to the right of the camera's lane centre), ``width`` (m), mean ``grey`` and, for a dashed
+    line, the ``dash`` and gap lengths (m); ``None``: a solid line."""
+
+    lateral: float
+    width: float = 0.12
+    grey: float = 200.0
+    dash: Range | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -115,6 +127,7 @@ class Family:
     traffic: Traffic = Traffic()
     camera: CameraEffects = CameraEffects()
     sky: Sky = REAL_SKY
+    markings: tuple[Marking, ...] = ()
 
     @property
     def uses_foliage(self) -> bool:
@@ -131,6 +144,13 @@ FOLIAGE = Look(95.0, 50.0, 0.6, 14.0)
 # KITTI-like barrel distortion (rectified away, leaving its resampling); a short shutter (no
 # blur worth its renders) except at dusk in the countryside.
 CAR_CAMERA = CameraEffects(exposure=0.03, vignette=0.25, noise=1.5, distortion=(-0.25, 0.08))
+# On real KITTI frames Farneback fails on the bare asphalt and tracks the lane markings (the ends
+# of dashes carry the forward motion; a solid line along the road shows only its sideways flow),
+# so roads carry them: the oncoming lane's centre line is 1.6 m to the left of the camera's lane
+# centre (traffic.LANE_OFFSET / 2); German dashes are 3 m with 6 m gaps in towns, 6 m with 12 outside.
+TOWN_DASHES = Marking(-1.6, dash=(3.0, 6.0))
+RURAL_DASHES = Marking(-1.6, dash=(6.0, 12.0))
+RIGHT_EDGE = Marking(1.75, width=0.15)
 
 # Every ground look has a third of the contrast it had: on real KITTI asphalt in front of the car
 # the median gradient is 2.2–3.1 grey levels a pixel, on our roads it was 6.3–8.8, so Farneback
@@ -146,6 +166,7 @@ FAMILIES: dict[str, Family] = {
         ),
         things=(Thing("car", 0.55, CAR, (0.3, 2.5)), Thing("pole", 0.3, POLE, (0.5, 4.0)), Thing("kiosk", 0.15, KIOSK, (3.0, 10.0))),
         looks=(Look(110.0, 12.0, 0.9, 10.0), Look(140.0, 32.0, 1.0, 8.0), Look(120.0, 45.0, 0.8, 0.0), FOLIAGE),
+        markings=(TOWN_DASHES, Marking(1.6, dash=(3.0, 6.0))),  # one way, three lanes
     ),
     "downtown": Family(
         "downtown",
@@ -162,6 +183,7 @@ FAMILIES: dict[str, Family] = {
         ambient=0.6,
         traffic=Traffic(lead=0.7, oncoming=1.5),
         camera=CAR_CAMERA,
+        markings=(TOWN_DASHES, RIGHT_EDGE),
     ),
     "suburb": Family(
         "suburb",
@@ -178,6 +200,7 @@ FAMILIES: dict[str, Family] = {
         sun=(25.0, 60.0),
         traffic=Traffic(lead=0.3, oncoming=0.8),
         camera=CAR_CAMERA,
+        markings=(Marking(2.4, width=0.3, grey=170.0),),  # no paint: the kerb's light stone
     ),
     "parking": Family(
         "parking",
@@ -213,6 +236,7 @@ FAMILIES: dict[str, Family] = {
         ambient=0.5,
         traffic=Traffic(lead=0.3, oncoming=0.5, speed=(10.0, 20.0)),
         camera=dataclasses.replace(CAR_CAMERA, exposure=0.05, noise=2.5, shutter=0.01),
+        markings=(RURAL_DASHES, RIGHT_EDGE, Marking(-4.8, width=0.15)),
     ),
 }
 """The built-in families, by name."""
