@@ -4,17 +4,18 @@
 *whole* path (:mod:`vocal_jax.synth.road`), so that no path, however long or looped, runs
 through geometry: a ground height field ``CAMERA_HEIGHT`` below the camera, blocks beside the
 path (buildings, fences, hedges, openings), objects along it (parked cars, poles, kiosks,
-trees), and a sky box at infinity. A polygon within ``CLEARANCE`` of any point of the
+trees), markings painted on the road, and a sky box at infinity. A polygon within ``CLEARANCE`` of any point of the
 path (the ground: within ``GROUND_CLEARANCE``) is dropped, and facades are cut where the inner
 side of a tight turn folds over.
 
 Surfaces are textured by world coordinates (the two levelled axes across a polygon's dominant
 normal axis) with tileable 1/f noise (the ground faint, as real asphalt is), so coplanar pieces
-look alike where they meet; the sky is bright and nearly flat, as real skies are. A family with
+look alike where they meet; road markings are flat paint on the ground's height field, lifted
+``MARKING_LIFT`` above it; the sky is bright and nearly flat, as real skies are. A family with
 a sun shades each polygon by Lambert's law (its brightness is fixed in the world, so shading
-moves with the scene as texture does; cast shadows are not drawn). Everything is a function of the family and the seed; what a family
-adds beyond the original street world draws from its own random streams, so ``street``
-worlds are the same as before families existed.
+moves with the scene as texture does; cast shadows are not drawn). Everything is a function of
+the family and the seed; each feature beyond the original street world (foliage, trees, sun,
+markings) draws from its own random stream, so adding one leaves the others' layout as it was.
 """
 
 from __future__ import annotations
