@@ -282,10 +282,10 @@ class Frames:
         return image, z, moving
 
 
-RENDERER_VERSION = 5
+RENDERER_VERSION = 6
 """Bumped whenever the renderer's pixels change (2: textures sampled per pixel by cv2.remap, so a
 window is exact; 3: one shutter render per 5 ms, was 2.5; 4: low-contrast ground, bright flat sky;
-5: road markings)."""
+5: road markings; 6: asphalt of fine grain, a sixth of the 1/f contrast of renderer 3)."""
 
 
 def world_record(family: str, drives: str, *, seed: int, sequence_seed: int, camera: CameraEffects, size: tuple[int, int], frames: int,

@@ -152,9 +152,12 @@ TOWN_DASHES = Marking(-1.6, dash=(3.0, 6.0))
 RURAL_DASHES = Marking(-1.6, dash=(6.0, 12.0))
 RIGHT_EDGE = Marking(1.75, width=0.15)
 
-# Every ground look has a third of the contrast it had: on real KITTI asphalt in front of the car
-# the median gradient is 2.2–3.1 grey levels a pixel, on our roads it was 6.3–8.8, so Farneback
-# tracked our roads where it fails on real ones (benchmarks/RESULTS.md, "Real gap").
+# Every ground look is fine grain with a sixth of the 1/f contrast it had: on real KITTI asphalt
+# in front of the car the median gradient is 2.2–3.1 grey levels a pixel and Farneback returns
+# 5 % of the road's flow at the on-ramp's speed; on our roads the gradient was 6.3–8.8 and
+# Farneback tracked them (renderer 4, a third of the contrast: still 0.4–0.9 of the flow).
+# What Farneback tracks on a real road is its markings, kerbs and edges, not the asphalt
+# (benchmarks/RESULTS.md, "Real gap").
 FAMILIES: dict[str, Family] = {
     "street": Family(
         "street",
@@ -165,7 +168,7 @@ FAMILIES: dict[str, Family] = {
             Block("open", 0.12, (0.0, 0.0), (0.0, 0.0), None),
         ),
         things=(Thing("car", 0.55, CAR, (0.3, 2.5)), Thing("pole", 0.3, POLE, (0.5, 4.0)), Thing("kiosk", 0.15, KIOSK, (3.0, 10.0))),
-        looks=(Look(110.0, 12.0, 0.9, 10.0), Look(140.0, 32.0, 1.0, 8.0), Look(120.0, 45.0, 0.8, 0.0), FOLIAGE),
+        looks=(Look(110.0, 6.0, 0.9, 16.0), Look(140.0, 32.0, 1.0, 8.0), Look(120.0, 45.0, 0.8, 0.0), FOLIAGE),
         markings=(TOWN_DASHES, Marking(1.6, dash=(3.0, 6.0))),  # one way, three lanes
     ),
     "downtown": Family(
@@ -176,7 +179,7 @@ FAMILIES: dict[str, Family] = {
             Block("open", 0.1, (0.0, 0.0), (0.0, 0.0), None),
         ),
         things=(Thing("car", 0.6, CAR, (0.3, 1.5)), Thing("pole", 0.3, POLE, (0.5, 2.0)), Thing("kiosk", 0.1, KIOSK, (2.0, 6.0))),
-        looks=(Look(95.0, 10.0, 1.0, 10.0), Look(125.0, 40.0, 1.1, 6.0), Look(110.0, 50.0, 0.8, 0.0), FOLIAGE),
+        looks=(Look(95.0, 5.0, 1.0, 16.0), Look(125.0, 40.0, 1.1, 6.0), Look(110.0, 50.0, 0.8, 0.0), FOLIAGE),
         block_length=(20.0, 80.0),
         object_gap=(4.0, 15.0),
         sun=(15.0, 40.0),
@@ -194,7 +197,7 @@ FAMILIES: dict[str, Family] = {
             Block("open", 0.15, (0.0, 0.0), (0.0, 0.0), None),
         ),
         things=(Thing("car", 0.4, CAR, (0.3, 3.0)), Thing("tree", 0.45, TREE, (1.0, 6.0)), Thing("pole", 0.15, POLE, (0.5, 4.0))),
-        looks=(Look(115.0, 11.0, 0.9, 12.0), Look(160.0, 26.0, 1.0, 6.0), Look(125.0, 40.0, 0.8, 0.0), FOLIAGE),
+        looks=(Look(115.0, 5.5, 0.9, 18.0), Look(160.0, 26.0, 1.0, 6.0), Look(125.0, 40.0, 0.8, 0.0), FOLIAGE),
         block_length=(10.0, 30.0),
         object_gap=(6.0, 25.0),
         sun=(25.0, 60.0),
@@ -210,7 +213,7 @@ FAMILIES: dict[str, Family] = {
             Block("open", 0.2, (0.0, 0.0), (0.0, 0.0), None),
         ),
         things=(Thing("car", 0.85, CAR, (0.2, 1.0)), Thing("pole", 0.15, POLE, (0.5, 3.0))),
-        looks=(Look(100.0, 9.0, 1.1, 14.0), Look(150.0, 22.0, 0.9, 6.0), Look(130.0, 55.0, 0.7, 0.0), FOLIAGE),
+        looks=(Look(100.0, 4.5, 1.1, 20.0), Look(150.0, 22.0, 0.9, 6.0), Look(130.0, 55.0, 0.7, 0.0), FOLIAGE),
         block_length=(30.0, 90.0),
         object_gap=(5.0, 8.0),
         windows=False,
@@ -228,7 +231,7 @@ FAMILIES: dict[str, Family] = {
             Block("open", 0.35, (0.0, 0.0), (0.0, 0.0), None),
         ),
         things=(Thing("tree", 0.6, TREE, (1.0, 10.0)), Thing("pole", 0.4, POLE, (0.5, 2.0))),
-        looks=(Look(105.0, 13.0, 0.8, 16.0), Look(135.0, 30.0, 1.0, 8.0), Look(115.0, 40.0, 0.8, 0.0), FOLIAGE),
+        looks=(Look(105.0, 6.5, 0.8, 22.0), Look(135.0, 30.0, 1.0, 8.0), Look(115.0, 40.0, 0.8, 0.0), FOLIAGE),
         block_length=(30.0, 120.0),
         object_gap=(8.0, 40.0),
         windows=False,
