@@ -17,10 +17,12 @@ Run::
 Expected on a 2-core CPU: the whole first run (rendering, flow, training, eval) in about ten
 minutes; on the validation drive the mean |error| of z and of pitch at most a fifth of that of
 predicting the training mean (``runs/synthetic/metrics.jsonl``); over the four test drives
-t_rel about 21 % and r_rel about 21 deg/100 m (the classical baseline with the true scale: 7.7 %
-/ 5.5), most of it made in the sharpest turns. The worlds' roads are as faint and their skies
-as flat as real KITTI's (renderer 4): that costs drift here and cuts the forward-speed error on
-a real highway clip from 53 % to 19 % (benchmarks/RESULTS.md, "Real clips"). Each measured run
+t_rel about 25 % and r_rel about 25 deg/100 m (the classical baseline with the true scale: 6.7 %
+/ 5.1), most of it made in the sharpest turns. The worlds' asphalt is as untrackable for
+Farneback as real asphalt, with lane markings on it, and their skies are as flat as real KITTI's
+(renderer 6). That costs drift here; on a real residential clip it brings the forward-speed
+error to about 6 % (two seeds), while on a real highway on-ramp it stays near 50 %
+(benchmarks/RESULTS.md, "Real clips"). Each measured run
 (stage times, drift, machine, commit) is in benchmarks/RESULTS.md, "First run";
 ``configs/synthetic_worlds.py`` trains on more.
 
