@@ -3,7 +3,8 @@
 A simple vehicle model is integrated at ``SIM_HZ`` and sampled at the KITTI frame rate: the
 speed follows a target with limited acceleration and braking, the curvature follows a target
 through a steering lag, and the target comes from a shuffled deck of manoeuvres so that every
-minute or so of driving holds cruising, gentle curves, turns of both signs and a stop. The
+minute or so of driving holds cruising, gentle curves, turns of both signs, a ramp (a sharp
+curve taken at speed) and a stop. The
 road has gentle grades; the camera nods with braking and acceleration, banks a little in turns
 and carries small smooth suspension jitter. The labels (docs/conventions.md §2) then look like driving:
 ``z`` 0–1.5 m/frame, ``pitch`` (heading change) up to about ±0.09 rad/frame, ``x``/``y`` a few
@@ -41,6 +42,13 @@ TURN_RADIUS = (6.0, 16.0)
 """Range of the radius (m) of an intersection turn."""
 TURN_ANGLE = (np.pi / 3, 0.6 * np.pi)
 """Range of the heading change (rad) of an intersection turn."""
+RAMP_SPEED = (7.0, 12.0)
+"""Range of the speed (m/s) at which the car takes a ramp: a sharp curve at speed."""
+RAMP_RADIUS = (20.0, 40.0)
+"""Range of a ramp's radius (m) before the lateral-acceleration limit (KITTI's on-ramp in 01:
+about 25 m at 10 m/s, 2.3 deg a frame)."""
+RAMP_ANGLE = (np.pi / 3, np.pi)
+"""Range of the heading change (rad) of a ramp."""
 STOP_TIME = (1.0, 6.0)
 """Range of how long (s) the car stands still at a stop."""
 ACCEL, BRAKE = 1.8, 2.8
@@ -62,7 +70,10 @@ BANK_PER_LATERAL = 2e-3
 STOPPED_SPEED = 0.05
 """Below this speed (m/s), with a stop as the target, the car is standing still."""
 
-_DECK = ("cruise", "cruise", "curve", "left", "right", "stop")
+# A ramp is the one sharp turn taken fast: without it, every turn sharper than 2 deg a frame was
+# taken below 0.8 m/frame, and a model learns that turning means slow (benchmarks/RESULTS.md,
+# "Real clips": it read KITTI's on-ramp at half its speed).
+_DECK = ("cruise", "cruise", "curve", "left", "right", "ramp", "ramp", "stop")
 
 # Speed (m/s) at quantiles 0, 5, 10, 25, 50, 75, 90, 95, 100 % of 2,795 frame pairs of KITTI
 # odometry's training sequences 00, 02, 08 and 09 (six segments of ~117 frames spread over
@@ -130,6 +141,9 @@ def _manoeuvres(rng: np.random.Generator, prior: DrivePrior):
                 yield {"kind": "cruise", "speed": prior.speed(rng), "time": rng.uniform(*CRUISE_TIME), "curvature": sign * rng.uniform(lo, hi)}
             elif kind == "stop":
                 yield {"kind": "stop", "time": rng.uniform(*STOP_TIME)}
+            elif kind == "ramp":
+                sign = rng.choice([-1.0, 1.0])
+                yield {"kind": "turn", "speed": rng.uniform(*RAMP_SPEED), "curvature": sign / rng.uniform(*RAMP_RADIUS), "angle": rng.uniform(*RAMP_ANGLE), "started": False, "released": False}
             else:
                 yield {
                     "kind": "turn",
