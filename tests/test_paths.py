@@ -69,7 +69,7 @@ def test_kitti_drives_follow_kittis_speeds_and_turn_rates() -> None:
     """Drives of the ``kitti`` prior against the statistics of KITTI's training sequences that
     paths.py records. Seen (16 drives × 600 frames): median speed 9.26 m/s (KITTI 9.67),
     |yaw rate| 90 % quantile 0.257 rad/s (0.27), 3 % of the frames standing (the random
-    drives: 6.47 m/s, 0.287 rad/s, 9.5 %)."""
+    drives, with their ramps: 8.10 m/s, 0.329 rad/s, 5.6 %)."""
     speed, yaw = [], []
     for seed in range(16):
         rel = geometry.relative_6dof(paths.car_path(600, seed=seed, prior=paths.DRIVES["kitti"]))
@@ -81,4 +81,14 @@ def test_kitti_drives_follow_kittis_speeds_and_turn_rates() -> None:
     assert abs(np.quantile(yaw, 0.9) - 0.27) < 0.15 * 0.27
     assert (speed < 0.3).mean() < 0.05
     random = np.concatenate([np.linalg.norm(geometry.relative_6dof(paths.car_path(600, seed=s))[:, :3], axis=1) for s in range(16)]) * paths.FRAME_HZ
-    assert np.median(random) < 0.8 * kitti_median  # the prior is what moves the speeds
+    assert np.median(random) < 0.9 * kitti_median  # the prior is what moves the speeds
+
+
+def test_random_drives_take_ramps_fast_within_the_lateral_limit(labels: dict[int, np.ndarray]) -> None:
+    """Ramps: some pairs turn more than 2 deg a frame above 0.8 m/frame (KITTI's on-ramp in 01:
+    2.3 deg at 1.0 m/frame), and no turn exceeds MAX_LATERAL_ACCEL (v²κ = v·ω)."""
+    for lab in labels.values():
+        z, turn = lab[:, 2], np.abs(lab[:, 4])
+        assert ((z > 0.8) & (turn > np.radians(2.0))).sum() >= 10
+        lateral = (z * paths.FRAME_HZ) * (turn * paths.FRAME_HZ)
+        assert lateral.max() <= paths.MAX_LATERAL_ACCEL * 1.1  # the steering lag overshoots a little
