@@ -15,14 +15,15 @@ Run::
     vocal-jax eval runs/synthetic
 
 Expected on a 2-core CPU: the whole first run (rendering, flow, training, eval) in about ten
-minutes; on the validation drive the mean |error| of z and of pitch at most a fifth of that of
-predicting the training mean (``runs/synthetic/metrics.jsonl``); over the four test drives
-t_rel about 25 % and r_rel about 25 deg/100 m (the classical baseline with the true scale: 6.7 %
-/ 5.1), most of it made in the sharpest turns. The worlds' asphalt is as untrackable for
-Farneback as real asphalt, with lane markings on it, and their skies are as flat as real KITTI's
-(renderer 6). That costs drift here; on a real residential clip it brings the forward-speed
-error to about 6 % (two seeds), while on a real highway on-ramp it stays near 50 %
-(benchmarks/RESULTS.md, "Real clips"). Each measured run
+minutes (10.6 measured); on the validation drive the mean |error| of z and of pitch at most a
+fifth of that of predicting the training mean (``runs/synthetic/metrics.jsonl``); over the four
+test drives t_rel about 21 % and r_rel about 5 deg/100 m (the classical baseline with the true
+scale: 3.4 % / 3.0), most of it made in the sharpest turns. The worlds' asphalt is as
+untrackable for Farneback as real asphalt, with lane markings on it, their skies are as flat as
+real KITTI's (renderer 6), and the drives take ramps, sharp curves at speed. On the two real
+clips of ``../shared/data/kitti-real`` the forward speed is then off by about 23 % (highway
+on-ramp) and 14 % (residential street), two seeds each (benchmarks/RESULTS.md, "Real clips").
+Each measured run
 (stage times, drift, machine, commit) is in benchmarks/RESULTS.md, "First run";
 ``configs/synthetic_worlds.py`` trains on more.
 
