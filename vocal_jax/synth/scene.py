@@ -66,12 +66,10 @@ fraction of the wall's brightness."""
 GROUND_NEIGHBOURS = 64
 """Stations averaged into the height of each ground-grid corner."""
 _CELL_CORNERS = ((0, 0), (1, 0), (1, 1), (0, 1))
-MARKING_PIECE, MARKING_TOL, MARKING_LIFT = 12.0, 0.01, 0.02
-"""Longest straight piece (m) of a road marking, its largest deviation (m) from the curve and
-the ground it follows, and its height (m) above the ground (paint, raised so that it never
-z-fights with the ground it lies on)."""
-MARKING_JITTER = 15.0
-"""A marking's grey varies by up to this much from world to world (drawn per world)."""
+MARKING_PIECE, MARKING_TOL, MARKING_LIFT, MARKING_JITTER = 12.0, 0.01, 0.02, 15.0
+"""A road marking's longest straight piece (m), its largest deviation (m) from the curve and the
+ground, its height (m) above the ground (so it never z-fights with it), and how far its grey
+varies between worlds."""
 SUN_PEAK = 1.3
 """Brightness factor of a surface facing the sun squarely (one facing away: SUN_PEAK · ambient)."""
 # The extra features of a family draw from their own streams of the seed.
@@ -207,10 +205,7 @@ def _markings(rng: np.random.Generator, r: Road, family: Family, height: dict[tu
             centre = st["pos"] + mark.lateral * st["right"]
             centre[:, 1] = ground_height(centre[:, [0, 2]], height) - MARKING_LIFT
             half = 0.5 * mark.width * st["right"]
-            # Runs of consecutive stations where the offset line does not fold over (inner side of tight turns).
-            for run in np.split(np.arange(len(s)), np.flatnonzero(np.diff(ok.astype(int)) != 0) + 1):
-                if len(run) < 2 or not ok[run[0]]:
-                    continue
+            for run in _unfolded_runs(ok):
                 for i, j in (run[[p, q]] for p, q in _chords(centre[run], MARKING_TOL, MARKING_PIECE)):
                     quad = np.stack([centre[i] - half[i], centre[i] + half[i], centre[j] + half[j], centre[j] - half[j]])
                     quad[:, 1] = ground_height(quad[:, [0, 2]], height) - MARKING_LIFT
@@ -218,6 +213,13 @@ def _markings(rng: np.random.Generator, r: Road, family: Family, height: dict[tu
                     polys.append(quad if normal[1] < 0 else quad[::-1].copy())  # y is down: face up
                     gains.append(gain)
     return polys, gains
+
+
+def _unfolded_runs(ok: np.ndarray) -> list[np.ndarray]:
+    """Index runs, at least two long, of consecutive stations where ``ok`` (an offset line does
+    not fold over, as on the inner side of a tight turn)."""
+    runs = np.split(np.arange(len(ok)), np.flatnonzero(np.diff(ok.astype(int)) != 0) + 1)
+    return [run for run in runs if len(run) >= 2 and ok[run[0]]]
 
 
 def _chords(q: np.ndarray, tol: float = FACADE_TOL, longest: float = FACADE_PIECE) -> list[tuple[int, int]]:
@@ -258,11 +260,7 @@ def _facades(rng: np.random.Generator, st: dict[str, np.ndarray], family: Family
                 idx = np.flatnonzero((st["s"] >= s) & (st["s"] < s + length + STATION_STEP))
                 ok = 1.0 - side * offset * st["curvature"][idx] >= FOLD_MIN
                 q = st["pos"][idx] + side * offset * st["right"][idx]
-                # Runs of consecutive unfolded stations.
-                breaks = np.flatnonzero(np.diff(ok.astype(int)) != 0) + 1
-                for run in np.split(np.arange(len(idx)), breaks):
-                    if len(run) < 2 or not ok[run[0]]:
-                        continue
+                for run in _unfolded_runs(ok):
                     for a, b in _chords(q[run][:, [0, 2]]):
                         qa, qb = q[run[a]], q[run[b]]
                         g = st["ground"][idx[run[a : b + 1]]]
