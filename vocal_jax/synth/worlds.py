@@ -12,9 +12,10 @@ function of its family and its seed.
 ``street`` is the original world: urban blocks, uniform light, no traffic, an ideal camera. The
 others change layout, textures, light, traffic and camera together, so that a model trained on
 some families can be tested on families it never saw (``configs/synthetic_worlds.py``,
-docs/conventions.md §10). Every family's ground is as faint and its sky as bright and flat as
-real KITTI's; ``textured`` is ``street`` with the ground and sky textured everywhere, as all
-worlds were before renderer 4, for the tests that check geometry on well-posed pixels.
+docs/conventions.md §10). Every family's ground is as untrackable fine grain and its sky as
+bright and flat as real KITTI's, and most roads carry markings; ``textured`` is ``street`` (its
+markings too) with the ground and sky textured everywhere, as all worlds were before renderer 4,
+for the tests that check geometry on well-posed pixels.
 """
 
 from __future__ import annotations
@@ -243,9 +244,10 @@ FAMILIES: dict[str, Family] = {
     ),
 }
 """The built-in families, by name."""
-# The street world as it was before renderer 4: ground and sky textured everywhere, so flow and
-# corners are well posed on every pixel. For tests of the geometry (flow against depth and pose,
-# the classical baseline) and for upper bounds, not for training a model meant for real frames.
+# The street world as it was before renderer 4, with its markings: ground and sky textured
+# everywhere, so flow and corners are well posed on every pixel. For tests of the geometry (flow
+# against depth and pose, the classical baseline) and for upper bounds, not for training a model
+# meant for real frames.
 FAMILIES["textured"] = dataclasses.replace(
     FAMILIES["street"], name="textured", looks=(Look(110.0, 34.0, 0.9, 10.0), *FAMILIES["street"].looks[1:]), sky=TEXTURED_SKY
 )
