@@ -3,11 +3,10 @@
 A simple vehicle model is integrated at ``SIM_HZ`` and sampled at the KITTI frame rate: the
 speed follows a target with limited acceleration and braking, the curvature follows a target
 through a steering lag, and the target comes from a shuffled deck of manoeuvres so that every
-minute or so of driving holds cruising, gentle curves, turns of both signs, a ramp (a sharp
-curve taken at speed) and a stop. The
-road has gentle grades; the camera nods with braking and acceleration, banks a little in turns
-and carries small smooth suspension jitter. The labels (docs/conventions.md §2) then look like driving:
-``z`` 0–1.5 m/frame, ``pitch`` (heading change) up to about ±0.09 rad/frame, ``x``/``y`` a few
+minute or so of driving holds cruising, gentle curves, turns of both signs, ramps (sharp
+curves taken at speed) and a stop. The road has gentle grades; the camera nods with braking
+and acceleration, banks a little in turns and carries small smooth suspension jitter. The labels
+(docs/conventions.md §2) then look like driving: ``z`` 0–1.5 m/frame, ``pitch`` (heading change) up to about ±0.09 rad/frame, ``x``/``y`` a few
 centimetres, ``roll``/``yaw`` about 1e-3 rad.
 
 Poses are 4×4 world-from-camera ``T_w←c`` with world = camera 0 (x right, y down, z forward).
@@ -143,7 +142,14 @@ def _manoeuvres(rng: np.random.Generator, prior: DrivePrior):
                 yield {"kind": "stop", "time": rng.uniform(*STOP_TIME)}
             elif kind == "ramp":
                 sign = rng.choice([-1.0, 1.0])
-                yield {"kind": "turn", "speed": rng.uniform(*RAMP_SPEED), "curvature": sign / rng.uniform(*RAMP_RADIUS), "angle": rng.uniform(*RAMP_ANGLE), "started": False, "released": False}
+                yield {
+                    "kind": "turn",
+                    "speed": rng.uniform(*RAMP_SPEED),
+                    "curvature": sign / rng.uniform(*RAMP_RADIUS),
+                    "angle": rng.uniform(*RAMP_ANGLE),
+                    "started": False,
+                    "released": False,
+                }
             else:
                 yield {
                     "kind": "turn",

@@ -4,9 +4,10 @@
 *whole* path (:mod:`vocal_jax.synth.road`), so that no path, however long or looped, runs
 through geometry: a ground height field ``CAMERA_HEIGHT`` below the camera, blocks beside the
 path (buildings, fences, hedges, openings), objects along it (parked cars, poles, kiosks,
-trees), markings painted on the road, and a sky box at infinity. A polygon within ``CLEARANCE`` of any point of the
-path (the ground: within ``GROUND_CLEARANCE``) is dropped, and facades are cut where the inner
-side of a tight turn folds over.
+trees), markings painted on the road, and a sky box at infinity. A polygon within
+``CLEARANCE`` of any point of the path (the ground and its markings: within
+``GROUND_CLEARANCE``) is dropped, and facades are cut where the inner side of a tight turn
+folds over.
 
 Surfaces are textured by world coordinates (the two levelled axes across a polygon's dominant
 normal axis) with tileable 1/f noise (the ground faint, as real asphalt is), so coplanar pieces
