@@ -130,7 +130,7 @@ class TrainedRun:
 
     Attributes:
       root: rendered KITTI-layout data: 00 and 01 (street, 24 frames each) train; 02 (parking,
-        100 frames, about 120 m: long enough for KITTI's 100 m drift segments) validates and tests.
+        120 frames, about 124 m: long enough for KITTI's 100 m drift segments) validates and tests.
       cache: its flow cache (every sequence computed).
       run: the run folder (:data:`TINY_SETS` and :data:`RUN_SETS`: checkpoints 8 and 12 kept; no
         validation, so the best step is the latest).
@@ -160,7 +160,7 @@ def session_trained_run(tmp_path_factory: pytest.TempPathFactory) -> TrainedRun:
     base = tmp_path_factory.mktemp("trained")
     root, cache = base / "data", base / "cache"
     dataset.synthesize(root, ["00", "01"], frames=24, seed=5, size=(320, 120), progress=False)
-    dataset.synthesize(root, ["02"], frames=100, seed=5, size=(320, 120), progress=False, worlds="parking")
+    dataset.synthesize(root, ["02"], frames=120, seed=5, size=(320, 120), progress=False, worlds="parking")
     sets = (f"data.root={root}", f"data.cache={cache}", *TINY_SETS, *RUN_SETS)
     cfg = config_lib.load_config("synthetic:runlocal")
     config_lib.apply_overrides(cfg, list(sets))

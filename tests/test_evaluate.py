@@ -61,7 +61,7 @@ def test_evaluate_run_writes_everything(trained_run: TrainedRun, tmp_path: Path)
     direct, _ = baselines.classical_vo([kitti.read_image(p) for p in seq.images], seq.intrinsics, seq.poses)
     assert saved["baselines"]["classical"]["kitti"]["02"]["t_rel"] == pytest.approx(metrics.kitti_drift(gt, direct)["t_rel"], rel=1e-9)
     text = (out / "report.md").read_text()
-    for needle in ("| VOCAL (this run) |", "| Classical VO (essential matrix, GT scale) |", "| Constant mean motion |", "x r_s", "pitch r_k", "Sim(3)", "ground truth", "## Per-pair errors", "| 02 | VOCAL (this run) | 99 |"):
+    for needle in ("| VOCAL (this run) |", "| Classical VO (essential matrix, GT scale) |", "| Constant mean motion |", "x r_s", "pitch r_k", "Sim(3)", "ground truth", "## Per-pair errors", "| 02 | VOCAL (this run) | 119 |"):
         assert needle in text
     for name in ("trajectory_02", "latent_02", "predictions_02", "drift_vs_length", "drift_vs_speed"):
         assert _png_ok(out / "figures" / f"{name}.png"), name
