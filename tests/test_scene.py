@@ -115,8 +115,7 @@ def test_road_markings_are_painted_where_the_family_puts_them() -> None:
         on.append(image[v, u])
         off.append(image[v, u + int(fx * 1.5 / z)])
         assert depth[v, u] == pytest.approx(z, rel=0.01)
-    grey = edge.grey / scene.PAINT_GREY * scene.PAINT_GREY
-    assert abs(np.median(on) - grey) <= scene.MARKING_JITTER + 1
+    assert abs(np.median(on) - edge.grey) <= scene.MARKING_JITTER + 1
     assert np.median(off) < fam.looks[0].mean + 30
 
 

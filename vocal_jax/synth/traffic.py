@@ -20,10 +20,8 @@ import numpy as np
 from vocal_jax.synth import scene
 from vocal_jax.synth.render import Polygons, make_polygons
 from vocal_jax.synth.road import Road
-from vocal_jax.synth.worlds import CAR, Family
+from vocal_jax.synth.worlds import CAR, LANE_OFFSET, Family
 
-LANE_OFFSET = 3.2
-"""Lateral distance (m) from the camera's lane centre to the oncoming lane's, to the left."""
 GAP_WAVELENGTH = (80.0, 400.0)
 """Range of the distance driven (m) over which the lead car's gap goes through one cycle."""
 TRAFFIC_STREAM = 0x7AF

@@ -4,9 +4,10 @@ A :class:`Family` says what a world of its kind is made of: the kinds of street 
 the path (buildings, setbacks, fences, hedges, openings) and their odds, the objects along it
 (parked cars, poles, kiosks, trees) and their spacing, the look of each material (mean grey,
 contrast and spectral slope of its 1/f noise: the texture family), whether facades have
-windows, the lines painted on the road, the sky, the light (a sun whose direction shades each surface by Lambert's law, or none), the
-other traffic (a car ahead that keeps a varying gap, oncoming cars in the left lane) and the
-camera (exposure changes, vignetting, noise, shutter time, lens distortion). Every world is a
+windows, the lines painted on the road, the sky, the light (a sun whose direction shades each
+surface by Lambert's law, or none), the other traffic (a car ahead that keeps a varying gap,
+oncoming cars in the left lane) and the camera (exposure changes, vignetting, noise, shutter
+time, lens distortion). Every world is a
 function of its family and its seed.
 
 ``street`` is the original world: urban blocks, uniform light, no traffic, an ideal camera. The
@@ -145,12 +146,14 @@ FOLIAGE = Look(95.0, 50.0, 0.6, 14.0)
 # KITTI-like barrel distortion (rectified away, leaving its resampling); a short shutter (no
 # blur worth its renders) except at dusk in the countryside.
 CAR_CAMERA = CameraEffects(exposure=0.03, vignette=0.25, noise=1.5, distortion=(-0.25, 0.08))
+LANE_OFFSET = 3.2
+"""Lateral distance (m) from the camera's lane centre to the oncoming lane's, to the left."""
 # On real KITTI frames Farneback fails on the bare asphalt and tracks the lane markings (the ends
 # of dashes carry the forward motion; a solid line along the road shows only its sideways flow),
-# so roads carry them: the oncoming lane's centre line is 1.6 m to the left of the camera's lane
-# centre (traffic.LANE_OFFSET / 2); German dashes are 3 m with 6 m gaps in towns, 6 m with 12 outside.
-TOWN_DASHES = Marking(-1.6, dash=(3.0, 6.0))
-RURAL_DASHES = Marking(-1.6, dash=(6.0, 12.0))
+# so roads carry them: the centre line lies halfway to the oncoming lane; German dashes are 3 m
+# with 6 m gaps in towns, 6 m with 12 outside.
+TOWN_DASHES = Marking(-LANE_OFFSET / 2, dash=(3.0, 6.0))
+RURAL_DASHES = Marking(-LANE_OFFSET / 2, dash=(6.0, 12.0))
 RIGHT_EDGE = Marking(1.75, width=0.15)
 
 # Every ground look is fine grain with a sixth of the 1/f contrast it had: on real KITTI asphalt
@@ -170,7 +173,7 @@ FAMILIES: dict[str, Family] = {
         ),
         things=(Thing("car", 0.55, CAR, (0.3, 2.5)), Thing("pole", 0.3, POLE, (0.5, 4.0)), Thing("kiosk", 0.15, KIOSK, (3.0, 10.0))),
         looks=(Look(110.0, 6.0, 0.9, 16.0), Look(140.0, 32.0, 1.0, 8.0), Look(120.0, 45.0, 0.8, 0.0), FOLIAGE),
-        markings=(TOWN_DASHES, Marking(1.6, dash=(3.0, 6.0))),  # one way, three lanes
+        markings=(TOWN_DASHES, Marking(LANE_OFFSET / 2, dash=(3.0, 6.0))),  # one way, three lanes
     ),
     "downtown": Family(
         "downtown",
