@@ -257,6 +257,12 @@ def cut_window(flow: np.ndarray, window: FlowWindow = FlowWindow()) -> np.ndarra
     return np.ascontiguousarray(out, dtype=np.float32)
 
 
+# The largest speed-scale augmentation factor (docs/conventions.md §9): beyond 2× the first-order
+# picture (flow proportional to the motion) and Farneback's own behaviour at large displacements
+# part ways. A bound, not a tuned value.
+MAX_SPEED_SCALE = 2.0
+
+
 def mirror_flow(flow: np.ndarray) -> np.ndarray:
     """The flow of the left–right mirrored world: columns reversed, dx negated.
 

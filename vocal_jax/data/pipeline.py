@@ -26,7 +26,7 @@ import grain
 import numpy as np
 
 from vocal_jax.data.cache import load_sequence
-from vocal_jax.flow import mirror_flow
+from vocal_jax.flow import MAX_SPEED_SCALE, mirror_flow
 from vocal_jax.geometry import mirror_6dof
 
 # The nested subsets of the data-scale study are drawn with this fixed seed, independent of
@@ -158,6 +158,7 @@ def train_dataset(
     process_index: int = 0,
     process_count: int = 1,
     mirror: float = 0.0,
+    speed_scale: float = 1.0,
 ) -> grain.MapDataset:
     """Shuffled training batches as a random-access grain ``MapDataset``.
 
@@ -173,6 +174,10 @@ def train_dataset(
         :func:`vocal_jax.flow.mirror_flow`, its label by :func:`vocal_jax.geometry.mirror_6dof`;
         docs/conventions.md §9). Drawn per row of the GLOBAL batch, seeded by the batch's
         index, so resumed runs and any number of processes draw the same rows.
+      speed_scale: r ≥ 1: each row's flow and its label (all six numbers) multiplied by one
+        factor drawn log-uniformly from [1/r, r], the first-order flow of the same scene under
+        a faster or slower motion (docs/conventions.md §9); drawn like the mirror, after it.
+        1.0: off.
 
     Returns:
       A MapDataset whose item k is the process's share of global batch k.
@@ -184,36 +189,47 @@ def train_dataset(
         raise ValueError(f"{len(subset)} training pairs (fraction {fraction}) cannot fill one batch of {batch_size}")
     if not 0.0 <= mirror <= 1.0:
         raise ValueError(f"mirror must be a probability in [0, 1]; got {mirror}")
+    if not 1.0 <= speed_scale <= MAX_SPEED_SCALE:
+        raise ValueError(f"speed_scale must be in [1, {MAX_SPEED_SCALE}]; got {speed_scale}")
     batches = grain.MapDataset.source(subset).shuffle(seed=seed).repeat(num_epochs).batch(batch_size, drop_remainder=True)
     local = functools.partial(_local_rows, process_index=process_index, process_count=process_count)
-    if mirror == 0.0:
+    if mirror == 0.0 and speed_scale == 1.0:
         return batches.map(local).map(reader)
     return (
-        batches.random_map(functools.partial(_draw_mirror, probability=mirror), seed=seed + MIRROR_SEED_OFFSET)
-        .map(functools.partial(_local_pair, process_index=process_index, process_count=process_count))
-        .map(functools.partial(_read_mirrored, reader=reader))
+        batches.random_map(functools.partial(_draw_augment, mirror=mirror, speed_scale=speed_scale), seed=seed + MIRROR_SEED_OFFSET)
+        .map(functools.partial(_local_draws, process_index=process_index, process_count=process_count))
+        .map(functools.partial(_read_augmented, reader=reader))
     )
 
 
-# The mirror draws get their own stream, apart from the shuffle's (same training seed).
+# The augmentation draws get their own stream, apart from the shuffle's (same training seed).
 MIRROR_SEED_OFFSET = 7919
+Draws = tuple[np.ndarray, np.ndarray, np.ndarray]
 
 
-def _local_pair(item: tuple[np.ndarray, np.ndarray], *, process_index: int, process_count: int) -> tuple[np.ndarray, np.ndarray]:
-    return _local_rows(item[0], process_index, process_count), _local_rows(item[1], process_index, process_count)
+def _local_draws(item: Draws, *, process_index: int, process_count: int) -> Draws:
+    return tuple(_local_rows(a, process_index, process_count) for a in item)  # type: ignore[return-value]
 
 
-def _draw_mirror(indices: np.ndarray, rng: np.random.Generator, *, probability: float) -> tuple[np.ndarray, np.ndarray]:
-    return indices, rng.random(len(indices)) < probability
+def _draw_augment(indices: np.ndarray, rng: np.random.Generator, *, mirror: float, speed_scale: float) -> Draws:
+    """Per global row: mirrored or not, then the speed factor (the mirror's draws come first,
+    so adding the speed scale leaves which rows are mirrored unchanged)."""
+    n = len(indices)
+    mirrored = rng.random(n) < mirror if mirror > 0.0 else np.zeros(n, bool)
+    bound = np.log(speed_scale)
+    scale = np.exp(rng.uniform(-bound, bound, n)) if speed_scale > 1.0 else np.ones(n)
+    return indices, mirrored, scale.astype(np.float32)
 
 
-def _read_mirrored(item: tuple[np.ndarray, np.ndarray], *, reader: PairReader) -> Batch:
-    indices, mirrored = item
+def _read_augmented(item: Draws, *, reader: PairReader) -> Batch:
+    indices, mirrored, scale = item
     batch = reader(indices)
     if mirrored.any():
         batch["flow"][mirrored] = mirror_flow(batch["flow"][mirrored])
         batch["label"][mirrored] = mirror_6dof(batch["label"][mirrored]).astype(batch["label"].dtype)
-    batch["mirrored"] = mirrored
+    batch["flow"] *= scale[:, None, None, None]
+    batch["label"] *= scale[:, None]
+    batch["mirrored"], batch["scale"] = mirrored, scale
     return batch
 
 
