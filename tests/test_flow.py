@@ -112,6 +112,20 @@ def test_mirrored_flow_is_the_flow_of_the_mirrored_motion():
     np.testing.assert_array_equal(flow.mirror_flow(batch)[1], flow.mirror_flow(batch[1]))
 
 
+def test_flow_of_a_scaled_motion_is_the_scaled_flow_to_first_order():
+    """docs/conventions.md §9, the speed scale: s × the flow is the flow of s × the six numbers
+    up to second-order terms: for a car's motion per frame over a plane 10 m ahead, within 5 %
+    of the flow, and under 15 % of what the factor itself changes."""
+    rng = np.random.default_rng(5)
+    for s in (0.8, 1.25):
+        for _ in range(4):
+            motion = np.concatenate([rng.normal(scale=0.05, size=2), [rng.uniform(0.3, 1.2)], rng.normal(scale=0.01, size=3)])
+            base, scaled = _plane_flow(motion), _plane_flow(s * motion)
+            change = np.abs(scaled - base).mean()
+            off = np.abs(scaled - s * base).mean()
+            assert off < 0.05 * np.abs(base).mean() and off < 0.15 * change, (s, motion)
+
+
 @pytest.mark.parametrize("height, width, crop, margin", [(376, 1241, 224, 32), (376, 1241, 224, 100), (370, 1226, 224, 76), (201, 399, 96, 52), (200, 400, 96, 0), (120, 240, 96, 10_000)])
 def test_flow_region_holds_the_centre_window(height, width, crop, margin):
     """docs/conventions.md §3: the region is the centre window grown by the margin, its edges

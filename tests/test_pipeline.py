@@ -132,6 +132,38 @@ def test_mirrored_rows_carry_the_mirrored_flow_and_label(cache_dir):
         pipeline.train_dataset(pipeline.PairReader(str(cache_dir), ("00", "01")), batch_size=4, seed=1, mirror=1.5)
 
 
+def test_speed_scaled_rows_carry_one_factor_on_flow_and_label(cache_dir):
+    """speed_scale=r: each row's flow and label × one factor in [1/r, r], drawn per global row
+    after the mirror (which rows are mirrored does not change); resumable and the same on any
+    number of processes."""
+    reader = pipeline.PairReader(str(cache_dir), ("00", "01"))
+    plain = pipeline.train_dataset(reader, batch_size=4, seed=1)
+    mirrored = pipeline.train_dataset(reader, batch_size=4, seed=1, mirror=0.5)
+    both = pipeline.train_dataset(reader, batch_size=4, seed=1, mirror=0.5, speed_scale=1.3)
+    scaled = pipeline.train_dataset(reader, batch_size=4, seed=1, speed_scale=1.3)
+    factors = []
+    for k in range(20):
+        a, m, b, c = plain[k], mirrored[k], both[k], scaled[k]
+        np.testing.assert_array_equal(b["index"], a["index"])
+        np.testing.assert_array_equal(b["mirrored"], m["mirrored"])
+        f = b["scale"]
+        np.testing.assert_allclose(b["flow"], m["flow"] * f[:, None, None, None], rtol=1e-6)
+        np.testing.assert_allclose(b["label"], m["label"] * f[:, None], rtol=1e-6)
+        assert not c["mirrored"].any()
+        np.testing.assert_allclose(c["flow"], a["flow"] * c["scale"][:, None, None, None], rtol=1e-6)
+        factors.append(f)
+    factors = np.concatenate(factors)
+    assert factors.min() >= 1 / 1.3 - 1e-6 and factors.max() <= 1.3 + 1e-6
+    assert factors.min() < 0.85 and factors.max() > 1.15 and abs(np.median(np.log(factors))) < 0.1
+    halves = [pipeline.train_dataset(reader, batch_size=4, seed=1, mirror=0.5, speed_scale=1.3, process_index=p, process_count=2) for p in (0, 1)]
+    for k in range(5):
+        np.testing.assert_array_equal(np.concatenate([h[k]["scale"] for h in halves]), both[k]["scale"])
+        np.testing.assert_array_equal(np.concatenate([h[k]["flow"] for h in halves]), both[k]["flow"])
+    for bad in (0.9, 2.5):
+        with pytest.raises(ValueError, match="speed_scale"):
+            pipeline.train_dataset(reader, batch_size=4, seed=1, speed_scale=bad)
+
+
 def test_label_scale_by_hand():
     rng = np.random.default_rng(1)
     p = rng.normal(size=(6, 5)).astype(np.float32)
