@@ -141,6 +141,17 @@ def test_corrupt_frame_is_named(toy_root, tmp_path, workers):
         cache.prepare(toy_root, tmp_path / "c", ["00", "01"], window=SMALL, workers=workers, progress=False)
 
 
+def test_a_frame_of_another_size_is_named_with_both_sizes(toy_root, tmp_path):
+    import cv2
+
+    bad = toy_root / "sequences" / "01" / "image_0" / "000005.png"
+    frame = cv2.imread(str(bad), cv2.IMREAD_GRAYSCALE)
+    cv2.imwrite(str(bad), cv2.resize(frame, (frame.shape[1] + 8, frame.shape[0])))
+    h, w = frame.shape
+    with pytest.raises(kitti.KittiFormatError, match=rf"01/image_0/000005\.png: frame size {w + 8}×{h} differs from \S+01/image_0/00000\d\.png's {w}×{h}"):
+        cache.prepare(toy_root, tmp_path / "c", ["00", "01"], window=SMALL, workers=1, progress=False)
+
+
 def test_validation_happens_before_work(toy_root, tmp_path):
     (toy_root / "poses" / "01.txt").write_text("1 0 0\n")
     with pytest.raises(kitti.KittiFormatError, match=r"01\.txt:1: expected 12 numbers"):

@@ -137,7 +137,8 @@ def _compute_chunk(images: Sequence[str], window: FlowWindow, params: FarnebackP
     for k, path in enumerate(images[1:]):
         frame = kitti.read_image(path)
         if frame.shape != first.shape:
-            raise kitti.KittiFormatError(f"{path}: frame size {frame.shape[::-1]} differs from the previous frame's {first.shape[::-1]}")
+            size, expected = "×".join(map(str, frame.shape[::-1])), "×".join(map(str, first.shape[::-1]))
+            raise kitti.KittiFormatError(f"{path}: frame size {size} differs from {images[0]}'s {expected}")
         nxt = as_model_sees(frame)
         flows[k] = pair_flow(prev, nxt, window, params)
         prev = nxt
