@@ -126,6 +126,25 @@ def test_flow_of_a_scaled_motion_is_the_scaled_flow_to_first_order():
             assert off < 0.05 * np.abs(base).mean() and off < 0.15 * change, (s, motion)
 
 
+def test_dropped_flow_is_zero_on_smooth_blobs_of_the_share_asked():
+    """docs/conventions.md §9, the flow dropout: zero on the asked share of the window, where the
+    resized field is highest (a few blobs, not scattered pixels), the rest untouched."""
+    rng = np.random.default_rng(2)
+    window = rng.normal(size=(64, 64, 2)).astype(np.float32) + 3.0  # no zero vectors of its own
+    for area in (0.1, 0.3, 0.5):
+        field = rng.normal(size=(flow.DROPOUT_GRID, flow.DROPOUT_GRID))
+        out = flow.drop_flow(window, field, area)
+        zero = (out == 0).all(axis=-1)
+        assert abs(zero.mean() - area) < 0.01
+        np.testing.assert_array_equal(out[~zero], window[~zero])
+        assert (out == 0).any(axis=-1).sum() == zero.sum()  # both components of a vector, never one
+        # smooth blobs: the zeroed pixels' 4-neighbours are mostly zeroed too
+        inner = zero[1:-1, 1:-1]
+        around = zero[:-2, 1:-1] & zero[2:, 1:-1] & zero[1:-1, :-2] & zero[1:-1, 2:]
+        assert around[inner].mean() > 0.5  # scattered pixels of the same share: about area⁴
+    np.testing.assert_array_equal(flow.drop_flow(window, field, 0.0), window)
+
+
 @pytest.mark.parametrize("height, width, crop, margin", [(376, 1241, 224, 32), (376, 1241, 224, 100), (370, 1226, 224, 76), (201, 399, 96, 52), (200, 400, 96, 0), (120, 240, 96, 10_000)])
 def test_flow_region_holds_the_centre_window(height, width, crop, margin):
     """docs/conventions.md §3: the region is the centre window grown by the margin, its edges

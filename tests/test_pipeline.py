@@ -164,6 +164,30 @@ def test_speed_scaled_rows_carry_one_factor_on_flow_and_label(cache_dir):
             pipeline.train_dataset(reader, batch_size=4, seed=1, speed_scale=bad)
 
 
+def test_dropped_rows_keep_their_label_and_the_other_draws(cache_dir):
+    """flow_dropout=p: a share p of the rows has its flow zeroed on blobs (flow.drop_flow), its
+    label unchanged; drawn after the mirror and the speed factor, which stay as they were."""
+    from vocal_jax.flow import DROPOUT_MAX_AREA
+
+    reader = pipeline.PairReader(str(cache_dir), ("00", "01"))
+    before = pipeline.train_dataset(reader, batch_size=4, seed=1, mirror=0.5, speed_scale=1.3)
+    after = pipeline.train_dataset(reader, batch_size=4, seed=1, mirror=0.5, speed_scale=1.3, flow_dropout=0.5)
+    shares = []
+    for k in range(20):
+        a, b = before[k], after[k]
+        for key in ("index", "mirrored", "scale", "label"):
+            np.testing.assert_array_equal(b[key], a[key])
+        kept = b["dropped"] == 0
+        np.testing.assert_array_equal(b["flow"][kept], a["flow"][kept])
+        zero = (b["flow"] == 0).all(axis=-1).mean(axis=(1, 2))
+        np.testing.assert_allclose(zero[~kept], b["dropped"][~kept], atol=0.02)
+        shares.append(~kept)
+    assert 0.3 < np.concatenate(shares).mean() < 0.7
+    assert 0 < after[0]["dropped"].max() <= DROPOUT_MAX_AREA
+    with pytest.raises(ValueError, match="flow_dropout"):
+        pipeline.train_dataset(reader, batch_size=4, seed=1, flow_dropout=1.5)
+
+
 def test_label_scale_by_hand():
     rng = np.random.default_rng(1)
     p = rng.normal(size=(6, 5)).astype(np.float32)

@@ -263,6 +263,40 @@ def cut_window(flow: np.ndarray, window: FlowWindow = FlowWindow()) -> np.ndarra
 MAX_SPEED_SCALE = 2.0
 
 
+# The flow dropout augmentation (docs/conventions.md §9): blobs from a smooth random field on a
+# grid of this many cells a side (each blob about a sixth of the window across), covering up to
+# this share of the window.
+DROPOUT_GRID = 6
+DROPOUT_MAX_AREA = 0.5
+
+
+def drop_flow(flow: np.ndarray, field: np.ndarray, area: float) -> np.ndarray:
+    """The window with its flow set to zero on the ``area`` share where a smooth field is highest.
+
+    Zero is what Farneback returns where a real frame has no texture to track (a saturated sky,
+    asphalt at speed: benchmarks/RESULTS.md, "Real gap"), whatever the true flow there.
+
+    Args:
+      flow: (S, S, 2) one window.
+      field: (g, g) random values, resized bicubically to the window (smooth blobs).
+      area: the share of the window dropped, in [0, 1).
+
+    Returns:
+      (S, S, 2) a copy, zero on ⌊area · S²⌋ pixels or so (ties aside).
+
+    >>> f = np.ones((4, 4, 2), np.float32)
+    >>> float((drop_flow(f, np.arange(4.0).reshape(2, 2), 0.5) == 0).all(axis=-1).mean())
+    0.5
+    """
+    out = np.array(flow, copy=True)
+    if area <= 0.0:
+        return out
+    size = flow.shape[0]
+    smooth = cv2.resize(np.asarray(field, np.float32), (size, size), interpolation=cv2.INTER_CUBIC)
+    out[smooth >= np.quantile(smooth, 1.0 - area)] = 0.0
+    return out
+
+
 def mirror_flow(flow: np.ndarray) -> np.ndarray:
     """The flow of the left–right mirrored world: columns reversed, dx negated.
 

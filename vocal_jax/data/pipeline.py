@@ -26,7 +26,7 @@ import grain
 import numpy as np
 
 from vocal_jax.data.cache import load_sequence
-from vocal_jax.flow import MAX_SPEED_SCALE, mirror_flow
+from vocal_jax.flow import DROPOUT_GRID, DROPOUT_MAX_AREA, MAX_SPEED_SCALE, drop_flow, mirror_flow
 from vocal_jax.geometry import mirror_6dof
 
 # The nested subsets of the data-scale study are drawn with this fixed seed, independent of
@@ -159,6 +159,7 @@ def train_dataset(
     process_count: int = 1,
     mirror: float = 0.0,
     speed_scale: float = 1.0,
+    flow_dropout: float = 0.0,
 ) -> grain.MapDataset:
     """Shuffled training batches as a random-access grain ``MapDataset``.
 
@@ -178,6 +179,10 @@ def train_dataset(
         factor drawn log-uniformly from [1/r, r], the first-order flow of the same scene under
         a faster or slower motion (docs/conventions.md §9); drawn like the mirror, after it.
         1.0: off.
+      flow_dropout: the probability of a row's flow set to zero on smooth blobs covering a
+        share of the window drawn from [0, :data:`vocal_jax.flow.DROPOUT_MAX_AREA`], as
+        Farneback leaves textureless regions (:func:`vocal_jax.flow.drop_flow`, §9); its label
+        unchanged; drawn after the speed factor.
 
     Returns:
       A MapDataset whose item k is the process's share of global batch k.
@@ -191,12 +196,15 @@ def train_dataset(
         raise ValueError(f"mirror must be a probability in [0, 1]; got {mirror}")
     if not 1.0 <= speed_scale <= MAX_SPEED_SCALE:
         raise ValueError(f"speed_scale must be in [1, {MAX_SPEED_SCALE}]; got {speed_scale}")
+    if not 0.0 <= flow_dropout <= 1.0:
+        raise ValueError(f"flow_dropout must be a probability in [0, 1]; got {flow_dropout}")
     batches = grain.MapDataset.source(subset).shuffle(seed=seed).repeat(num_epochs).batch(batch_size, drop_remainder=True)
     local = functools.partial(_local_rows, process_index=process_index, process_count=process_count)
-    if mirror == 0.0 and speed_scale == 1.0:
+    if mirror == 0.0 and speed_scale == 1.0 and flow_dropout == 0.0:
         return batches.map(local).map(reader)
+    draw = functools.partial(_draw_augment, mirror=mirror, speed_scale=speed_scale, flow_dropout=flow_dropout)
     return (
-        batches.random_map(functools.partial(_draw_augment, mirror=mirror, speed_scale=speed_scale), seed=seed + MIRROR_SEED_OFFSET)
+        batches.random_map(draw, seed=seed + MIRROR_SEED_OFFSET)
         .map(functools.partial(_local_draws, process_index=process_index, process_count=process_count))
         .map(functools.partial(_read_augmented, reader=reader))
     )
@@ -204,32 +212,39 @@ def train_dataset(
 
 # The augmentation draws get their own stream, apart from the shuffle's (same training seed).
 MIRROR_SEED_OFFSET = 7919
-Draws = tuple[np.ndarray, np.ndarray, np.ndarray]
+Draws = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
 
 
 def _local_draws(item: Draws, *, process_index: int, process_count: int) -> Draws:
     return tuple(_local_rows(a, process_index, process_count) for a in item)  # type: ignore[return-value]
 
 
-def _draw_augment(indices: np.ndarray, rng: np.random.Generator, *, mirror: float, speed_scale: float) -> Draws:
-    """Per global row: mirrored or not, then the speed factor (the mirror's draws come first,
-    so adding the speed scale leaves which rows are mirrored unchanged)."""
+def _draw_augment(indices: np.ndarray, rng: np.random.Generator, *, mirror: float, speed_scale: float, flow_dropout: float) -> Draws:
+    """Per global row: mirrored or not, the speed factor, the dropped share and its field, in
+    that order (each augmentation's draws come after those of the ones before it, so adding
+    one leaves the others' draws unchanged)."""
     n = len(indices)
     mirrored = rng.random(n) < mirror if mirror > 0.0 else np.zeros(n, bool)
     bound = np.log(speed_scale)
     scale = np.exp(rng.uniform(-bound, bound, n)) if speed_scale > 1.0 else np.ones(n)
-    return indices, mirrored, scale.astype(np.float32)
+    area, field = np.zeros(n), np.zeros((n, DROPOUT_GRID, DROPOUT_GRID))
+    if flow_dropout > 0.0:
+        area = np.where(rng.random(n) < flow_dropout, rng.uniform(0.0, DROPOUT_MAX_AREA, n), 0.0)
+        field = rng.normal(size=(n, DROPOUT_GRID, DROPOUT_GRID))
+    return indices, mirrored, scale.astype(np.float32), area.astype(np.float32), field.astype(np.float32)
 
 
 def _read_augmented(item: Draws, *, reader: PairReader) -> Batch:
-    indices, mirrored, scale = item
+    indices, mirrored, scale, area, field = item
     batch = reader(indices)
     if mirrored.any():
         batch["flow"][mirrored] = mirror_flow(batch["flow"][mirrored])
         batch["label"][mirrored] = mirror_6dof(batch["label"][mirrored]).astype(batch["label"].dtype)
     batch["flow"] *= scale[:, None, None, None]
     batch["label"] *= scale[:, None]
-    batch["mirrored"], batch["scale"] = mirrored, scale
+    for row in np.flatnonzero(area > 0):
+        batch["flow"][row] = drop_flow(batch["flow"][row], field[row], float(area[row]))
+    batch["mirrored"], batch["scale"], batch["dropped"] = mirrored, scale, area
     return batch
 
 
