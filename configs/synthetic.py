@@ -58,6 +58,10 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
         # Half the pairs mirrored (docs/conventions.md §9): oncoming traffic drives only on the
         # left, the mirror shows it on both sides (measured: benchmarks/RESULTS.md, "Synthetic worlds").
         mirror=0.5,
+        # Every pair's flow and motion × one factor in [1/1.3, 1.3] (§9): the real residential clip
+        # (12 m/s, the top of these drives' speeds) was read 15 % slow with every seed, 0–14 %
+        # with it; 1.5 overshoots (benchmarks/RESULTS.md, "Real clips", "Speed scale").
+        speed_scale=1.3,
     )
     c.data.synthetic.update(enabled=True, name="synthetic-v2", frames=400, size="1241x376", seed=0, worlds=WORLDS)
     # Width 8 (64-d features): on a 2-core CPU a step of six width-16 heads costs ~2×, and the
