@@ -21,8 +21,8 @@ test drives t_rel about 21 % and r_rel about 5 deg/100 m (the classical baseline
 scale: 3.4 % / 3.0), most of it made in the sharpest turns. The worlds' asphalt is as
 untrackable for Farneback as real asphalt, with lane markings on it, their skies are as flat as
 real KITTI's (renderer 6), and the drives take ramps, sharp curves at speed. On the two real
-clips of ``../shared/data/kitti-real`` the forward speed is then off by about 23 % (highway
-on-ramp) and 14 % (residential street), two seeds each (benchmarks/RESULTS.md, "Real clips").
+clips of ``../shared/data/kitti-real`` the forward speed is then off by 20–26 % (highway
+on-ramp) and 7–14 % (residential street), three seeds (benchmarks/RESULTS.md, "Real clips").
 Each measured run
 (stage times, drift, machine, commit) is in benchmarks/RESULTS.md, "First run";
 ``configs/synthetic_worlds.py`` trains on more.
