@@ -15,7 +15,7 @@ Run::
     vocal-jax eval runs/synthetic
 
 Expected on a 2-core CPU: the whole first run (rendering, flow, training, eval) in about ten
-minutes (10.6 measured); on the validation drive the mean |error| of z and of pitch at most a
+minutes (9.5 measured); on the validation drive the mean |error| of z and of pitch at most a
 fifth of that of predicting the training mean (``runs/synthetic/metrics.jsonl``); over the four
 test drives t_rel about 21 % and r_rel about 5 deg/100 m (the classical baseline with the true
 scale: 3.4 % / 3.0), most of it made in the sharpest turns. The worlds' asphalt is as
