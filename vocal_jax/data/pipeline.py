@@ -204,14 +204,15 @@ def train_dataset(
         return batches.map(local).map(reader)
     draw = functools.partial(_draw_augment, mirror=mirror, speed_scale=speed_scale, flow_dropout=flow_dropout)
     return (
-        batches.random_map(draw, seed=seed + MIRROR_SEED_OFFSET)
+        batches.random_map(draw, seed=seed + AUGMENT_SEED_OFFSET)
         .map(functools.partial(_local_draws, process_index=process_index, process_count=process_count))
         .map(functools.partial(_read_augmented, reader=reader))
     )
 
 
-# The augmentation draws get their own stream, apart from the shuffle's (same training seed).
-MIRROR_SEED_OFFSET = 7919
+# The augmentation draws (mirror, speed factor, dropout) get their own stream, apart from the
+# shuffle's (same training seed).
+AUGMENT_SEED_OFFSET = 7919
 Draws = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
 
 
