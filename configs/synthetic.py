@@ -59,7 +59,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
         # left, the mirror shows it on both sides (measured: benchmarks/RESULTS.md, "Synthetic worlds").
         mirror=0.5,
         # Every pair's flow and motion × one factor in [1/1.3, 1.3] (§9): the real residential clip
-        # (12 m/s, the top of these drives' speeds) was read 13–17 % slow with every seed, 5–14 %
+        # (12 m/s, the top of these drives' speeds) was read 13–17 % slow with every seed, 7–14 %
         # off with it; 1.5 overshoots (benchmarks/RESULTS.md, "Real clips": "Speed scale, flow
         # dropout, open worlds").
         speed_scale=1.3,
