@@ -86,7 +86,7 @@ def test_synth_world_options_and_their_errors(tmp_path, capsys):
     assert cli.main(["synth", "--out", str(tmp_path / "e"), "--shutter", "0.2"]) == 2
     assert "shutter" in capsys.readouterr().err
     assert cli.main(["sweep", "--fractions", "0.5", "--variety", "1"]) == 2
-    assert "not both" in capsys.readouterr().err
+    assert "give one of --fractions" in capsys.readouterr().err
     assert cli.main(["train", "--set", "data.synthetic.worlds=00=mars", "--out", str(tmp_path / "r"), "--no-progress"]) == 2
     assert "data.synthetic.worlds: unknown world family 'mars'" in capsys.readouterr().err
 
@@ -170,51 +170,6 @@ def test_an_eval_step_that_is_not_a_number_is_a_usage_error(tmp_path, capsys):
     assert cli.main(["eval", str(tmp_path), "--step", "abc"]) == 2
     err = capsys.readouterr().err
     assert "expected best, latest or a step number; got 'abc'" in err and "Traceback" not in err
-
-
-def test_sweep_points_of_the_data_scale_study_are_sorted_nested_fractions():
-    """Each fraction is one run, `fraction_<f>`, that overrides data.train_fraction only; the
-    runs come out in increasing order, and a repeated value is one run (not two in one folder)."""
-    points = cli.sweep_points(["00", "01"], fractions=[1.0, 0.25, 0.5, 0.25])
-    assert points == [
-        (0.25, "fraction_0.25", ("data.train_fraction=0.25",)),
-        (0.5, "fraction_0.5", ("data.train_fraction=0.5",)),
-        (1.0, "fraction_1", ("data.train_fraction=1.0",)),
-    ]
-
-
-def test_sweep_points_of_the_variety_study_take_the_first_k_drives_at_the_pairs_of_the_smallest_k():
-    """Run k trains on the first k training sequences, thinned to (smallest k)/k of their pairs,
-    so that every run sees about as many pairs as the smallest and only the variety grows."""
-    names = ["03", "00", "07", "01", "05", "02"]
-    points = cli.sweep_points(names, variety=[6, 2, 3, 2])
-    assert points == [
-        (2, "variety_2", ("data.train_sequences=03,00", "data.train_fraction=1.0")),
-        (3, "variety_3", ("data.train_sequences=03,00,07", f"data.train_fraction={2 / 3}")),
-        (6, "variety_6", ("data.train_sequences=03,00,07,01,05,02", f"data.train_fraction={2 / 6}")),
-    ]
-    # Applied to a config, the overrides are what the run trains on.
-    from vocal_jax import config as config_lib
-
-    for k, _, extra in points:
-        cfg = config_lib.load_config("synthetic:runlocal")
-        config_lib.apply_overrides(cfg, [f"data.train_sequences={','.join(names)}", *extra])
-        assert list(cfg.data.train_sequences) == names[:k] and cfg.data.train_fraction == pytest.approx(2 / k, rel=1e-12)
-
-
-@pytest.mark.parametrize(
-    "kwargs, message",
-    [
-        ({}, "give --fractions (the data-scale study) or --variety"),
-        ({"fractions": [0.5], "variety": [1]}, "not both"),
-        ({"variety": [0, 1]}, "--variety counts must be between 1 and the config's 2 training sequences; got [0, 1]"),
-        ({"variety": [3]}, "between 1 and the config's 2 training sequences; got [3]"),
-    ],
-)
-def test_sweep_points_refuse_no_axis_two_axes_and_counts_beyond_the_training_sequences(kwargs, message):
-    with pytest.raises(ValueError) as info:
-        cli.sweep_points(["00", "01"], **kwargs)
-    assert message in str(info.value)
 
 
 def test_a_sweep_of_more_worlds_than_training_sequences_is_a_usage_error_before_any_training(tmp_path, capsys):

@@ -147,11 +147,13 @@ def test_a_missing_results_or_ground_truth_folder_is_named(tmp_path: Path, capsy
 
 
 @pytest.mark.slow
-def test_a_variety_sweep_trains_evaluates_and_tabulates_its_runs(trained_run: TrainedRun, tmp_path: Path) -> None:
-    """The sweep end to end, on one point (the points themselves: tests/test_cli.py): its
+def test_a_variety_sweep_trains_evaluates_and_tabulates_its_runs(trained_run: TrainedRun, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    """The sweep end to end, on one point (the points themselves: tests/test_sweep.py): its
     overrides reach the run's config and win over the --set ones (train_fraction 0.5 given,
-    1.0 trained), the run is evaluated, and the table, JSON and figure hold its row."""
-    argv = ["sweep", "--config", "synthetic:runlocal", "--variety", "1", "--out", str(tmp_path / "sweep"), "--no-progress"]
+    1.0 trained), the run is evaluated, also on the clips of --clips (here the trained run's
+    own drive 02, as another root would be), and the table, JSON and figure hold its row."""
+    argv = ["sweep", "--config", "synthetic:runlocal", "--variety", "1", "--out", str(tmp_path / "sweep"), "--no-progress",
+            "--clips", str(trained_run.root), "--clip-sequences", "02"]
     sets = [s.replace(str(trained_run.cache), str(tmp_path / "cache")) for s in trained_run.sets]
     for s in [*sets, "data.train_fraction=0.5"]:
         argv += ["--set", s]
@@ -163,8 +165,15 @@ def test_a_variety_sweep_trains_evaluates_and_tabulates_its_runs(trained_run: Tr
     assert "out_of_family_t_rel" in rows[0]  # 02 is a parking world
     text = (tmp_path / "sweep" / "sweep.md").read_text()
     assert text.startswith("# Variety study") and "| variety |" in text and "\n| 1 |" in text and "out-of-family t_rel %" in text
+    clip = json.loads((tmp_path / "sweep" / "variety_1" / "eval-clips" / "metrics.json").read_text())["pairs"]["02"]
+    assert rows[0]["clips"]["02"] == {k: clip[k] for k in ("forward_error_pct", "speed_ratio", "path_ratio", "heading_deg")}
+    assert "| 02 forward-speed error % | 02 speed ratio |" in text
     assert _png_ok(tmp_path / "sweep" / "sweep.png")
     assert cli.main([*argv[:4], "3", *argv[5:]]) == 2  # more worlds than training sequences
+    capsys.readouterr()
+    swap = {str(trained_run.root): str(tmp_path / "nowhere"), str(tmp_path / "sweep"): str(tmp_path / "sweep2")}
+    assert cli.main([swap.get(a, a) for a in argv]) == 2  # the clips are checked before any training
+    assert "nowhere" in capsys.readouterr().err and not (tmp_path / "sweep2").exists()
 
 
 def _ate_by_kabsch(gt: np.ndarray, est: np.ndarray) -> float:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
@@ -156,36 +155,3 @@ def test_world_table_states_the_gap_between_seen_and_unseen_families() -> None:
     assert "| VOCAL (this run) | 4.00 / 2.00 | 6.00 / 3.00 |" in text
     assert "| Classical VO (essential matrix, GT scale) | 1.00 / 0.50 | 1.20 / 0.60 |" in text
     assert "Out-of-family t_rel is 1.50× the in-family t_rel." in text
-
-
-def _sweep_result(rs: dict[str, float], t_rel: float, out_of_family: float | None = None) -> dict:
-    """An eval result as write_sweep reads it: two test sequences whose r_s of each DoF are
-    ``rs[dof]`` ± 0.1, the overall drift, and optionally the out-of-family drift."""
-    ranking = {name: {d: {"spearman": rs[d] + sign * 0.1, "kendall": 0.0} for d in rs} for name, sign in (("03", 1), ("04", -1))}
-    res = {"ranking": ranking, "kitti": {"all": {"t_rel": t_rel, "r_rel": t_rel / 2, "segments": 10}}}
-    if out_of_family is not None:
-        res["by_world"] = {"out_of_family": {"vocal": {"t_rel": out_of_family}}}
-    return res
-
-
-def test_write_sweep_tabulates_the_mean_r_s_and_the_drift_of_each_run(tmp_path: Path) -> None:
-    """The data-scale study's table (paper Fig. 6): one row per fraction, r_s the mean over the
-    test sequences, and the drift; the variety study's adds its out-of-family column."""
-    from vocal_jax import DOF_NAMES
-
-    rs = {d: 0.1 * (k + 2) for k, d in enumerate(DOF_NAMES)}
-    rows = [(0.5, _sweep_result(rs, 12.0)), (1.0, _sweep_result({d: v + 0.05 for d, v in rs.items()}, 8.0))]
-    assert report.write_sweep(tmp_path / "a", rows) == tmp_path / "a" / "sweep.md"
-    table = json.loads((tmp_path / "a" / "sweep.json").read_text())
-    assert [r["fraction"] for r in table] == [0.5, 1.0] and [r["t_rel"] for r in table] == [12.0, 8.0]
-    assert table[1]["spearman"] == pytest.approx({d: v + 0.05 for d, v in rs.items()}, abs=1e-12)
-    assert table[0]["r_rel"] == 6.0 and "out_of_family_t_rel" not in table[0]
-    text = (tmp_path / "a" / "sweep.md").read_text()
-    assert text.startswith("# Data-scale study (paper Fig. 6)")
-    assert "| fraction | r_s x |" in text and "| 0.5 | 0.200 |" in text and "| 1 | 0.250 |" in text and "out-of-family" not in text
-    assert (tmp_path / "a" / "sweep.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    report.write_sweep(tmp_path / "b", [(1, _sweep_result(rs, 9.0, 11.0)), (3, _sweep_result(rs, 7.0, 6.5))], axis="variety")
-    table = json.loads((tmp_path / "b" / "sweep.json").read_text())
-    assert [(r["variety"], r["out_of_family_t_rel"]) for r in table] == [(1, 11.0), (3, 6.5)]
-    text = (tmp_path / "b" / "sweep.md").read_text()
-    assert text.startswith("# Variety study") and "| variety |" in text and "out-of-family t_rel % |" in text

@@ -8,7 +8,7 @@
     vocal-jax eval    RUN_DIR [--data ROOT] [--sequences …] [--out DIR] [--step best|latest|N]
     vocal-jax eval    --results DIR --gt-poses DIR [--sequences …] [--out DIR]
     vocal-jax predict RUN_DIR --out DIR (--data ROOT [--sequences 11 …] | --images DIR | --video FILE) [--step …]
-    vocal-jax sweep   [--config …] [--set …] (--fractions 0.2 0.4 … 1.0 | --variety 1 2 4) [--out DIR]
+    vocal-jax sweep   [--config …] [--set …] (--fractions 0.2 0.4 … 1.0 | --variety 1 2 4 | --seeds 0 1 2) [--clips ROOT [--clip-sequences NN …]] [--out DIR]
 
 Every subcommand has one handler (``set_defaults(handler=…)``); the config options and the
 load → override → resolve sequence are written once (:func:`load_experiment`). Wrong usage is
@@ -194,49 +194,27 @@ def _eval(args: argparse.Namespace) -> None:
     print(f"report: {out / 'report.md'}  figures: {out / 'figures'}  metrics: {out / 'metrics.json'}")
 
 
-def sweep_points(train_sequences: Sequence[str], *, fractions: Sequence[float] | None = None, variety: Sequence[int] | None = None) -> list[tuple[float, str, tuple[str, ...]]]:
-    """The runs of a sweep, one per value: ``(value, run folder name, its extra --set overrides)``.
-
-    Give one of:
-      fractions: the data-scale study: nested fractions of the training pairs (``fraction_<f>``).
-      variety: the variety study: counts k; run k trains on the first k of
-        ``train_sequences`` (the config's, each its own world), thinned to the pairs of the
-        smallest k, so that the runs differ in variety, not in quantity (``variety_<k>``).
-
-    Values are sorted and a repeated value is one run (two would share a run folder).
-
-    Raises:
-      ValueError: both or neither given, or a count outside 1 … the number of training sequences.
-    """
-    if (fractions is None) == (variety is None):
-        raise ValueError("give --fractions (the data-scale study) or --variety (the variety study), not both")
-    if fractions is not None:
-        return [(f, f"fraction_{f:g}", (f"data.train_fraction={f}",)) for f in sorted(set(fractions))]
-    names = list(train_sequences)
-    counts = sorted(set(variety))
-    if counts[0] < 1 or counts[-1] > len(names):
-        raise ValueError(f"--variety counts must be between 1 and the config's {len(names)} training sequences; got {counts}")
-    return [(k, f"variety_{k}", (f"data.train_sequences={','.join(names[:k])}", f"data.train_fraction={counts[0] / k}")) for k in counts]
-
-
 def _sweep(args: argparse.Namespace) -> None:
-    from vocal_jax import report
-    from vocal_jax.evaluate import evaluate_run
-    from vocal_jax.loop import train_and_evaluate
+    from vocal_jax.data import kitti
+    from vocal_jax.sweep import Clips, run_sweep, sweep_points
 
+    if args.clip_sequences and not args.clips:
+        args.parser.error("--clip-sequences goes with --clips")
     train_sequences = load_experiment(args.config, args.overrides).data.train_sequences
     try:
-        points = sweep_points(train_sequences, fractions=args.fractions, variety=args.variety)
+        points = sweep_points(train_sequences, fractions=args.fractions, variety=args.variety, seeds=args.seeds)
     except ValueError as e:
         args.parser.error(str(e))
-    rows = []
-    for value, folder, extra in points:
-        config = load_experiment(args.config, args.overrides, *extra)
-        run_dir = args.out / folder
-        train_and_evaluate(config, run_dir, progress=not args.no_progress)
-        rows.append((value, evaluate_run(run_dir, classical=False, progress=not args.no_progress)))
-    report.write_sweep(args.out, rows, axis="fraction" if args.fractions is not None else "variety")
-    print(f"sweep: {args.out / 'sweep.md'}  figure: {args.out / 'sweep.png'}")
+    clips = None
+    if args.clips:  # opened and checked before any training
+        names = tuple(args.clip_sequences or kitti.list_sequences(args.clips))
+        for name in names:
+            kitti.open_sequence(args.clips, name)
+        clips = Clips(args.clips, names)
+    runs = [(p, load_experiment(args.config, args.overrides, *p.overrides)) for p in points]
+    axis = "fraction" if args.fractions is not None else "variety" if args.variety is not None else "seed"
+    path = run_sweep(runs, args.out, axis=axis, clips=clips, progress=not args.no_progress)
+    print(f"sweep: {path}  figure: {args.out / 'sweep.png'}")
 
 
 def _predict(args: argparse.Namespace) -> None:
@@ -374,10 +352,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=max(2, (os.cpu_count() or 2) - 1),
                    help="flow worker processes (default: cores − 1, at least 2, so the flow of the next batch is computed while the model runs)")
 
-    p = command("sweep", _sweep, "the data-scale study (nested fractions of the training pairs) or the variety study (distinct worlds)", parents=[configured])
+    p = command("sweep", _sweep, "the data-scale study (nested fractions of the training pairs), the variety study (distinct worlds) or the seed study", parents=[configured])
     p.add_argument("--fractions", nargs="+", type=float, default=None, help="e.g. 0.2 0.4 0.6 0.8 1.0")
     p.add_argument("--variety", nargs="+", type=int, default=None, metavar="K",
                    help="counts k of distinct training worlds: run k trains on the first k training sequences (each its own world) at the pairs of the smallest k, e.g. 1 2 4")
+    p.add_argument("--seeds", nargs="+", type=int, default=None, metavar="S",
+                   help="seeds: run s trains the same data and config with seed=s (other initial weights and batch order), e.g. 0 1 2")
+    p.add_argument("--clips", type=Path, default=None, metavar="ROOT",
+                   help="also score every run on this KITTI-layout root's sequences (e.g. ../shared/data/kitti-real): their per-pair errors join the table")
+    p.add_argument("--clip-sequences", nargs="+", default=None, metavar="NN", help="the sequences of --clips (default: all of them)")
     p.add_argument("--out", type=Path, default=Path("runs/sweep"), help="sweep folder (default runs/sweep)")
     return parser
 

@@ -68,7 +68,8 @@ def jsonable(x: Any) -> Any:
     return x
 
 
-def _fmt(v: Any, digits: int = 2) -> str:
+def fmt(v: Any, digits: int = 2) -> str:
+    """A figure as a table cell: ``digits`` decimals, ``–`` for None and non-finite values."""
     return "–" if v is None or (isinstance(v, float) and not math.isfinite(v)) else f"{v:.{digits}f}"
 
 
@@ -77,7 +78,7 @@ def drift_table(rows: dict[str, dict[str, dict]], sequences: list[str]) -> str:
     head = "| Method | " + " | ".join(sequences) + " | all |\n|---|" + "---|" * (len(sequences) + 1) + "\n"
     body = ""
     for method, kitti in rows.items():
-        cells = [f"{_fmt(kitti[s]['t_rel'])} / {_fmt(kitti[s]['r_rel'])}" if s in kitti else "–" for s in [*sequences, "all"]]
+        cells = [f"{fmt(kitti[s]['t_rel'])} / {fmt(kitti[s]['r_rel'])}" if s in kitti else "–" for s in [*sequences, "all"]]
         body += f"| {METHOD_NAMES.get(method, method)} | " + " | ".join(cells) + " |\n"
     return head + body
 
@@ -102,7 +103,7 @@ def speed_table(rows: dict[str, dict[str, dict]]) -> str:
         for per in rows.values():
             fig = per.get(c, {"t_rel": None, "r_rel": None, "segments": 0})
             n = fig["segments"]
-            cells += [_fmt(fig["t_rel"]), _fmt(fig["r_rel"]), f"{n}{' †' if 0 < n < DEVKIT_MIN_SEGMENTS else ''}"]
+            cells += [fmt(fig["t_rel"]), fmt(fig["r_rel"]), f"{n}{' †' if 0 < n < DEVKIT_MIN_SEGMENTS else ''}"]
         body += f"| {3.6 * float(c):.1f} | {float(c):g} | " + " | ".join(cells) + " |\n"
     return head + body
 
@@ -117,8 +118,8 @@ def pair_table(rows: dict[str, dict[str, dict]], sequences: list[str]) -> str:
             if s not in pairs:
                 continue
             p = pairs[s]
-            body += (f"| {s} | {METHOD_NAMES.get(method, method)} | {p['pairs']} | {_fmt(p['forward_error_pct'], 1)} | "
-                     f"{_fmt(p['speed_ratio'], 3)} | {_fmt(p['path_ratio'], 3)} | {_fmt(p['rotation_deg'], 3)} | {_fmt(p['heading_deg'], 3)} |\n")
+            body += (f"| {s} | {METHOD_NAMES.get(method, method)} | {p['pairs']} | {fmt(p['forward_error_pct'], 1)} | "
+                     f"{fmt(p['speed_ratio'], 3)} | {fmt(p['path_ratio'], 3)} | {fmt(p['rotation_deg'], 3)} | {fmt(p['heading_deg'], 3)} |\n")
     return head + body
 
 
@@ -128,7 +129,7 @@ def ranking_tables(ranking: dict[str, dict[str, dict]]) -> str:
     for dofs in (DOF_NAMES[:3], DOF_NAMES[3:]):
         out += "| Sequence | " + " | ".join(f"{d} r_s | {d} r_k" for d in dofs) + " |\n|---|" + "---|---|" * len(dofs) + "\n"
         for name, per in ranking.items():
-            out += f"| {name} | " + " | ".join(f"{_fmt(per[d]['spearman'], 3)} | {_fmt(per[d]['kendall'], 3)}" for d in dofs) + " |\n"
+            out += f"| {name} | " + " | ".join(f"{fmt(per[d]['spearman'], 3)} | {fmt(per[d]['kendall'], 3)}" for d in dofs) + " |\n"
         out += "\n"
     return out
 
@@ -143,7 +144,7 @@ def world_table(by_world: dict[str, Any], method: str = "vocal") -> str:
     for m in by_world[groups[0]]:
         if m == "sequences":
             continue
-        text += f"| {METHOD_NAMES.get(m, m)} | " + " | ".join(f"{_fmt(by_world[g][m]['t_rel'])} / {_fmt(by_world[g][m]['r_rel'])}" for g in groups) + " |\n"
+        text += f"| {METHOD_NAMES.get(m, m)} | " + " | ".join(f"{fmt(by_world[g][m]['t_rel'])} / {fmt(by_world[g][m]['r_rel'])}" for g in groups) + " |\n"
     if len(groups) == 2 and by_world["in_family"][method]["t_rel"] and by_world["out_of_family"][method]["t_rel"] is not None:
         ratio = by_world["out_of_family"][method]["t_rel"] / by_world["in_family"][method]["t_rel"]
         text += f"\nOut-of-family t_rel is {ratio:.2f}× the in-family t_rel.\n"
@@ -172,8 +173,8 @@ def write(out: str | Path, results: dict[str, Any], *, notes: list[str], method:
         text += world_table(results["by_world"], method)
     text += "## Absolute trajectory error (m)\n\n| Sequence | ATE after SE(3) alignment |\n|---|---|\n"
     for s in sequences:
-        text += f"| {s} | {_fmt(results['ate'][s]['se3'], 3)} |\n"
-    text += "\nSim(3) (scale also fitted), on its own line, not the default: " + ", ".join(f"{s}: {_fmt(results['ate'][s]['sim3'], 3)}" for s in sequences) + "\n\n"
+        text += f"| {s} | {fmt(results['ate'][s]['se3'], 3)} |\n"
+    text += "\nSim(3) (scale also fitted), on its own line, not the default: " + ", ".join(f"{s}: {fmt(results['ate'][s]['sim3'], 3)}" for s in sequences) + "\n\n"
     if "ranking" in results:
         text += "## Feature ranking (Spearman r_s, Kendall r_k), paper Table 1 layout\n\n"
         text += "Between each DoF and the first principal component of its head's features, fitted on training pairs (sign: positive training correlation).\n\n"
@@ -186,43 +187,3 @@ def write(out: str | Path, results: dict[str, Any], *, notes: list[str], method:
     atomic.write_text(out / "report.md", text)
     return out / "report.md"
 
-
-SWEEP_AXES = {
-    "fraction": ("Data-scale study (paper Fig. 6)", "fraction of training pairs"),
-    "variety": ("Variety study: distinct training worlds, equal training pairs", "distinct training worlds (the first k drives)"),
-}
-
-
-def write_sweep(out: str | Path, rows: list[tuple[float, dict[str, Any]]], *, axis: str = "fraction") -> Path:
-    """A sweep: ``sweep.json``, ``sweep.md`` and ``sweep.png`` (paper Fig. 6 layout).
-
-    Args:
-      out: the sweep folder.
-      rows: (value on the axis, the run's eval metrics) per run.
-      axis: ``"fraction"`` (the data-scale study) or ``"variety"`` (the variety study: the
-        number of distinct training worlds); also the key of each row in ``sweep.json``.
-    """
-    from vocal_jax.plots import sweep as sweep_figure
-
-    out = Path(out)
-    title, label = SWEEP_AXES[axis]
-    table: list[dict[str, Any]] = []
-    for value, res in rows:
-        spearman = {d: float(np.nanmean([res["ranking"][s][d]["spearman"] for s in res["ranking"]])) for d in DOF_NAMES}
-        overall = res["kitti"]["all"]
-        row = {axis: value, "spearman": spearman, "t_rel": overall["t_rel"], "r_rel": overall["r_rel"]}
-        for group in ("in_family", "out_of_family"):
-            if group in res.get("by_world", {}):
-                row[f"{group}_t_rel"] = res["by_world"][group]["vocal"]["t_rel"]
-        table.append(row)
-    atomic.write_text(out / "sweep.json", json.dumps(jsonable(table), indent=2, allow_nan=False))
-    groups = [g for g in ("in_family", "out_of_family") if any(f"{g}_t_rel" in r for r in table)]
-    text = f"# {title}\n\nr_s: mean over the test sequences of the PC-1 Spearman correlation.\n\n"
-    text += f"| {axis} | " + " | ".join(f"r_s {d}" for d in DOF_NAMES) + " | t_rel % | r_rel deg/100 m |"
-    text += "".join(f" {g.replace('_', '-')} t_rel % |" for g in groups) + "\n|---|" + "---|" * (8 + len(groups)) + "\n"
-    for r in table:
-        text += f"| {r[axis]:g} | " + " | ".join(_fmt(r["spearman"][d], 3) for d in DOF_NAMES) + f" | {_fmt(r['t_rel'])} | {_fmt(r['r_rel'])} |"
-        text += "".join(f" {_fmt(r.get(f'{g}_t_rel'))} |" for g in groups) + "\n"
-    atomic.write_text(out / "sweep.md", text)
-    sweep_figure(table, out / "sweep.png", axis=axis, label=label)
-    return out / "sweep.md"
