@@ -17,12 +17,12 @@ Run::
 Expected on a 2-core CPU: the whole first run (rendering, flow, training, eval) in about ten
 minutes (9.5 measured); on the validation drive the mean |error| of z and of pitch at most a
 fifth of that of predicting the training mean (``runs/synthetic/metrics.jsonl``); over the four
-test drives t_rel about 21 % and r_rel about 5 deg/100 m (the classical baseline with the true
-scale: 3.4 % / 3.0), most of it made in the sharpest turns. The worlds' asphalt is as
-untrackable for Farneback as real asphalt, with lane markings on it, their skies are as flat as
-real KITTI's (renderer 6), and the drives take ramps, sharp curves at speed. On the two real
-clips of ``../shared/data/kitti-real`` the forward speed is then off by 20–26 % (highway
-on-ramp) and 7–14 % (residential street), three seeds (benchmarks/RESULTS.md, "Real clips").
+test drives t_rel 16–20 % and r_rel 7–9 deg/100 m over three seeds (19.9 % / 8.9 with seed 0),
+most of it made in the sharpest turns. The worlds' asphalt is as untrackable for Farneback as
+real asphalt, with lane markings on it, their skies are as flat as real KITTI's (renderer 6's look),
+and four manoeuvres in ten are ramps, sharp curves at speed. On the two real clips of
+``../shared/data/kitti-real`` the forward speed is then off by 12–15 % (highway on-ramp) and
+7–12 % (residential street), three seeds (benchmarks/RESULTS.md, "Real clips", "More ramps").
 Each measured run
 (stage times, drift, machine, commit) is in benchmarks/RESULTS.md, "First run";
 ``configs/synthetic_worlds.py`` trains on more.

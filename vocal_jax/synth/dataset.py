@@ -282,10 +282,12 @@ class Frames:
         return image, z, moving
 
 
-RENDERER_VERSION = 6
-"""Bumped whenever the renderer's pixels change (2: textures sampled per pixel by cv2.remap, so a
-window is exact; 3: one shutter render per 5 ms, was 2.5; 4: low-contrast ground, bright flat sky;
-5: road markings; 6: asphalt of fine grain, a sixth of the 1/f contrast of renderer 3)."""
+RENDERER_VERSION = 7
+"""Bumped whenever the frames that the same settings draw change, by the renderer's pixels or by
+the drives' motion (2: textures sampled per pixel by cv2.remap, so a window is exact; 3: one
+shutter render per 5 ms, was 2.5; 4: low-contrast ground, bright flat sky; 5: road markings;
+6: asphalt of fine grain, a sixth of the 1/f contrast of renderer 3; 7: the random drives take
+four ramps in ten manoeuvres, were two in eight)."""
 
 
 def world_record(family: str, drives: str, *, seed: int, sequence_seed: int, camera: CameraEffects, size: tuple[int, int], frames: int,
@@ -296,7 +298,8 @@ def world_record(family: str, drives: str, *, seed: int, sequence_seed: int, cam
     so a sequence on disk is reused only when every setting that drew it is the one asked for.
     ``size`` is the full frame's; a windowed sequence (:func:`synthesize`'s ``windows``) also
     records its ``window`` [left, top, width, height] (a full-frame one has no such key).
-    ``renderer`` is :data:`RENDERER_VERSION`: frames drawn by another renderer are drawn again.
+    ``renderer`` is :data:`RENDERER_VERSION`: frames drawn by another renderer, or along other
+    drives, are drawn again.
     """
     record = {"renderer": RENDERER_VERSION, "family": family, "drives": drives, "seed": seed, "sequence_seed": sequence_seed, "camera": dataclasses.asdict(camera), "size": list(size), "frames": frames}
     if window is not None:

@@ -71,14 +71,16 @@ STOPPED_SPEED = 0.05
 
 # A ramp is the one sharp turn taken fast: without it, every turn sharper than 2 deg a frame was
 # taken below 0.8 m/frame, and a model learns that turning means slow (benchmarks/RESULTS.md,
-# "Real clips": it read KITTI's on-ramp at half its speed).
-_DECK = ("cruise", "cruise", "curve", "left", "right", "ramp", "ramp", "stop")
+# "Real clips": it read KITTI's on-ramp at half its speed). Four in a deck of ten, not two in
+# eight: 4.5 % of the pairs are then such pairs, not 3.7 % (16 drives of 400 frames), and the
+# on-ramp is read 12–15 % off instead of 20–26 % ("More ramps").
+_DECK = ("cruise", "cruise", "curve", "left", "right", "ramp", "ramp", "ramp", "ramp", "stop")
 
 # Speed (m/s) at quantiles 0, 5, 10, 25, 50, 75, 90, 95, 100 % of 2,795 frame pairs of KITTI
 # odometry's training sequences 00, 02, 08 and 09 (six segments of ~117 frames spread over
 # each; ground-truth poses; never the test sequences 03–07, 10). None of those frames stands
 # still; |yaw rate| there: median 0.029 rad/s, 90 % 0.27, 95 % 0.42 (the random drives, with
-# their ramps: 0.053, 0.33, 0.38).
+# their ramps: 0.082, 0.33, 0.37).
 KITTI_QUANTILES = (0.0, 0.05, 0.1, 0.25, 0.5, 0.75, 0.9, 0.95, 1.0)
 KITTI_SPEED = (1.79, 4.21, 5.39, 7.37, 9.67, 11.2, 12.62, 13.79, 14.88)
 
