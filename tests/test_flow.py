@@ -164,13 +164,15 @@ def test_flow_region_holds_the_centre_window(height, width, crop, margin):
 
 @pytest.fixture(scope="module")
 def rendered_pair(tmp_path_factory):
-    """Two consecutive rendered street frames (400×200): real parallax, up to ~4 px of flow."""
+    """The first two of six rendered street frames (400×200): real parallax, up to ~4 px of flow.
+    (The world is built around the whole drive: six frames give it more in the centre window
+    than two, whose window moves 0.28 px on average.)"""
     from vocal_jax.data import kitti
     from vocal_jax.synth.dataset import synthesize
 
     root = tmp_path_factory.mktemp("rendered")
-    synthesize(root, ["00"], frames=2, seed=0, size=(400, 200), progress=False, worlds="street")
-    return tuple(kitti.read_image(p) for p in kitti.open_sequence(root, "00").images)
+    synthesize(root, ["00"], frames=6, seed=0, size=(400, 200), progress=False, worlds="street")
+    return tuple(kitti.read_image(p) for p in kitti.open_sequence(root, "00").images[:2])
 
 
 def test_margin_flow_is_the_full_frame_flow_in_the_window(rendered_pair):
