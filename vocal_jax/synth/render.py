@@ -28,6 +28,7 @@ pixel centres sit at integer coordinates (OpenCV's and KITTI's convention).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import cv2
@@ -257,10 +258,9 @@ def _depth_bands(poly: list[np.ndarray], zmin: float, zmax: float, unit: float, 
 
 def _bbox(uv: np.ndarray, width: int, height: int) -> tuple[int, int, int, int] | None:
     """Integer pixel box [u0, u1) × [v0, v1) of projected vertices, clipped to the image."""
-    u0 = max(int(np.floor(uv[:, 0].min())), 0)
-    u1 = min(int(np.ceil(uv[:, 0].max())) + 1, width)
-    v0 = max(int(np.floor(uv[:, 1].min())), 0)
-    v1 = min(int(np.ceil(uv[:, 1].max())) + 1, height)
+    (umin, vmin), (umax, vmax) = uv.min(axis=0).tolist(), uv.max(axis=0).tolist()
+    u0, u1 = max(math.floor(umin), 0), min(math.ceil(umax) + 1, width)
+    v0, v1 = max(math.floor(vmin), 0), min(math.ceil(vmax) + 1, height)
     if u1 <= u0 or v1 <= v0:
         return None
     return u0, u1, v0, v1
@@ -544,12 +544,11 @@ def _draw_polygons(
             inv_z = (cu * us[lu0:lu1])[None, :] + (cv * vs[lv0:lv1] + cw)[:, None]
             zbuf = inv_depth[lv0:lv1, lu0:lu1]
             test = _mask(uv, box, cut) & (inv_z > zbuf)
-            rows = np.flatnonzero(test.any(axis=1))
-            if rows.size == 0:
-                continue
             # Texture only the part of the box that is visible (occluded parts cost nothing).
-            cols = np.flatnonzero(test.any(axis=0))
-            r0, r1, c0, c1 = int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1
+            c0, r0, bw, bh = cv2.boundingRect(test.view(np.uint8))
+            if bw == 0:
+                continue
+            r1, c1 = r0 + bh, c0 + bw
             test, inv_z, zbuf = test[r0:r1, c0:c1], inv_z[r0:r1, c0:c1], zbuf[r0:r1, c0:c1]
             if shift is None:
                 shift = _texel_shift(mat, tex_from_img[i], k @ poly[0])
@@ -596,13 +595,22 @@ def _sample(mat: Material, n: int, tex_from_img: np.ndarray, shift: np.ndarray, 
       (bh, bw) uint8.
     """
     top = len(mat.levels) - 1
-
-    def warp(level: int) -> np.ndarray:
-        mx, my = _texel_maps(_level_homography(mat, level, tex_from_img, shift), us, vs)
-        return cv2.remap(mat.levels[level], mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
-
+    level = min(max(n, 0), top)
+    mx, my = _texel_maps(_level_homography(mat, level, tex_from_img, shift), us, vs)
+    near = cv2.remap(mat.levels[level], mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
     if n < 0 or n >= top:
-        return warp(min(max(n, 0), top))
+        return near
+    # Level n + 1's homography is level n's with its first two rows halved, exactly (its scale
+    # and texture size are halved, both powers of two), so its tables are these halved: the
+    # same floats :func:`_texel_maps` would give, at a fraction of the cost.
+    np.multiply(mx, np.float32(0.5), out=mx)
+    np.multiply(my, np.float32(0.5), out=my)
+    far = cv2.remap(mat.levels[n + 1], mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
     # Blend weight: the fractional level log2(z / unit) − n, z = 1 / inv_z.
-    t = np.clip(-np.log2(np.maximum(inv_z, np.float32(1e-12)) * np.float32(unit)) - np.float32(n), 0.0, 1.0)
-    return cv2.blendLinear(warp(n), warp(n + 1), 1.0 - t, t)
+    t = np.maximum(inv_z, np.float32(1e-12))
+    t *= np.float32(unit)
+    np.log2(t, out=t)
+    np.negative(t, out=t)
+    t -= np.float32(n)
+    np.clip(t, 0.0, 1.0, out=t)
+    return cv2.blendLinear(near, far, 1.0 - t, t)
