@@ -202,3 +202,19 @@ def test_a_window_must_lie_in_the_frame() -> None:
     for bad in [(-1, 0, 10, 10), (0, 0, 321, 10), (300, 100, 30, 10), (0, 0, 0, 5)]:
         with pytest.raises(ValueError, match="does not lie in the 320×120 frame"):
             render.render(world, np.eye(4), k, SIZE, window=bad)
+
+
+def test_the_next_mip_levels_tables_are_this_levels_halved_bit_for_bit() -> None:
+    """``_sample`` takes level n + 1's remap tables as level n's × 0.5 instead of computing them:
+    the homography's first two rows halve exactly (its scale and the texture size are powers of
+    two), so the shortcut must give the very floats :func:`render._texel_maps` computes."""
+    rng = np.random.default_rng(5)
+    mat = noise_material(1, n=256, texel=0.03)
+    us, vs = np.arange(400, 700, dtype=np.float64), np.arange(150, 370, dtype=np.float64)
+    for _ in range(20):
+        tex_from_img = rng.normal(size=(3, 3)) * [[0.01], [0.01], [0.001]] + [[0, 0, 3.0], [0, 0, -2.0], [0, 0, 1.0]]
+        shift = render._texel_shift(mat, tex_from_img, np.array([550.0, 250.0, 1.0]))
+        for n in range(len(mat.levels) - 1):
+            mx, my = render._texel_maps(render._level_homography(mat, n, tex_from_img, shift), us, vs)
+            nx, ny = render._texel_maps(render._level_homography(mat, n + 1, tex_from_img, shift), us, vs)
+            assert np.array_equal(mx * np.float32(0.5), nx) and np.array_equal(my * np.float32(0.5), ny)
