@@ -15,7 +15,7 @@ Run::
     vocal-jax eval runs/synthetic
 
 Expected on a 2-core CPU: the whole first run (rendering, flow, training, eval) in about ten
-minutes (11.1 measured; 9.5 to 19 on one CPU as its speed varies). On the validation drive the
+minutes (10.8 measured; 9.5 to 19 on one CPU as its speed varies). On the validation drive the
 mean |error| of pitch is about a tenth of that of predicting the training mean, and of z
 0.37–0.45 of it over three seeds, 0.076–0.092 m a frame (``runs/synthetic/metrics.jsonl``).
 Over the four test drives t_rel is 16–20 % and r_rel 7–9 deg/100 m over three seeds (19.9 % /
