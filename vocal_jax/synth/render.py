@@ -607,10 +607,5 @@ def _sample(mat: Material, n: int, tex_from_img: np.ndarray, shift: np.ndarray, 
     np.multiply(my, np.float32(0.5), out=my)
     far = cv2.remap(mat.levels[n + 1], mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
     # Blend weight: the fractional level log2(z / unit) − n, z = 1 / inv_z.
-    t = np.maximum(inv_z, np.float32(1e-12))
-    t *= np.float32(unit)
-    np.log2(t, out=t)
-    np.negative(t, out=t)
-    t -= np.float32(n)
-    np.clip(t, 0.0, 1.0, out=t)
+    t = np.clip(-np.log2(np.maximum(inv_z, np.float32(1e-12)) * np.float32(unit)) - np.float32(n), 0.0, 1.0)
     return cv2.blendLinear(near, far, 1.0 - t, t)
