@@ -56,6 +56,12 @@ def test_evaluate_run_writes_everything(trained_run: TrainedRun, tmp_path: Path)
         pair_errors.pair_summary(pair_errors.pair_errors(gt, np.stack(manual)))["speed_ratio"], rel=1e-9
     )
     assert saved["baselines"]["classical"]["pairs"]["02"]["path_ratio"] == pytest.approx(1.0, abs=1e-6)  # its scale is the ground truth's
+    # The same pairs by turn rate: the bins hold every pair once, each bin recomputed by hand.
+    turns = pair_errors.by_turn(pair_errors.pair_errors(gt, est))
+    assert list(saved["pairs_by_turn"]) == list(turns) and sum(b["pairs"] for b in turns.values()) == len(gt) - 1
+    for turn, by_hand_bin in turns.items():
+        assert saved["pairs_by_turn"][turn] == pytest.approx(by_hand_bin, rel=1e-6), turn
+    assert set(saved["baselines"]["classical"]["pairs_by_turn"]) == set(pair_errors.by_turn(pair_errors.pair_errors(gt, gt)))
     # The classical row (computed on the eval's workers) is classical_vo on the sequence's frames.
     seq = kitti.open_sequence(root, "02")
     direct, _ = baselines.classical_vo([kitti.read_image(p) for p in seq.images], seq.intrinsics, seq.poses)
@@ -63,6 +69,8 @@ def test_evaluate_run_writes_everything(trained_run: TrainedRun, tmp_path: Path)
     text = (out / "report.md").read_text()
     for needle in ("| VOCAL (this run) |", "| Classical VO (essential matrix, GT scale) |", "| Constant mean motion |", "x r_s", "pitch r_k", "Sim(3)", "ground truth", "## Per-pair errors", "| 02 | VOCAL (this run) | 119 |"):
         assert needle in text
+    first_bin, counts = next(iter(turns)), turns[next(iter(turns))]
+    assert "## Per-pair errors by turn rate" in text and f"| {first_bin} | VOCAL (this run) | {counts['pairs']} |" in text
     for name in ("trajectory_02", "latent_02", "predictions_02", "drift_vs_length", "drift_vs_speed"):
         assert _png_ok(out / "figures" / f"{name}.png"), name
     assert res["kitti"]["all"]["segments"] == saved["kitti"]["all"]["segments"]
@@ -120,6 +128,8 @@ def test_score_a_results_folder(tmp_path, capsys):
     assert saved["kitti"]["09"]["t_rel"] == pytest.approx(expected["t_rel"], rel=1e-9)
     assert saved["kitti"]["09"]["t_rel"] == pytest.approx(5.0, abs=0.3)
     assert saved["pairs"]["09"]["speed_ratio"] == pytest.approx(1.05, abs=1e-3) and saved["pairs"]["all"]["pairs"] == 300
+    # It turns at most 0.01 rad (0.57°) a pair: the two lower turn-rate bins, every pair once.
+    assert list(saved["pairs_by_turn"]) == ["0–0.5°", "0.5–1.5°"] and sum(b["pairs"] for b in saved["pairs_by_turn"].values()) == 300
     assert "ranking" not in saved
     assert _png_ok(results / "eval" / "figures" / "trajectory_09.png")
     # A pose-count mismatch names both files.

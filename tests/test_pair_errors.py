@@ -58,6 +58,26 @@ def test_standing_pairs_have_no_speed_error_and_sequences_pool_pair_by_pair() ->
     assert pooled["forward_error_pct"] == pytest.approx(pair_errors.pair_summary(pair_errors.PairErrors.concatenate([a, b]))["forward_error_pct"])
 
 
+def test_pairs_are_binned_by_how_fast_the_car_truly_turns() -> None:
+    """Turns of 0.2°, 0.5° (an edge: the upper bin), 1.0°, 2.0° and 3.0° a pair; the estimate
+    turns 0.1° too far and drives 10 % too fast in every pair but the 3° one, which it reads 20 % slow."""
+    turns = [0.2, 0.5, 1.0, 2.0, 3.0]
+    gt = _trajectory([[0, 0, 1.0, 0, math.radians(a), 0] for a in turns])
+    est = _trajectory([[0, 0, 1.1 if a < 3 else 0.8, 0, math.radians(a + 0.1), 0] for a in turns])
+    e = pair_errors.pair_errors(gt, est)
+    np.testing.assert_allclose(e.turn_deg, turns, atol=1e-9)
+    bins = pair_errors.by_turn(e)
+    assert list(bins) == ["0–0.5°", "0.5–1.5°", "≥1.5°"]
+    assert [b["pairs"] for b in bins.values()] == [1, 2, 2]
+    assert bins["0–0.5°"]["speed_ratio"] == pytest.approx(1.1) and bins["0.5–1.5°"]["forward_error_pct"] == pytest.approx(10.0)
+    assert bins["≥1.5°"]["speed_ratio"] == pytest.approx(0.95) and bins["≥1.5°"]["forward_error_pct"] == pytest.approx(15.0)
+    assert all(b["heading_deg"] == pytest.approx(0.1) for b in bins.values())
+    # Each bin is pair_summary of its pairs; empty bins are left out; several sequences pool.
+    assert bins["≥1.5°"] == pair_errors.pair_summary(e.select(e.turn_deg >= 1.5))
+    assert list(pair_errors.by_turn(e, edges=(0.5, 1.5, 10.0))) == ["0–0.5°", "0.5–1.5°", "1.5–10°"]
+    assert sum(b["pairs"] for b in pair_errors.by_turn([e, e]).values()) == 10
+
+
 def test_bad_input_is_refused_in_words() -> None:
     gt = _trajectory([[0, 0, 1.0, 0, 0, 0]] * 3)
     with pytest.raises(ValueError, match="must match frame for frame"):

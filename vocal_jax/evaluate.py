@@ -121,9 +121,11 @@ def _evaluate_sequences(
         _figures(out / "figures", name, seq.poses, estimates, trajectory)
     results["kitti"]["all"] = metrics.drift_summary(segments["vocal"])
     results["pairs"]["all"] = pair_errors.pair_summary(pairs["vocal"])
+    results["pairs_by_turn"] = pair_errors.by_turn(pairs["vocal"])
     for method in methods:
         methods[method]["kitti"]["all"] = metrics.drift_summary(segments[method])
         methods[method]["pairs"]["all"] = pair_errors.pair_summary(pairs[method])
+        methods[method]["pairs_by_turn"] = pair_errors.by_turn(pairs[method])
     results["baselines"] = methods
     by_world = world_groups(c, own_root, root, names, segments)
     if by_world is not None:
@@ -207,6 +209,7 @@ def score_results(results_dir: str | Path, gt_dir: str | Path, *, sequences: lis
         plots.trajectory(gt, {"estimate": est}, out / "figures" / f"trajectory_{name}.png", title=f"sequence {name}")
     results["kitti"]["all"] = metrics.drift_summary(segments)
     results["pairs"]["all"] = pair_errors.pair_summary(pairs)
+    results["pairs_by_turn"] = pair_errors.by_turn(pairs)
     plots.drift_vs_length({"estimate": results["kitti"]["all"]}, out / "figures" / "drift_vs_length.png")
     plots.drift_vs_speed({"estimate": results["kitti"]["all"]}, out / "figures" / "drift_vs_speed.png")
     report.write(out, results, notes=[f"Results: {results_dir}; ground truth: {gt_dir}."], method="estimate")

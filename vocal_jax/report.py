@@ -123,6 +123,20 @@ def pair_table(rows: dict[str, dict[str, dict]], sequences: list[str]) -> str:
     return head + body
 
 
+def turn_table(rows: dict[str, dict[str, dict]]) -> str:
+    """Markdown: per method, the :func:`vocal_jax.pair_errors.by_turn` bins of all sequences' pairs."""
+    head = ("| Turn rate (true heading change a pair) | Method | pairs | forward-speed error % | speed ratio | rotation deg | heading deg |\n"
+            "|---|---|---|---|---|---|---|\n")
+    body = ""
+    for turn in dict.fromkeys(t for bins in rows.values() for t in bins):
+        for method, bins in rows.items():
+            if turn in bins:
+                p = bins[turn]
+                body += (f"| {turn} | {METHOD_NAMES.get(method, method)} | {p['pairs']} | {fmt(p['forward_error_pct'], 1)} | "
+                         f"{fmt(p['speed_ratio'], 3)} | {fmt(p['rotation_deg'], 3)} | {fmt(p['heading_deg'], 3)} |\n")
+    return head + body
+
+
 def ranking_tables(ranking: dict[str, dict[str, dict]]) -> str:
     """Markdown: paper Table 1, two halves (x, y, z; roll, pitch, yaw), r_s and r_k per DoF."""
     out = ""
@@ -169,6 +183,10 @@ def write(out: str | Path, results: dict[str, Any], *, notes: list[str], method:
     if "pairs" in results:
         prows = {method: results["pairs"], **{m: r["pairs"] for m, r in results.get("baselines", {}).items() if "pairs" in r}}
         text += "## Per-pair errors (any clip length)\n\n" + pair_table(prows, sequences) + "\n"
+    if "pairs_by_turn" in results:
+        trows = {method: results["pairs_by_turn"], **{m: r["pairs_by_turn"] for m, r in results.get("baselines", {}).items() if "pairs_by_turn" in r}}
+        text += ("## Per-pair errors by turn rate (all sequences)\n\n"
+                 "Compare clips at the same turn rate: a model's heading error grows with how fast the car turns.\n\n" + turn_table(trows) + "\n")
     if "by_world" in results:
         text += world_table(results["by_world"], method)
     text += "## Absolute trajectory error (m)\n\n| Sequence | ATE after SE(3) alignment |\n|---|---|\n"
