@@ -165,6 +165,11 @@ def session_trained_run(tmp_path_factory: pytest.TempPathFactory) -> TrainedRun:
     cfg = config_lib.load_config("synthetic:runlocal")
     config_lib.apply_overrides(cfg, list(sets))
     train_and_evaluate(cfg, base / "run", progress=False)
+    # eval keeps each sequence's classical baseline in the flow cache (vocal_jax.baselines):
+    # kept once here, so that the tests' evals only read the shared cache.
+    from vocal_jax.evaluate import evaluate_run
+
+    evaluate_run(base / "run", out=base / "first-eval", progress=False)
     return TrainedRun(root=root, cache=cache, run=base / "run", sets=sets)
 
 

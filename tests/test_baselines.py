@@ -79,6 +79,26 @@ def test_classical_vo_turns_the_right_way_at_the_ground_truth_scale(drive: kitti
     assert np.all(est[:, 2] > 0.9 * np.linalg.norm(est[:, :3], axis=1))
 
 
+def test_the_kept_classical_result_is_read_back_only_for_the_same_frames_and_settings(drive: kitti.KittiSequence, tmp_path, monkeypatch) -> None:
+    images = drive.images[:4]
+    poses, info = baselines.classical_vo_files([str(p) for p in images], drive.intrinsics, drive.poses[:4])
+    key = baselines.classical_key(images, drive.intrinsics, drive.poses[:4])
+    path = baselines.save_classical(tmp_path / "04" / baselines.CLASSICAL_FILE, key, poses, info)
+    back, back_info = baselines.load_classical(path, key)
+    np.testing.assert_array_equal(back, poses)
+    assert back_info == info == {"pairs": 3, "failed_pairs": 0}
+    # Another key (other frames, ground truth, camera or settings) is not this result.
+    assert baselines.classical_key(drive.images[1:5], drive.intrinsics, drive.poses[1:5]) != key
+    assert baselines.classical_key(images, drive.intrinsics, drive.poses[:4] * [1, 1, 1, 1.01]) != key
+    assert baselines.classical_key(images, drive.intrinsics * 1.01, drive.poses[:4]) != key
+    monkeypatch.setattr(baselines, "MAX_CORNERS", baselines.MAX_CORNERS // 2)
+    assert baselines.classical_key(images, drive.intrinsics, drive.poses[:4]) != key
+    assert baselines.load_classical(path, "0" * 16) is None
+    assert baselines.load_classical(tmp_path / "nowhere.npz", key) is None
+    path.write_bytes(path.read_bytes()[:50])  # truncated
+    assert baselines.load_classical(path, key) is None
+
+
 def test_pair_motion_without_texture_fails_cleanly() -> None:
     flat = np.full((120, 200), 128, np.uint8)
     est = baselines.pair_motion(flat, flat, np.array([[100.0, 0, 100], [0, 100, 60], [0, 0, 1]]))

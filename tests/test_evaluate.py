@@ -4,6 +4,7 @@ results-folder mode, and one end-to-end sweep."""
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -81,6 +82,24 @@ def test_evaluate_run_writes_everything(trained_run: TrainedRun, tmp_path: Path)
     assert by_world["out_of_family"]["vocal"]["t_rel"] == pytest.approx(saved["kitti"]["02"]["t_rel"], rel=1e-9)
     assert by_world["out_of_family"]["classical"]["t_rel"] == pytest.approx(saved["baselines"]["classical"]["kitti"]["02"]["t_rel"], rel=1e-9)
     assert "## Drift by world family" in text and "Trained on street. 02: parking." in text
+
+
+def test_a_second_eval_reads_the_classical_baseline_it_kept(trained_run: TrainedRun, tmp_path: Path) -> None:
+    """The classical baseline depends only on the frames: the second eval of the same sequence
+    reads it from the flow cache's folder (written once, by the first), and it is the baseline
+    computed from the frames here. (What invalidates it: tests/test_baselines.py.)"""
+    cache = tmp_path / "cache"
+    shutil.copytree(trained_run.cache, cache)
+    cached = cache / "02" / baselines.CLASSICAL_FILE
+    cached.unlink()  # the shared run's own eval kept one
+    first = evaluate_run(trained_run.run, cache_dir=cache, out=tmp_path / "first", progress=False)
+    stamp = cached.stat().st_mtime_ns
+    second = evaluate_run(trained_run.run, cache_dir=cache, out=tmp_path / "second", progress=False)
+    assert cached.stat().st_mtime_ns == stamp  # read, not written again
+    assert second["baselines"]["classical"]["kitti"] == first["baselines"]["classical"]["kitti"]
+    seq = kitti.open_sequence(trained_run.root, "02")
+    direct, _ = baselines.classical_vo([kitti.read_image(p) for p in seq.images], seq.intrinsics, seq.poses)
+    assert second["baselines"]["classical"]["kitti"]["02"]["t_rel"] == pytest.approx(metrics.kitti_drift(seq.poses, direct)["t_rel"], rel=1e-9)
 
 
 def test_eval_cli_with_a_chosen_step(trained_run: TrainedRun, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

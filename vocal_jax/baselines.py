@@ -9,17 +9,27 @@ pair's translation length is taken from the ground truth, as is usual for such b
 
 Constant mean motion predicts the training split's mean of every DoF for every pair: the
 bar a learned model must clear.
+
+The classical baseline of a sequence depends on its frames, calibration and ground truth only,
+not on the model, so ``eval`` keeps it beside the sequence's flow cache (:func:`save_classical`)
+and reads it back on the next evaluation of the same frames (:func:`load_classical`): it is two
+thirds of eval's CPU time.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import json
+import os
+import zipfile
 from collections.abc import Sequence
+from pathlib import Path
 
 import cv2
 import numpy as np
 
-from vocal_jax import geometry
+from vocal_jax import atomic, geometry
 from vocal_jax.data import kitti
 
 # Shi–Tomasi and LK settings sized for KITTI-like 1241×376 frames.
@@ -117,6 +127,44 @@ def classical_vo_files(images: Sequence[str], intrinsics: np.ndarray, gt_poses: 
     """:func:`classical_vo` on image files, read one at a time: a worker's call (paths pickle
     cheaply, frames do not)."""
     return classical_vo((kitti.read_image(p) for p in images), intrinsics, gt_poses)
+
+
+CLASSICAL_FILE = "classical.npz"
+"""The classical baseline's result in a sequence's flow-cache folder."""
+
+
+def classical_key(images: Sequence[str | os.PathLike], intrinsics: np.ndarray, gt_poses: np.ndarray) -> str:
+    """What the classical baseline of a sequence depends on, hashed: every setting above, the
+    OpenCV version, each frame's size and mtime (as the flow cache's key), the camera matrix and
+    the ground truth (which gives each pair's translation length)."""
+    record = {
+        "opencv": cv2.__version__,
+        "corners": [MAX_CORNERS, CORNER_QUALITY, CORNER_DISTANCE],
+        "lk": [list(LK_WINDOW), LK_LEVELS, FORWARD_BACKWARD_PX, MIN_TRACKS],
+        "essential": [int(ESSENTIAL_METHOD), RANSAC_PROB, RANSAC_THRESHOLD_PX],
+        "images": [[st.st_size, st.st_mtime_ns] for st in (os.stat(p) for p in images)],
+        "intrinsics": np.asarray(intrinsics, np.float64).tolist(),
+        "poses": hashlib.sha256(np.ascontiguousarray(gt_poses, np.float64).tobytes()).hexdigest(),
+    }
+    return hashlib.sha256(json.dumps(record, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def save_classical(path: str | os.PathLike, key: str, poses: np.ndarray, info: dict) -> Path:
+    """Write one sequence's :func:`classical_vo` result under ``key`` (atomically)."""
+    with atomic.replacing(path, ".npz") as tmp:
+        np.savez(tmp, key=np.array(key), poses=np.asarray(poses, np.float64), info=np.array(json.dumps(info)))
+    return Path(path)
+
+
+def load_classical(path: str | os.PathLike, key: str) -> tuple[np.ndarray, dict] | None:
+    """The result :func:`save_classical` wrote under ``key``; None if absent, damaged or of another key."""
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            if str(f["key"]) != key:
+                return None
+            return np.array(f["poses"]), json.loads(str(f["info"]))
+    except (OSError, KeyError, ValueError, zipfile.BadZipFile):
+        return None
 
 
 def constant_motion(mean_6dof: np.ndarray, pairs: int) -> np.ndarray:

@@ -17,6 +17,7 @@ Both write ``OUT/metrics.json``, ``OUT/report.md`` and ``OUT/figures/*.png``
 
 from __future__ import annotations
 
+import sys
 from collections.abc import Iterator
 from functools import partial
 from pathlib import Path
@@ -78,12 +79,34 @@ def evaluate_run(
     opened = {name: kitti.open_sequence(root, name) for name in names}  # checked before any work
     with WorkerPool(c.data.prepare_workers) as pool:
         cache.prepare(root, cache_path, names, window=run.window, workers=pool, progress=progress, camera=run.meta.camera)
-        # The classical baseline (two thirds of eval's CPU time) runs on the workers, one OpenCV
-        # thread per sequence, while the model predicts here, instead of after it.
-        vo = pool.started(partial(baselines.classical_vo_files, [str(p) for p in opened[n].images], opened[n].intrinsics, opened[n].poses)
-                          for n in names) if classical else None
+        vo = _classical(pool, opened, cache_path) if classical else None
         results = _evaluate_sequences(run, run_dir, root, own_root, cache_path, opened, vo, step=step, out=out, progress=progress)
     return results
+
+
+def _classical(pool: WorkerPool, opened: dict[str, kitti.KittiSequence], cache_path: Path) -> Iterator[tuple[np.ndarray, dict]]:
+    """The classical baseline of each sequence in turn: read from its flow-cache folder where it
+    was computed from the same frames, else computed (and kept there)."""
+    keys = {n: baselines.classical_key(seq.images, seq.intrinsics, seq.poses) for n, seq in opened.items()}
+    kept = {n: baselines.load_classical(cache_path / n / baselines.CLASSICAL_FILE, keys[n]) for n in opened}
+    # The rest (two thirds of eval's CPU time) runs on the workers, one OpenCV thread per
+    # sequence, while the model predicts here, instead of after it.
+    todo = [n for n in opened if kept[n] is None]
+    computed = pool.started(partial(baselines.classical_vo_files, [str(p) for p in opened[n].images], opened[n].intrinsics, opened[n].poses)
+                            for n in todo)  # started now, not when the first result is asked for
+
+    def in_order() -> Iterator[tuple[np.ndarray, dict]]:
+        for n in opened:
+            if kept[n] is None:
+                poses, info = next(computed)
+                try:
+                    baselines.save_classical(cache_path / n / baselines.CLASSICAL_FILE, keys[n], poses, info)
+                except OSError as e:  # a read-only cache: the next eval computes it again, nothing is lost
+                    print(f"note: the classical baseline of {n} is not kept ({e})", file=sys.stderr)
+                kept[n] = (poses, info)
+            yield kept[n]
+
+    return in_order()
 
 
 def _evaluate_sequences(

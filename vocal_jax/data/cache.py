@@ -8,6 +8,8 @@ Layout, one folder per sequence::
     CACHE/NN/flows.npy       (n−1, S, S, 2) float16, memory-mapped on load
     CACHE/NN/labels.npy      (n−1, 6) float64, in the order of docs/conventions.md §2: x, y, z, roll, pitch, yaw
     CACHE/NN/.work-<key>/    chunk files while a preparation is running
+    CACHE/NN/classical.npz   the classical baseline's trajectory, kept by ``eval`` under a key
+                             of its own (vocal_jax.baselines.classical_key)
 
 Every file is written to a temporary name and renamed, so a run killed at any moment (even by
 SIGKILL) leaves nothing that reads as valid; the next run keeps the finished chunks of the same
