@@ -6,7 +6,8 @@ Two modes:
   from the flow cache (the run's own, or for a foreign ``--data`` root, ``OUT/flow_cache`` or
   ``--cache``: never inside the data root); the prediction is :mod:`vocal_jax.predict`'s
   (``OUT/poses/NN.txt``, ``.tum``, ``_motion.csv``); then the trajectories are scored with the
-  devkit's drift, per-pair errors (any clip length), ATE and RPE, beside two baselines, and the
+  devkit's drift, per-pair errors (any clip length, and by turn rate), ATE and RPE, beside two
+  baselines (the classical one read back from the flow cache where it was kept), and the
   features are ranked against the ground truth (paper Table 1) along the principal directions
   the checkpoint stores (fitted on training pairs).
 - ``score_results(RESULTS, GT)``: score any KITTI-format results folder against ground truth.
