@@ -308,7 +308,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     p.add_argument("--warmup", type=int, default=1, help="untimed steps per round (round 1: one more)")
     p.add_argument("--peak", action="store_true", help="measure the matmul rate at --dtype and report MFU")
     p.add_argument("--lowering", choices=("xla", "cpu"), default=None, help="model lowering (default: the backend's)")
-    p.add_argument("--head-strategy", choices=("vmap", "unroll"), default=None, help="how the heads run (default: the backend's)")
+    p.add_argument("--head-strategy", choices=("vmap", "unroll", "fused_stem"), default=None, help="how the heads run (default: the backend's)")
     p.add_argument("--xla-option", action="append", default=[], metavar="KEY=VALUE", help="XLA compile option for the JAX step")
     p.add_argument("--profile", type=int, default=0, metavar="N", help="print the N costliest XLA ops of a JAX step")
     return harness.main(p, run, report, argv)

@@ -1,4 +1,4 @@
-"""The stacked six-head model (vocal_jax.models): parameter count, independent heads, vmap = unroll, batch-norm momentum."""
+"""The stacked six-head model (vocal_jax.models): parameter count, independent heads, vmap = unroll = fused stem, batch-norm momentum."""
 
 from __future__ import annotations
 
@@ -47,11 +47,13 @@ def test_heads_are_independent_and_vmapped():
         np.testing.assert_allclose(f[h], fh, rtol=1e-5, atol=1e-6)
         np.testing.assert_allclose(p[h], ph, rtol=1e-5, atol=1e-6)
     assert not np.allclose(p[0], p[1])
-    # The two ways of running the stacked heads agree, in training mode too.
+    # The three ways of running the stacked heads agree, in training mode too (statistics included).
     a = models.apply_heads(TINY, variables, x, train=True, strategy="vmap")
-    b = models.apply_heads(TINY, variables, x, train=True, strategy="unroll")
-    for u, w in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
-        np.testing.assert_allclose(u, w, rtol=1e-4, atol=1e-4)
+    for strategy in ("unroll", "fused_stem"):
+        b = models.apply_heads(TINY, variables, x, train=True, strategy=strategy)
+        assert jax.tree_util.tree_structure(a) == jax.tree_util.tree_structure(b)
+        for u, w in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
+            np.testing.assert_allclose(u, w, rtol=1e-4, atol=1e-4)
 
 
 

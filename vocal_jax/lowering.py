@@ -21,11 +21,16 @@ and vmaps the six heads (grouped convolutions, which XLA's GPU backend runs well
     track indices in four int32 iotas, ~5× slower than :func:`max_pool`'s;
 (d) vmapped (grouped) convolutions: a vmapped fwd+bwd of six width-16 heads took 8.1 s
     against 0.12 s for one head (``lax.map`` 15 s); the six applications unrolled in one graph,
-    over the same stacked parameters, took 1.05 s.
+    over the same stacked parameters, took 1.05 s;
+(e) narrow convolutions: each head's 7×7 stem has 2 input channels and ``width`` outputs
+    (8 in the default), which XLA:CPU runs at ~16 GFLOP/s; the six stems read the same flow,
+    so one stem six times as wide computes the same channels in one convolution (six stems'
+    forward and weight gradient at the default size: 58 ms against 20).
 
 (a) and (b) become a product of the patch matrix and the kernel (:func:`patches_conv`), (c)
-compares strided taps with the output (:func:`max_pool`), (d) unrolls the heads; and the
-convolutions run on XLA:CPU's own Eigen kernels rather than YNNPACK (:data:`CPU_YNN_FUSIONS`).
+compares strided taps with the output (:func:`max_pool`), (d) unrolls the heads and (e) fuses
+their stems (``"fused_stem"``); and the convolutions run on XLA:CPU's own Eigen kernels rather
+than YNNPACK (:data:`CPU_YNN_FUSIONS`).
 """
 
 from __future__ import annotations
@@ -41,7 +46,7 @@ import jax.numpy as jnp
 from jax import lax
 
 LoweringName = Literal["xla", "cpu"]
-HeadStrategy = Literal["vmap", "unroll"]
+HeadStrategy = Literal["vmap", "unroll", "fused_stem"]
 ModuleDef = Callable[..., nn.Module]
 Pool = Callable[[jax.Array, tuple[int, int], tuple[int, int]], jax.Array]
 
@@ -218,7 +223,7 @@ CPU = Kernels(
     "cpu",
     conv=partial(nn.Conv, conv_general_dilated=cpu_conv_general_dilated),
     pool=max_pool,
-    strategy="unroll",
+    strategy="fused_stem",
     compiler_options={"xla_cpu_experimental_ynn_fusion_type": CPU_YNN_FUSIONS},
     init_compiler_options={"xla_backend_optimization_level": "0"},
 )

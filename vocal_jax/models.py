@@ -4,7 +4,8 @@ One head (docs/conventions.md §4) maps 2-channel flow (B, S, S, 2) to a non-neg
 (B, 8·width) (512 at the paper's width 64: it follows a ReLU and the global average pool) and
 one DoF prediction (B,). The six heads are ONE model: every parameter and batch-norm
 statistic carries a leading axis of 6, and :func:`apply_heads` runs them either as one
-``jax.vmap`` over that axis or as six applications unrolled in one graph.
+``jax.vmap`` over that axis or as six applications unrolled in one graph (their stems, which
+read the same flow, optionally as one stem six times as wide).
 
 The convolution and the max-pool are injected (``conv``, ``pool``), as flax's examples inject
 ``conv``: the defaults are XLA's own; :mod:`vocal_jax.lowering` supplies the backend's
@@ -17,7 +18,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from functools import partial
-from typing import Any
+from typing import Any, Literal
 
 import flax.linen as nn
 import jax
@@ -29,6 +30,12 @@ from vocal_jax.lowering import HeadStrategy, ModuleDef, Pool, xla_max_pool
 NUM_HEADS = len(DOF_NAMES)
 BN_EPSILON = 1e-5
 Variables = dict[str, Any]
+Part = Literal["all", "stem", "body"]
+"""How much of a head one call runs: all of it, the stem alone (7×7 convolution, batch norm,
+ReLU, max-pool), or the rest from the stem's output (:func:`apply_heads`' ``"fused_stem"``)."""
+STEM_CONV, STEM_NORM = "conv_init", "bn_init"
+STEM_LAYERS = (STEM_CONV, STEM_NORM)
+"""The stem's layers (in :class:`ResNet`): its 7×7 convolution and its batch norm."""
 
 
 class BasicBlock(nn.Module):
@@ -73,11 +80,16 @@ class ResNet(nn.Module):
     pool: Pool
 
     @nn.compact
-    def __call__(self, x: jax.Array) -> jax.Array:
+    def __call__(self, x: jax.Array, *, part: Part = "all") -> jax.Array:
+        """(B, S, S, 2) flow → (B, width · 2^(stages − 1)) features; ``part="stem"``: → the
+        stem's (B, ⌈S/4⌉, ⌈S/4⌉, width), which ``part="body"`` takes in their place."""
         conv = partial(self.conv, use_bias=False, dtype=self.dtype, padding="SAME")
-        x = conv(self.width, (7, 7), (2, 2), padding=[(3, 3), (3, 3)], name="conv_init")(x.astype(self.dtype))
-        x = nn.relu(self.norm(name="bn_init")(x))
-        x = self.pool(x, (3, 3), (2, 2))
+        if part != "body":
+            x = conv(self.width, (7, 7), (2, 2), padding=[(3, 3), (3, 3)], name=STEM_CONV)(x.astype(self.dtype))
+            x = nn.relu(self.norm(name=STEM_NORM)(x))
+            x = self.pool(x, (3, 3), (2, 2))
+            if part == "stem":
+                return x
         for i, blocks in enumerate(self.stage_sizes):
             for j in range(blocks):
                 strides = (2, 2) if i > 0 and j == 0 else (1, 1)
@@ -134,7 +146,9 @@ class VocalHead(nn.Module):
     pool: Pool = xla_max_pool
 
     @nn.compact
-    def __call__(self, x: jax.Array, *, train: bool) -> tuple[jax.Array, jax.Array]:
+    def __call__(self, x: jax.Array, *, train: bool, part: Part = "all") -> Any:
+        """``(features, prediction)``; with ``part="stem"`` the encoder's stem output alone, and
+        with ``part="body"`` ``x`` is that output (:data:`Part`)."""
         norm = partial(
             nn.BatchNorm,
             use_running_average=not train,
@@ -143,7 +157,10 @@ class VocalHead(nn.Module):
             dtype=self.dtype,
             axis_name=self.bn_axis_name if train else None,
         )
-        f = ResNet(self.stage_sizes, self.width, self.dtype, conv=self.conv, norm=norm, pool=self.pool, name="encoder")(x)
+        encoder = ResNet(self.stage_sizes, self.width, self.dtype, conv=self.conv, norm=norm, pool=self.pool, name="encoder")
+        if part == "stem":
+            return encoder(x, part="stem")
+        f = encoder(x, part=part)
         pred = Decoder(self.decoder, self.dtype, name="decoder")(f)
         return f.astype(jnp.float32), pred.astype(jnp.float32)
 
@@ -168,30 +185,54 @@ def apply_heads(
       variables: stacked ``{"params", "batch_stats"}`` with leading axis H.
       x: (B, S, S, 2) flow.
       train: batch statistics from the batch (and updated) vs running averages.
-      strategy: ``"vmap"`` (one batched program over the head axis) or ``"unroll"`` (H
-        applications in the same traced graph); both give the same numbers, the backend's
+      strategy: ``"vmap"`` (one batched program over the head axis), ``"unroll"`` (H
+        applications in the same traced graph) or ``"fused_stem"`` (``"unroll"``, but the H
+        stems, which all read ``x``, run as one stem H× as wide: one convolution with H× the
+        output channels instead of H narrow ones). All give the same numbers; the backend's
         choice is :attr:`vocal_jax.lowering.Kernels.strategy`.
 
     Returns:
       ``(features (H, B, D), predictions (H, B), new_batch_stats or None)``.
     """
 
-    def one(v: Variables) -> tuple[jax.Array, jax.Array, Any]:
+    def one(m: VocalHead, v: Variables, inputs: jax.Array, part: Part = "all") -> tuple[Any, Any]:
         if train:
-            (f, p), updates = model.apply(v, x, train=True, mutable=["batch_stats"])
-            return f, p, updates["batch_stats"]
-        f, p = model.apply(v, x, train=False)
-        return f, p, None
+            out, updates = m.apply(v, inputs, train=True, part=part, mutable=["batch_stats"])
+            return out, updates["batch_stats"]
+        return m.apply(v, inputs, train=False, part=part), None
 
     if strategy == "vmap":
-        return jax.vmap(one)(variables)
-    if strategy != "unroll":
-        raise ValueError(f"strategy must be 'vmap' or 'unroll'; got {strategy!r}")
+        (f, p), stats = jax.vmap(lambda v: one(model, v, x))(variables)
+        return f, p, stats
+    if strategy not in ("unroll", "fused_stem"):
+        raise ValueError(f"strategy must be 'vmap', 'unroll' or 'fused_stem'; got {strategy!r}")
     heads = jax.tree_util.tree_leaves(variables)[0].shape[0]
-    outs = [one(jax.tree.map(lambda a, h=h: a[h], variables)) for h in range(heads)]
+    take: Callable[[int], Variables] = lambda h: jax.tree.map(lambda a: a[h], variables)
     stack: Callable[..., Any] = lambda *xs: jnp.stack(xs)
-    stats = jax.tree.map(stack, *(o[2] for o in outs)) if train else None
-    return stack(*(o[0] for o in outs)), stack(*(o[1] for o in outs)), stats
+    if strategy == "unroll":
+        outs = [one(model, take(h), x) for h in range(heads)]
+    else:
+        # One stem H× as wide: per channel the same convolution, batch norm and pool as each
+        # head's own; the heads' channels side by side, head h's at [h·width, (h + 1)·width).
+        stem = {k: {"encoder": {n: v["encoder"][n] for n in STEM_LAYERS if n in v["encoder"]}} for k, v in variables.items()}
+        wide, stem_stats = one(model.clone(width=heads * model.width), jax.tree.map(_side_by_side, stem), x, "stem")
+        outs = [one(model, take(h), wide[..., h * model.width : (h + 1) * model.width], "body") for h in range(heads)]
+    stats = jax.tree.map(stack, *(o[1] for o in outs)) if train else None
+    if train and strategy == "fused_stem":
+        # Each part returns the whole collection: the stem's batch norm is updated by the stem only.
+        stem_stats = jax.tree.map(partial(_stacked, heads=heads), stem_stats)
+        stats = {**stats, "encoder": {**stats["encoder"], **stem_stats["encoder"]}}
+    return stack(*(o[0][0] for o in outs)), stack(*(o[0][1] for o in outs)), stats
+
+
+def _side_by_side(a: jax.Array) -> jax.Array:
+    """(H, …, C) → (…, H · C): the heads' channels side by side (head-major)."""
+    return jnp.moveaxis(a, 0, -2).reshape(*a.shape[1:-1], a.shape[0] * a.shape[-1])
+
+
+def _stacked(a: jax.Array, *, heads: int) -> jax.Array:
+    """The inverse of :func:`_side_by_side`: (…, H · C) → (H, …, C)."""
+    return jnp.moveaxis(a.reshape(*a.shape[:-1], heads, a.shape[-1] // heads), -2, 0)
 
 
 def head_param_count(params: Any, *, part: str | None = None) -> int:
