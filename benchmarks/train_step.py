@@ -19,7 +19,8 @@ utilisation against a measured matrix-multiply rate at the compute dtype.
 
 Exploration knobs (not needed for the headline figures): ``--lowering xla`` runs XLA's own
 convolutions and max-pool on CPU too (the pre-fix behaviour), ``--head-strategy vmap`` runs
-the heads under ``jax.vmap`` (grouped convolutions), ``--xla-option KEY=VALUE`` compiles the
+the heads under ``jax.vmap`` (grouped convolutions), ``--compare-strategy S`` times the step
+under head strategy S too, in the same interleaved rounds, ``--xla-option KEY=VALUE`` compiles the
 step with an XLA option, ``--profile N`` prints the N costliest XLA operations of one step.
 """
 
@@ -226,6 +227,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "jax": (jax_step(**common, lowering_name=args.lowering, strategy=args.head_strategy, xla_options=xla_options), harness.block)
     }
     params = {"jax": jax_param_count(size=args.size, width=args.width, decoder=args.decoder)}
+    for strategy in args.compare_strategy:  # the same step under other head strategies, in the same rounds
+        impls[f"jax:{strategy}"] = (jax_step(**common, lowering_name=args.lowering, strategy=strategy, xla_options=xla_options), harness.block)
+        params[f"jax:{strategy}"] = params["jax"]
     if args.torch or args.torch_compile:
         import torch
 
@@ -273,7 +277,7 @@ def report(payload: dict[str, Any]) -> str:
     """The printed table."""
     base = payload.get("torch", {}).get("samples_per_s")
     rows = []
-    for name in ("jax", "torch", "torch_compile"):
+    for name in ("jax", *(f"jax:{s}" for s in payload["config"].get("compare_strategy", ())), "torch", "torch_compile"):
         if name in payload:
             p = payload[name]
             rows.append({
@@ -286,6 +290,8 @@ def report(payload: dict[str, Any]) -> str:
     head = (f"{c['heads']} heads, width {c['width']}, {c['size']}×{c['size']}, batch {c['batch']} (+ views), {c['dtype']}, "
             f"{c['device']}, {c['rounds']} rounds × {c['repeats']} repeats, load {payload['machine']['load_average_1m']}")
     text = head + "\n" + harness.format_table(rows, cols)
+    for strategy in c.get("compare_strategy", ()):
+        text += f"\njax ÷ jax:{strategy} (samples/s, median of the rounds): {payload['jax']['samples_per_s'] / payload[f'jax:{strategy}']['samples_per_s']:.2f}×"
     for p in payload.get("jax_profile", []):
         text += f"\n  {p['ms_per_step']:9.1f} ms  ×{p['count']:<4d} {p['op']}"
     return text
@@ -309,6 +315,8 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     p.add_argument("--peak", action="store_true", help="measure the matmul rate at --dtype and report MFU")
     p.add_argument("--lowering", choices=("xla", "cpu"), default=None, help="model lowering (default: the backend's)")
     p.add_argument("--head-strategy", choices=("vmap", "unroll", "fused_stem"), default=None, help="how the heads run (default: the backend's)")
+    p.add_argument("--compare-strategy", action="append", default=[], choices=("vmap", "unroll", "fused_stem"), metavar="S",
+                   help="also time the JAX step with head strategy S in the same rounds (repeatable; rows jax:S)")
     p.add_argument("--xla-option", action="append", default=[], metavar="KEY=VALUE", help="XLA compile option for the JAX step")
     p.add_argument("--profile", type=int, default=0, metavar="N", help="print the N costliest XLA ops of a JAX step")
     return harness.main(p, run, report, argv)

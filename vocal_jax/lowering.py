@@ -25,7 +25,8 @@ and vmaps the six heads (grouped convolutions, which XLA's GPU backend runs well
 (e) narrow convolutions: each head's 7×7 stem has 2 input channels and ``width`` outputs
     (8 in the default), which XLA:CPU runs at ~16 GFLOP/s; the six stems read the same flow,
     so one stem six times as wide computes the same channels in one convolution (six stems'
-    forward and weight gradient at the default size: 58 ms against 20).
+    forward and weight gradient at the default size: 58 ms against 20; the default's step
+    266 ms against 206: benchmarks/RESULTS.md, "First run").
 
 (a) and (b) become a product of the patch matrix and the kernel (:func:`patches_conv`), (c)
 compares strided taps with the output (:func:`max_pool`), (d) unrolls the heads and (e) fuses
