@@ -165,14 +165,17 @@ def world_table(by_world: dict[str, Any], method: str = "vocal") -> str:
     return text + "\n"
 
 
+def _by_method(results: dict[str, Any], key: str, method: str) -> dict[str, Any]:
+    """``results[key]`` under ``method``, then each baseline's ``key`` entry under its own name."""
+    return {method: results[key], **{m: r[key] for m, r in results.get("baselines", {}).items() if key in r}}
+
+
 def write(out: str | Path, results: dict[str, Any], *, notes: list[str], method: str = "vocal") -> Path:
     """Write ``OUT/metrics.json`` and ``OUT/report.md``; returns the report's path."""
     out = Path(out)
     atomic.write_text(out / "metrics.json", json.dumps(jsonable(results), indent=2, allow_nan=False))
     sequences = [s for s in results["kitti"] if s != "all"]
-    rows = {method: results["kitti"]}
-    for name, res in results.get("baselines", {}).items():
-        rows[name] = res["kitti"]
+    rows = _by_method(results, "kitti", method)
     text = "# Evaluation\n\n" + "".join(f"- {n}\n" for n in notes) + "\n"
     text += "## Visual odometry (t_rel % / r_rel deg/100 m), paper Table 2 layout\n\n" + drift_table(rows, sequences)
     text += "\nSegments per sequence: " + ", ".join(f"{s}: {results['kitti'][s]['segments']}" for s in sequences) + "\n\n"
@@ -181,12 +184,11 @@ def write(out: str | Path, results: dict[str, Any], *, notes: list[str], method:
              f"† fewer than {DEVKIT_MIN_SEGMENTS} segments, a bin the devkit does not write; bins without segments are left out.\n\n")
     text += speed_table({m: k["all"]["per_speed"] for m, k in rows.items()}) + "\n"
     if "pairs" in results:
-        prows = {method: results["pairs"], **{m: r["pairs"] for m, r in results.get("baselines", {}).items() if "pairs" in r}}
-        text += "## Per-pair errors (any clip length)\n\n" + pair_table(prows, sequences) + "\n"
+        text += "## Per-pair errors (any clip length)\n\n" + pair_table(_by_method(results, "pairs", method), sequences) + "\n"
     if "pairs_by_turn" in results:
-        trows = {method: results["pairs_by_turn"], **{m: r["pairs_by_turn"] for m, r in results.get("baselines", {}).items() if "pairs_by_turn" in r}}
         text += ("## Per-pair errors by turn rate (all sequences)\n\n"
-                 "Compare clips at the same turn rate: a model's heading error grows with how fast the car turns.\n\n" + turn_table(trows) + "\n")
+                 "Compare clips at the same turn rate: a model's heading error grows with how fast the car turns.\n\n"
+                 + turn_table(_by_method(results, "pairs_by_turn", method)) + "\n")
     if "by_world" in results:
         text += world_table(results["by_world"], method)
     text += "## Absolute trajectory error (m)\n\n| Sequence | ATE after SE(3) alignment |\n|---|---|\n"
