@@ -36,7 +36,7 @@ import sys
 import tempfile
 from collections import Counter
 from collections.abc import Callable, Sequence
-from typing import Any
+from typing import Any, get_args
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))  # run as a script from anywhere
 
@@ -314,8 +314,8 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     p.add_argument("--warmup", type=int, default=1, help="untimed steps per round (round 1: one more)")
     p.add_argument("--peak", action="store_true", help="measure the matmul rate at --dtype and report MFU")
     p.add_argument("--lowering", choices=("xla", "cpu"), default=None, help="model lowering (default: the backend's)")
-    p.add_argument("--head-strategy", choices=("vmap", "unroll", "fused_stem"), default=None, help="how the heads run (default: the backend's)")
-    p.add_argument("--compare-strategy", action="append", default=[], choices=("vmap", "unroll", "fused_stem"), metavar="S",
+    p.add_argument("--head-strategy", choices=get_args(lowering.HeadStrategy), default=None, help="how the heads run (default: the backend's)")
+    p.add_argument("--compare-strategy", action="append", default=[], choices=get_args(lowering.HeadStrategy), metavar="S",
                    help="also time the JAX step with head strategy S in the same rounds (repeatable; rows jax:S)")
     p.add_argument("--xla-option", action="append", default=[], metavar="KEY=VALUE", help="XLA compile option for the JAX step")
     p.add_argument("--profile", type=int, default=0, metavar="N", help="print the N costliest XLA ops of a JAX step")

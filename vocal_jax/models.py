@@ -18,7 +18,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from functools import partial
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
 import flax.linen as nn
 import jax
@@ -204,8 +204,8 @@ def apply_heads(
     if strategy == "vmap":
         (f, p), stats = jax.vmap(lambda v: one(model, v, x))(variables)
         return f, p, stats
-    if strategy not in ("unroll", "fused_stem"):
-        raise ValueError(f"strategy must be 'vmap', 'unroll' or 'fused_stem'; got {strategy!r}")
+    if strategy not in get_args(HeadStrategy):
+        raise ValueError(f"strategy must be one of {', '.join(get_args(HeadStrategy))}; got {strategy!r}")
     heads = jax.tree_util.tree_leaves(variables)[0].shape[0]
     take: Callable[[int], Variables] = lambda h: jax.tree.map(lambda a: a[h], variables)
     stack: Callable[..., Any] = lambda *xs: jnp.stack(xs)
