@@ -5,25 +5,17 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import pytest
-from scipy import ndimage
 
 from vocal_jax import geometry
 from vocal_jax.synth import render, scene, worlds
 from vocal_jax.synth.dataset import kitti_intrinsics
 from vocal_jax.synth.paths import car_path
+from tests.test_texture import noise_material
 
 K = np.array([[300.0, 0, 160.0], [0, 300.0, 60.0], [0, 0, 1]])
 SIZE = (320, 120)
 XZ = np.array([[1.0, 0, 0, 0], [0, 0, 1, 0]])  # texture axes of a horizontal plane
 XY = np.array([[1.0, 0, 0, 0], [0, 1, 0, 0]])  # texture axes of a plane facing the camera
-
-
-def noise_material(seed: int, *, n: int = 256, texel: float = 0.02, mips: bool = True) -> render.Material:
-    rng = np.random.default_rng(seed)
-    tex = ndimage.gaussian_filter(rng.uniform(0, 255, (n, n)), 1.5, mode="wrap")
-    tex = np.clip((tex - tex.mean()) * 4 + 128, 0, 255).astype(np.uint8)
-    levels = render.mip_pyramid(tex) if mips else (tex,)
-    return render.Material(levels, texel=texel)
 
 
 def sky(value: int = 40) -> tuple[np.ndarray, ...]:
@@ -47,22 +39,6 @@ def facing_quad(z: float, half: float = 30.0) -> list[list[float]]:
 
 
 GROUND = [[-40.0, 1.5, -20], [40, 1.5, -20], [40, 1.5, 80], [-40, 1.5, 80]]  # wound to face up (−y)
-
-
-def test_mip_pyramid_is_shift_equivariant_with_wrap() -> None:
-    """Rolling the texture by 2^k texels rolls level k by one texel: the borders wrap."""
-    tex = noise_material(1).levels[0]
-    levels = render.mip_pyramid(tex)
-    rolled = render.mip_pyramid(np.roll(tex, (8, -16), axis=(0, 1)))
-    assert [lv.shape[0] for lv in levels] == [256, 128, 64, 32, 16, 8]
-    for k in range(4):
-        np.testing.assert_array_equal(rolled[k], np.roll(levels[k], (8 >> k, -16 >> k), axis=(0, 1)))
-        assert abs(float(levels[k].mean()) - float(tex.mean())) < 1.0
-
-
-def test_mip_pyramid_rejects_non_square() -> None:
-    with pytest.raises(ValueError, match="power-of-two"):
-        render.mip_pyramid(np.zeros((64, 32), np.uint8))
 
 
 def test_ground_plane_depth_and_sky() -> None:
@@ -202,19 +178,3 @@ def test_a_window_must_lie_in_the_frame() -> None:
     for bad in [(-1, 0, 10, 10), (0, 0, 321, 10), (300, 100, 30, 10), (0, 0, 0, 5)]:
         with pytest.raises(ValueError, match="does not lie in the 320×120 frame"):
             render.render(world, np.eye(4), k, SIZE, window=bad)
-
-
-def test_the_next_mip_levels_tables_are_this_levels_halved_bit_for_bit() -> None:
-    """``_sample`` takes level n + 1's remap tables as level n's × 0.5 instead of computing them:
-    the homography's first two rows halve exactly (its scale and the texture size are powers of
-    two), so the shortcut must give the very floats :func:`render._texel_maps` computes."""
-    rng = np.random.default_rng(5)
-    mat = noise_material(1, n=256, texel=0.03)
-    us, vs = np.arange(400, 700, dtype=np.float64), np.arange(150, 370, dtype=np.float64)
-    for _ in range(20):
-        tex_from_img = rng.normal(size=(3, 3)) * [[0.01], [0.01], [0.001]] + [[0, 0, 3.0], [0, 0, -2.0], [0, 0, 1.0]]
-        shift = render._texel_shift(mat, tex_from_img, np.array([550.0, 250.0, 1.0]))
-        for n in range(len(mat.levels) - 1):
-            mx, my = render._texel_maps(render._level_homography(mat, n, tex_from_img, shift), us, vs)
-            nx, ny = render._texel_maps(render._level_homography(mat, n + 1, tex_from_img, shift), us, vs)
-            assert np.array_equal(mx * np.float32(0.5), nx) and np.array_equal(my * np.float32(0.5), ny)

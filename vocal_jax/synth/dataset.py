@@ -29,7 +29,8 @@ from vocal_jax.data import kitti
 from vocal_jax.synth import camera, traffic
 from vocal_jax.synth.camera import CameraEffects
 from vocal_jax.synth.paths import DRIVES, car_path
-from vocal_jax.synth.render import Polygons, check_window, render
+from vocal_jax.synth.raster import check_window
+from vocal_jax.synth.render import Polygons, render
 from vocal_jax.synth.road import Road, check_poses, road
 from vocal_jax.synth.scene import build_world
 from vocal_jax.synth.worlds import Family, family

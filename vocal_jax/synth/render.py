@@ -23,17 +23,20 @@ on the output box's origin and width) and each mask is rasterised on the polygon
 to the full frame, whatever the window (the rasteriser's result depends on its clipping).
 
 Conventions: poses are 4×4 world-from-camera ``T_w←c``, camera x right, y down, z forward;
-pixel centres sit at integer coordinates (OpenCV's and KITTI's convention).
+pixel centres sit at integer coordinates (OpenCV's and KITTI's convention). Materials and
+their sampling are :mod:`vocal_jax.synth.texture`'s; clipping and pixel coverage are
+:mod:`vocal_jax.synth.raster`'s.
 """
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
 from scipy.spatial import cKDTree
+
+from vocal_jax.synth import raster, texture
 
 NEAR = 0.25
 """Near clipping plane (m): nothing in the scenes comes this close to the camera."""
@@ -45,8 +48,6 @@ MIP_BIAS = 0.0
 """Added to the continuous mip level log2(footprint / texel) (positive: blurrier)."""
 SKY_EPS = 1e-3
 """Camera-frame z below which a sky-box direction counts as behind the camera."""
-_SUBPIXEL_BITS = 4
-"""Fixed-point fraction bits of the vertices given to ``cv2.fillConvexPoly``."""
 _MAX_SIDE = 1 << 15
 """Largest frame side (px) :func:`render` accepts."""
 
@@ -65,19 +66,6 @@ SKY_FACES = np.array(
 rows 0–1 its texture axes; texel (i, j) of an (M, M) face looks along
 ``[(2i + 1)/M − 1, (2j + 1)/M − 1, 1] · frame``."""
 _SKY_CORNERS = np.array([[-1, -1, 1], [1, -1, 1], [1, 1, 1], [-1, 1, 1]], dtype=np.float64)
-
-
-@dataclass(frozen=True)
-class Material:
-    """A tileable texture and its mip pyramid.
-
-    Attributes:
-      levels: mip levels, level k of shape (N / 2^k, N / 2^k) uint8, each tiling the plane.
-      texel: metres per texel at level 0; level k texels are ``texel · 2^k``.
-    """
-
-    levels: tuple[np.ndarray, ...]
-    texel: float
 
 
 @dataclass(frozen=True)
@@ -105,7 +93,7 @@ class Polygons:
     plane_from_tex: np.ndarray
     material: np.ndarray
     gain: np.ndarray
-    materials: tuple[Material, ...]
+    materials: tuple[texture.Material, ...]
     sky: tuple[np.ndarray, ...]
     sky_rotation: np.ndarray
     centroid: np.ndarray
@@ -113,37 +101,13 @@ class Polygons:
     tree: cKDTree
 
 
-def mip_pyramid(texture: np.ndarray, *, min_size: int = 8) -> tuple[np.ndarray, ...]:
-    """Mip levels of a tileable texture, each low-passed and halved with wrap-around borders.
-
-    Args:
-      texture: (N, N) uint8 texture that tiles the plane; N a power of two.
-      min_size: stop once a level is this small.
-
-    Returns:
-      levels, level k of shape (N / 2^k, N / 2^k) uint8, level 0 the input.
-
-    >>> levels = mip_pyramid(np.zeros((64, 64), np.uint8))
-    >>> [lv.shape[0] for lv in levels]
-    [64, 32, 16, 8]
-    """
-    n = texture.shape[0]
-    if texture.ndim != 2 or texture.shape[1] != n or n & (n - 1):
-        raise ValueError(f"mip_pyramid needs a square power-of-two texture; got shape {texture.shape}")
-    levels = [np.ascontiguousarray(texture, dtype=np.uint8)]
-    pad = 4  # pyrDown's 5-tap kernel reads 2 texels beyond each edge
-    while levels[-1].shape[0] > min_size:
-        wrapped = cv2.copyMakeBorder(levels[-1], pad, pad, pad, pad, cv2.BORDER_WRAP)
-        half = cv2.pyrDown(wrapped)
-        levels.append(np.ascontiguousarray(half[pad // 2 : -pad // 2, pad // 2 : -pad // 2]))
-    return tuple(levels)
 
 
 def make_polygons(
     vertices: np.ndarray,
     tex_axes: np.ndarray,
     material: np.ndarray,
-    materials: tuple[Material, ...],
+    materials: tuple[texture.Material, ...],
     sky: tuple[np.ndarray, ...],
     *,
     two_sided: np.ndarray | None = None,
@@ -169,7 +133,7 @@ def make_polygons(
 
     >>> quad = np.array([[[-1., 2, 5], [1, 2, 5], [1, 2, 7], [-1, 2, 7]]])
     >>> axes = np.array([[[1., 0, 0, 0], [0, 0, 1, 0]]])
-    >>> tex = Material(mip_pyramid(np.full((16, 16), 200, np.uint8)), texel=0.1)
+    >>> tex = texture.Material(texture.mip_pyramid(np.full((16, 16), 200, np.uint8)), texel=0.1)
     >>> sky = tuple(np.zeros((8, 8), np.uint8) for _ in range(6))
     >>> make_polygons(quad, axes, np.array([0]), (tex,), sky).plane.round(3).tolist()
     [[0.0, -1.0, 0.0, -2.0]]
@@ -219,115 +183,6 @@ def make_polygons(
     )
 
 
-def _clip(poly: list[np.ndarray], sign: float, limit: float) -> list[np.ndarray]:
-    """Sutherland–Hodgman clip of a camera-frame polygon to the half-space sign·(z − limit) ≥ 0."""
-    out: list[np.ndarray] = []
-    m = len(poly)
-    for i in range(m):
-        p, q = poly[i], poly[(i + 1) % m]
-        dp, dq = sign * (p[2] - limit), sign * (q[2] - limit)
-        if dp >= 0.0:
-            out.append(p)
-        if (dp >= 0.0) != (dq >= 0.0):
-            out.append(p + (q - p) * (dp / (dp - dq)))
-    return out
-
-
-def _depth_bands(poly: list[np.ndarray], zmin: float, zmax: float, unit: float, top: int) -> list[tuple[list[np.ndarray], int]]:
-    """Cut a polygon (all z ≥ NEAR) where its continuous mip level log2(z / unit) is an integer.
-
-    Returns:
-      (piece, n) pairs: within a piece the level lies in [n, n + 1]; n = -1 gathers all depths
-      below level 0 and n = ``top`` all beyond the coarsest level.
-    """
-    lo = max(int(np.floor(np.log2(zmin / unit))), -1)
-    hi = min(int(np.floor(np.log2(zmax / unit))), top)
-    pieces = []
-    rest = poly
-    for n in range(lo, hi):
-        edge = unit * 2.0 ** (n + 1)
-        near_part = _clip(rest, -1.0, edge)
-        if len(near_part) >= 3:
-            pieces.append((near_part, n))
-        rest = _clip(rest, 1.0, edge)
-        if len(rest) < 3:
-            return pieces
-    pieces.append((rest, hi))
-    return pieces
-
-
-def _bbox(uv: np.ndarray, width: int, height: int) -> tuple[int, int, int, int] | None:
-    """Integer pixel box [u0, u1) × [v0, v1) of projected vertices, clipped to the image."""
-    (umin, vmin), (umax, vmax) = uv.min(axis=0).tolist(), uv.max(axis=0).tolist()
-    u0, u1 = max(math.floor(umin), 0), min(math.ceil(umax) + 1, width)
-    v0, v1 = max(math.floor(vmin), 0), min(math.ceil(vmax) + 1, height)
-    if u1 <= u0 or v1 <= v0:
-        return None
-    return u0, u1, v0, v1
-
-
-def _project_box(poly: list[np.ndarray], k: np.ndarray, width: int, height: int) -> tuple[np.ndarray, tuple[int, int, int, int]] | None:
-    """Camera-frame vertices (z > 0) → their pixel coordinates and :func:`_bbox` (None: off-image)."""
-    pts = np.array(poly)
-    uv = (pts @ k.T)[:, :2] / pts[:, 2:3]
-    box = _bbox(uv, width, height)
-    return None if box is None else (uv, box)
-
-
-def _mask(uv: np.ndarray, box: tuple[int, int, int, int], cut: tuple[int, int, int, int]) -> np.ndarray:
-    """Boolean coverage of a convex polygon with frame vertices ``uv`` on ``cut``, a part of its box.
-
-    The polygon is rasterised on its whole ``box`` (:func:`_bbox`, clipped to the full frame),
-    then cut: ``cv2.fillConvexPoly``'s pixels depend on where the image clips the polygon, so
-    a window's mask is the full frame's only when both are drawn on the same box.
-    """
-    u0, u1, v0, v1 = box
-    mask = np.zeros((v1 - v0, u1 - u0), np.uint8)
-    pts = np.round((uv - (u0, v0)) * (1 << _SUBPIXEL_BITS)).astype(np.int32)
-    cv2.fillConvexPoly(mask, pts, 1, cv2.LINE_8, _SUBPIXEL_BITS)
-    cu0, cu1, cv0, cv1 = cut
-    return mask[cv0 - v0 : cv1 - v0, cu0 - u0 : cu1 - u0].view(bool)
-
-
-def _texel_maps(h: np.ndarray, us: np.ndarray, vs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``cv2.remap`` tables of a homography on a box: (len(vs), len(us)) float32 each.
-
-    Args:
-      h: (3, 3) homography from frame pixels to texels.
-      us, vs: float64 frame coordinates of the box's columns and rows.
-
-    Every entry is computed from its own pixel's (u, v) alone, in the same operations whatever
-    the box, so a pixel's texel is the same in every box that holds it.
-    """
-    x = np.add.outer(h[0, 1] * vs + h[0, 2], h[0, 0] * us)
-    y = np.add.outer(h[1, 1] * vs + h[1, 2], h[1, 0] * us)
-    w = np.add.outer(h[2, 1] * vs + h[2, 2], h[2, 0] * us)
-    np.divide(1.0, w, out=w)
-    mx, my = np.empty(w.shape, np.float32), np.empty(w.shape, np.float32)
-    np.multiply(x, w, out=mx, casting="same_kind")
-    np.multiply(y, w, out=my, casting="same_kind")
-    return mx, my
-
-
-def _window_box(box: tuple[int, int, int, int], window: tuple[int, int, int, int]) -> tuple[int, int, int, int] | None:
-    """A frame box [u0, u1) × [v0, v1) cut to a window (left, top, width, height); None: disjoint."""
-    u0, u1, v0, v1 = box
-    left, top, width, height = window
-    u0, u1, v0, v1 = max(u0, left), min(u1, left + width), max(v0, top), min(v1, top + height)
-    return None if u1 <= u0 or v1 <= v0 else (u0, u1, v0, v1)
-
-
-def _visible(poly: list[np.ndarray], k: np.ndarray, width: int, height: int, window: tuple[int, int, int, int]):
-    """A clipped polygon's pixel vertices, frame box and the part of it inside ``window``, or
-    None when it projects off the frame or outside the window."""
-    projected = _project_box(poly, k, width, height)
-    if projected is None:
-        return None
-    uv, box = projected
-    cut = _window_box(box, window)
-    return None if cut is None else (uv, box, cut)
-
-
 def _draw_sky(world: Polygons, r_wc: np.ndarray, k: np.ndarray, size: tuple[int, int], window: tuple[int, int, int, int],
               image: np.ndarray, inv_depth: np.ndarray) -> None:
     """Fill the pixels no polygon covered with the sky box, seen only through the rotation.
@@ -340,29 +195,29 @@ def _draw_sky(world: Polygons, r_wc: np.ndarray, k: np.ndarray, size: tuple[int,
         return
     width, height = size
     left, top = window[:2]
-    # Only rows with empty pixels are sampled (the mask stays the full-frame box's: see _mask).
+    # Only rows with empty pixels are sampled (the mask stays the full-frame box's: see raster.coverage).
     reach = (left, top + int(rows[0]), window[2], int(rows[-1]) + 1 - int(rows[0]))
     sky_from_cam = world.sky_rotation @ r_wc
     k_inv = np.linalg.inv(k)
-    for face, texture in zip(SKY_FACES, world.sky):
-        m = texture.shape[0]
+    for face, face_texels in zip(SKY_FACES, world.sky):
+        m = face_texels.shape[0]
         dirs_cam = (_SKY_CORNERS @ face) @ sky_from_cam  # rows: R_cs · d_sky
-        poly = _clip(list(dirs_cam), 1.0, SKY_EPS)
+        poly = raster.clip(list(dirs_cam), 1.0, SKY_EPS)
         if len(poly) < 3:
             continue
-        seen = _visible(poly, k, width, height, reach)
+        seen = raster.visible(poly, k, width, height, reach)
         if seen is None:
             continue
         uv, box, cut = seen
         u0, u1, v0, v1 = cut
         lu, lv = u0 - left, v0 - top
-        test = _mask(uv, box, cut) & empty[lv : lv + v1 - v0, lu : lu + u1 - u0]
+        test = raster.coverage(uv, box, cut) & empty[lv : lv + v1 - v0, lu : lu + u1 - u0]
         if not test.any():
             continue
         # Face coordinates (a, b) in [-1, 1] to texel centres.
         to_texel = np.array([[m / 2, 0, m / 2 - 0.5], [0, m / 2, m / 2 - 0.5], [0, 0, 1.0]])
-        mx, my = _texel_maps(to_texel @ face @ sky_from_cam @ k_inv, np.arange(u0, u1, dtype=np.float64), np.arange(v0, v1, dtype=np.float64))
-        warped = cv2.remap(texture, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        mx, my = texture.texel_maps(to_texel @ face @ sky_from_cam @ k_inv, np.arange(u0, u1, dtype=np.float64), np.arange(v0, v1, dtype=np.float64))
+        warped = cv2.remap(face_texels, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
         np.copyto(image[lv : lv + v1 - v0, lu : lu + u1 - u0], warped, where=test)
 
 
@@ -395,7 +250,7 @@ def render(
 
     >>> quad = np.array([[[-50., 1.65, 1], [50, 1.65, 1], [50, 1.65, 60], [-50, 1.65, 60]]])
     >>> axes = np.array([[[1., 0, 0, 0], [0, 0, 1, 0]]])
-    >>> tex = Material(mip_pyramid(np.full((16, 16), 200, np.uint8)), texel=0.1)
+    >>> tex = texture.Material(texture.mip_pyramid(np.full((16, 16), 200, np.uint8)), texel=0.1)
     >>> sky = tuple(np.full((8, 8), 50, np.uint8) for _ in range(6))
     >>> w = make_polygons(quad, axes, np.array([0]), (tex,), sky, two_sided=np.array([False]))
     >>> k = np.array([[100.0, 0, 80], [0, 100, 30], [0, 0, 1]])
@@ -412,7 +267,7 @@ def render(
         raise ValueError(f"render needs a (4, 4) pose and (3, 3) intrinsics; got {pose.shape} and {k.shape}")
     if width <= 0 or height <= 0 or width > _MAX_SIDE or height > _MAX_SIDE:
         raise ValueError(f"image size must be positive (width, height), each side at most {_MAX_SIDE}; got {size}")
-    window = check_window(window, size)
+    window = raster.check_window(window, size)
     r_wc, centre = pose[:3, :3], pose[:3, 3]
     image = np.zeros((window[3], window[2]), np.uint8)
     inv_depth = np.zeros((window[3], window[2]), np.float32)
@@ -430,25 +285,8 @@ def render(
     return image, depth
 
 
-def check_window(window: tuple[int, int, int, int] | None, size: tuple[int, int]) -> tuple[int, int, int, int]:
-    """A window (left, top, width, height) as four ints, checked to lie in a frame of ``size``;
-    None: the whole frame.
-
-    >>> check_window(None, (160, 60))
-    (0, 0, 160, 60)
-    """
-    width, height = size
-    if window is None:
-        return 0, 0, width, height
-    left, top, w, h = (int(v) for v in window)
-    if w <= 0 or h <= 0 or left < 0 or top < 0 or left + w > width or top + h > height:
-        raise ValueError(f"window (left, top, width, height) = {tuple(window)} does not lie in the {width}×{height} frame")
-    return left, top, w, h
 
 
-# A polygon whose every vertex lies this far (px) beyond a window's edge cannot reach the window
-# (the rasteriser rounds vertices to 1/16 px; its spans to the nearest pixel).
-_CULL_SLACK = 4.0
 
 
 def _draw_polygons(
@@ -491,7 +329,7 @@ def _draw_polygons(
     if window != (0, 0, width, height):
         # Polygons wholly beyond an edge of the window (by a margin) draw nothing in it.
         x, y, z = cam[..., 0], cam[..., 1], cam[..., 2]
-        s = _CULL_SLACK
+        s = raster.CULL_SLACK
         away = (
             np.all(fx * x + (cx - (left - s)) * z < 0, axis=1)
             | np.all(fx * x + (cx - (left + win_w + s)) * z > 0, axis=1)
@@ -524,7 +362,7 @@ def _draw_polygons(
         poly = list(cam[i])
         zs = cam[i, :, 2]
         if zs.min() < NEAR:
-            poly = _clip(poly, 1.0, NEAR)
+            poly = raster.clip(poly, 1.0, NEAR)
             if len(poly) < 3:
                 continue
             zs = np.array([p[2] for p in poly])
@@ -533,9 +371,9 @@ def _draw_polygons(
         # The continuous mip level is log2(z / unit); texel footprint = z / f · |cos θ|^-a.
         unit = mat.texel * f_mean * cos_view[i] ** MIP_ANISOTROPY * 2.0**-MIP_BIAS
         cu, cv, cw = (float(c) for c in coef[i])
-        shift = None  # _texel_shift, once the polygon shows
-        for piece, n in _depth_bands(poly, float(zs.min()), float(zs.max()), unit, len(mat.levels) - 1):
-            seen = _visible(piece, k, width, height, window)
+        shift = None  # texture.texel_shift, once the polygon shows
+        for piece, n in raster.depth_bands(poly, float(zs.min()), float(zs.max()), unit, len(mat.levels) - 1):
+            seen = raster.visible(piece, k, width, height, window)
             if seen is None:
                 continue
             uv, box, cut = seen
@@ -543,7 +381,7 @@ def _draw_polygons(
             lu0, lu1, lv0, lv1 = u0 - left, u1 - left, v0 - top, v1 - top
             inv_z = (cu * us[lu0:lu1])[None, :] + (cv * vs[lv0:lv1] + cw)[:, None]
             zbuf = inv_depth[lv0:lv1, lu0:lu1]
-            test = _mask(uv, box, cut) & (inv_z > zbuf)
+            test = raster.coverage(uv, box, cut) & (inv_z > zbuf)
             # Texture only the part of the box that is visible (occluded parts cost nothing).
             c0, r0, bw, bh = cv2.boundingRect(test.view(np.uint8))
             if bw == 0:
@@ -551,61 +389,9 @@ def _draw_polygons(
             r1, c1 = r0 + bh, c0 + bw
             test, inv_z, zbuf = test[r0:r1, c0:c1], inv_z[r0:r1, c0:c1], zbuf[r0:r1, c0:c1]
             if shift is None:
-                shift = _texel_shift(mat, tex_from_img[i], k @ poly[0])
-            texels = _sample(mat, n, tex_from_img[i], shift, us64[lu0 + c0 : lu0 + c1], vs64[lv0 + r0 : lv0 + r1], inv_z, unit)
+                shift = texture.texel_shift(mat, tex_from_img[i], k @ poly[0])
+            texels = texture.sample(mat, n, tex_from_img[i], shift, us64[lu0 + c0 : lu0 + c1], vs64[lv0 + r0 : lv0 + r1], inv_z, unit)
             if alpha != 1.0 or beta != 0.0:
                 texels = cv2.convertScaleAbs(texels, alpha=float(alpha), beta=float(beta))
             np.copyto(image[lv0 + r0 : lv0 + r1, lu0 + c0 : lu0 + c1], texels, where=test)
             np.copyto(zbuf, inv_z, where=test)
-
-
-def _texel_shift(mat: Material, tex_from_img: np.ndarray, anchor: np.ndarray) -> np.ndarray:
-    """Whole texture periods (s, t) to take off a polygon's texel coordinates.
-
-    The texture tiles, so moving the texel of the homogeneous pixel ``anchor`` (a point of the
-    polygon) near the origin changes nothing but precision: the float32 remap tables keep it
-    however far the polygon lies from the world's origin.
-    """
-    st = tex_from_img @ anchor
-    return np.floor(st[:2] / st[2] / (mat.levels[0].shape[0] * mat.texel))
-
-
-def _level_homography(mat: Material, level: int, tex_from_img: np.ndarray, shift: np.ndarray) -> np.ndarray:
-    """The homography from frame pixels to the texels of mip ``level``, less ``shift`` periods."""
-    n_level = mat.levels[level].shape[0]
-    scale = 1.0 / (mat.texel * 2.0**level)
-    h = tex_from_img * np.array([[scale], [scale], [1.0]])
-    h[:2] -= (shift * n_level)[:, None] * h[2]
-    return h
-
-
-def _sample(mat: Material, n: int, tex_from_img: np.ndarray, shift: np.ndarray, us: np.ndarray, vs: np.ndarray, inv_z: np.ndarray, unit: float) -> np.ndarray:
-    """Texture values on a pixel box, blended between mip levels n and n + 1 by depth (trilinear).
-
-    Args:
-      mat: the material.
-      n: the piece's lower mip level (its continuous level lies in [n, n + 1]).
-      tex_from_img: (3, 3) homography from frame pixels to texture metres.
-      shift: :func:`_texel_shift` of the polygon.
-      us, vs: float64 frame coordinates of the box's columns and rows.
-      inv_z: (bh, bw) inverse depth on the box.
-      unit: depth (m) at which the continuous level is 0.
-
-    Returns:
-      (bh, bw) uint8.
-    """
-    top = len(mat.levels) - 1
-    level = min(max(n, 0), top)
-    mx, my = _texel_maps(_level_homography(mat, level, tex_from_img, shift), us, vs)
-    near = cv2.remap(mat.levels[level], mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
-    if n < 0 or n >= top:
-        return near
-    # Level n + 1's homography is level n's with its first two rows halved, exactly (its scale
-    # and texture size are halved, both powers of two), so its tables are these halved: the
-    # same floats :func:`_texel_maps` would give, at a fraction of the cost.
-    np.multiply(mx, np.float32(0.5), out=mx)
-    np.multiply(my, np.float32(0.5), out=my)
-    far = cv2.remap(mat.levels[n + 1], mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
-    # Blend weight: the fractional level log2(z / unit) − n, z = 1 / inv_z.
-    t = np.clip(-np.log2(np.maximum(inv_z, np.float32(1e-12)) * np.float32(unit)) - np.float32(n), 0.0, 1.0)
-    return cv2.blendLinear(near, far, 1.0 - t, t)

@@ -25,8 +25,9 @@ import numpy as np
 import scipy.fft
 from scipy.spatial import cKDTree
 
-from vocal_jax.synth.render import SKY_FACES, Material, Polygons, make_polygons, mip_pyramid
+from vocal_jax.synth.render import SKY_FACES, Polygons, make_polygons
 from vocal_jax.synth.road import STATION_STEP, Road, road
+from vocal_jax.synth.texture import Material, mip_pyramid
 from vocal_jax.synth.worlds import FAMILIES, Family
 
 CLEARANCE = 3.0
