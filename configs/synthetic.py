@@ -28,6 +28,14 @@ run", "The six stems as one"). Each measured run (stage times, drift, machine, c
 benchmarks/RESULTS.md, "First run"; ``configs/synthetic_worlds.py`` trains on more.
 
 ``--config synthetic:runlocal``: a seconds-long smoke variant (tiny data and network).
+
+``--config synthetic:wide``: the same, but the flow window is the centre 352 crop instead of
+224 (still resized to 64, so the same network and step). It sees more of the scene beside the
+road, where the flow survives the sharp turns that empty the 224 window: over the same four
+test drives t_rel 12.5–12.9 % and r_rel 6.1–7.7 over three seeds, against 16.5–18.6 / 6.4–8.5.
+On the real clips its forward speed is worse, 15–23 % off on the on-ramp and 13–20 % on the
+residential street, which is why it is not the default (benchmarks/RESULTS.md, "First run",
+"A wider window"). Its drives are its own (``synthetic-v2-wide``): the window is rendered.
 """
 
 import ml_collections
@@ -40,6 +48,10 @@ WORLDS = (
     "00=street", "01=downtown", "02=suburb", "03=downtown", "04=street", "05=street", "06=suburb", "07=parking", "08=countryside",
     "09=street", "10=downtown", "11=suburb", "12=street",
 )
+
+
+# The ``wide`` variant's flow window: nearly the frames' full height (376), still resized to 64.
+WIDE_CROP = 352
 
 
 def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
@@ -81,6 +93,9 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
         c.model.update(width=8, input_size=32, decoder=(16, 8))
         c.train.update(steps=6, batch_size=8, warmup_steps=1, checkpoint_every=3, log_every=1, eval_every=3, val_pairs=32, pca_fit_pairs=32)
         c.eval.batch_size = 8
+    elif arg == "wide":
+        c.data.synthetic.name = "synthetic-v2-wide"
+        c.data.crop = WIDE_CROP
     elif arg:
-        raise ValueError(f"unknown variant {arg!r} (known: runlocal)")
+        raise ValueError(f"unknown variant {arg!r} (known: runlocal, wide)")
     return c

@@ -89,7 +89,13 @@ def test_built_in_configs_and_their_runlocal_variants():
         assert small.train.steps < full.train.steps and small.model.input_size < full.model.input_size
         with pytest.raises(AttributeError):
             small.new_key = 1  # locked: a typo cannot add a key
-    with pytest.raises(config_lib.ConfigError, match=r"unknown variant 'fast' \(known: runlocal\)"):
+    # The wide variant differs from the default in its flow window and its drives' name only.
+    wide = config_lib.load_config("synthetic:wide")
+    config_lib.validate(wide)
+    assert (wide.data.crop, wide.model.input_size, wide.data.synthetic.name) == (352, 64, "synthetic-v2-wide")
+    wide.data.crop, wide.data.synthetic.name = synthetic.data.crop, synthetic.data.synthetic.name
+    assert wide.to_dict() == synthetic.to_dict()
+    with pytest.raises(config_lib.ConfigError, match=r"unknown variant 'fast' \(known: runlocal, wide\)"):
         config_lib.load_config("synthetic:fast")
     with pytest.raises(config_lib.ConfigError, match="no built-in config named 'nope'"):
         config_lib.load_config("nope")
