@@ -30,12 +30,14 @@ benchmarks/RESULTS.md, "First run"; ``configs/synthetic_worlds.py`` trains on mo
 ``--config synthetic:runlocal``: a seconds-long smoke variant (tiny data and network).
 
 ``--config synthetic:wide``: the same, but the flow window is the centre 352 crop instead of
-224 (still resized to 64, so the same network and step). It sees more of the scene beside the
-road, where the flow survives the sharp turns that empty the 224 window: over the same four
-test drives t_rel 12.5–12.9 % and r_rel 6.1–7.7 over three seeds, against 16.5–18.6 / 6.4–8.5.
-On the real clips its forward speed is worse, 15–23 % off on the on-ramp and 13–20 % on the
-residential street, which is why it is not the default (benchmarks/RESULTS.md, "First run",
-"A wider window"). Its drives are its own (``synthetic-v2-wide``): the window is rendered.
+224 (still resized to 64, so the same network and step): it sees more of the scene beside the
+road. Over the same four test drives t_rel is 12.5–12.9 % and r_rel 6.1–7.7 over three seeds,
+against 16.5–18.6 / 6.4–8.5, mostly from a more precise forward speed; its first run took 686 s
+against the default's 593 in the same session. On the real clips its forward speed is worse,
+15–23 % off on the on-ramp and 13–20 % on the residential street, which is why it is not the
+default (benchmarks/RESULTS.md, "First run": "Where the drift is made, and a wider window").
+Its drives are its own (``synthetic-v2-wide``), since the training drives are rendered as the
+window.
 """
 
 import ml_collections
