@@ -37,7 +37,9 @@ against the default's 593 in the same session. On the real clips its forward spe
 15–23 % off on the on-ramp and 13–20 % on the residential street, which is why it is not the
 default (benchmarks/RESULTS.md, "First run": "Where the drift is made, and a wider window").
 Its drives are its own (``synthetic-v2-wide``), since the training drives are rendered as the
-window.
+window::
+
+    vocal-jax train --config synthetic:wide --out runs/wide && vocal-jax eval runs/wide
 """
 
 import ml_collections
