@@ -3,6 +3,10 @@ state, loader position and the typed meta record."""
 
 from __future__ import annotations
 
+import sys
+import time
+import types
+
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -57,3 +61,30 @@ def test_best_without_any_validation_is_the_latest(tmp_path):
     manager.wait_until_finished()
     assert checkpoints.choose_step(manager, "best") == 6
     manager.close()
+
+
+def test_a_failed_restore_leaves_no_tracebacks_behind(tmp_path):
+    """Fault: `eval --step N` of a damaged checkpoint printed its one-line error among hundreds of
+    "RuntimeError: Event loop is closed" tracebacks (tensorstore finishing the failed restore's
+    other reads after orbax had closed its event loop). Now those are dropped, and any other
+    unraisable exception still reaches the hook that was there before."""
+    seen: list[BaseException] = []
+    previous = sys.unraisablehook
+    sys.unraisablehook = lambda u: seen.append(u.exc_value)
+    try:
+        tree = {f"a{i}": jnp.full((128, 128), float(i)) for i in range(300)}  # many reads in flight
+        manager = checkpoints.make_manager(tmp_path, keep=1)
+        checkpoints.save(manager, 1, tree, loader={}, meta=_meta(1))
+        checkpoints.finish(manager)
+        for f in (tmp_path / "checkpoints" / "1" / "state" / "d").iterdir():
+            f.write_bytes(f.read_bytes()[: f.stat().st_size // 2])
+        reader = checkpoints.make_manager(tmp_path, keep=1, read_only=True)
+        with pytest.raises(CheckpointError, match="checkpoint step 1 cannot be restored"):
+            checkpoints.restore(reader, 1, checkpoints.abstract_like(tree))
+        time.sleep(1.0)  # the leftover reads complete on tensorstore's threads after the error
+        assert not [e for e in seen if "Event loop is closed" in str(e)]
+        other = ValueError("something else")
+        sys.unraisablehook(types.SimpleNamespace(exc_type=ValueError, exc_value=other, exc_traceback=None, err_msg=None, object=None))
+        assert seen == [other]
+    finally:
+        sys.unraisablehook = previous

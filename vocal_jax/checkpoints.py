@@ -186,6 +186,7 @@ def restore(manager: ocp.CheckpointManager, step: int, abstract_state: Any) -> t
             args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract_state), loader=ocp.args.JsonRestore(), meta=ocp.args.JsonRestore()),
         )
     except Exception as e:  # tensorstore, pytree and JSON errors all mean the same: unusable
+        _drop_closed_loop_callbacks()
         raise CheckpointError(
             f"{Path(manager.directory) / str(step)}: checkpoint step {step} cannot be restored ({_reason(e)}); "
             f"steps here: {sorted(manager.all_steps())}"
@@ -195,6 +196,33 @@ def restore(manager: ocp.CheckpointManager, step: int, abstract_state: Any) -> t
     except (KeyError, TypeError, ValueError) as e:
         raise CheckpointError(f"{Path(manager.directory) / str(step)}: checkpoint step {step} has an unreadable meta record ({_reason(e)})") from e
     return out["state"], out["loader"], meta
+
+
+_CLOSED_LOOP = "Event loop is closed"
+
+
+def _drop_closed_loop_callbacks() -> None:
+    """Keep a failed restore's leftover reads from printing tracebacks.
+
+    When one array of a restore fails, orbax closes its event loop while tensorstore is still
+    completing the other reads; each completion then calls back into the closed loop from
+    tensorstore's own thread, and Python reports the ``RuntimeError`` as an unraisable exception:
+    hundreds of tracebacks around the one-line error (291 for a tree of 300 arrays). They say
+    nothing the :class:`CheckpointError` does not, so exactly those are dropped, for the rest of
+    the process (they keep arriving after the error); every other unraisable exception goes to
+    the hook that was there before.
+    """
+    previous = sys.unraisablehook
+    if getattr(previous, "drops_closed_loop_callbacks", False):
+        return
+
+    def hook(unraisable: Any) -> None:
+        if unraisable.object is None and isinstance(unraisable.exc_value, RuntimeError) and str(unraisable.exc_value) == _CLOSED_LOOP:
+            return
+        previous(unraisable)
+
+    hook.drops_closed_loop_callbacks = True  # type: ignore[attr-defined]
+    sys.unraisablehook = hook
 
 
 def _warn(message: str) -> None:
