@@ -86,5 +86,6 @@ def test_a_failed_restore_leaves_no_tracebacks_behind(tmp_path):
         other = ValueError("something else")
         sys.unraisablehook(types.SimpleNamespace(exc_type=ValueError, exc_value=other, exc_traceback=None, err_msg=None, object=None))
         assert seen == [other]
+        reader.close()
     finally:
         sys.unraisablehook = previous
