@@ -63,13 +63,21 @@ def test_evaluate_run_writes_everything(trained_run: TrainedRun, tmp_path: Path)
     for turn, by_hand_bin in turns.items():
         assert saved["pairs_by_turn"][turn] == pytest.approx(by_hand_bin, rel=1e-6), turn
     assert set(saved["baselines"]["classical"]["pairs_by_turn"]) == set(pair_errors.by_turn(pair_errors.pair_errors(gt, gt)))
+    # Where the drift is made: the written trajectory chained again with the true heading, the
+    # true forward motion or both, recomputed here.
+    assert list(saved["drift_sources"]) == list(metrics.DRIFT_SOURCES)
+    for variant, dofs in metrics.DRIFT_SOURCES.items():
+        by_hand_drift = metrics.kitti_drift(gt, metrics.with_truth(gt, est, dofs))
+        assert saved["drift_sources"][variant]["02"]["t_rel"] == pytest.approx(by_hand_drift["t_rel"], rel=1e-6), variant
+        assert saved["drift_sources"][variant]["all"]["segments"] == by_hand_drift["segments"]
     # The classical row (computed on an eval's workers, kept in the cache by the shared run's
     # first eval) is classical_vo on the sequence's frames.
     seq = kitti.open_sequence(root, "02")
     direct, _ = baselines.classical_vo([kitti.read_image(p) for p in seq.images], seq.intrinsics, seq.poses)
     assert saved["baselines"]["classical"]["kitti"]["02"]["t_rel"] == pytest.approx(metrics.kitti_drift(gt, direct)["t_rel"], rel=1e-9)
     text = (out / "report.md").read_text()
-    for needle in ("| VOCAL (this run) |", "| Classical VO (essential matrix, GT scale) |", "| Constant mean motion |", "x r_s", "pitch r_k", "Sim(3)", "ground truth", "## Per-pair errors", "| 02 | VOCAL (this run) | 119 |"):
+    for needle in ("| VOCAL (this run) |", "| Classical VO (essential matrix, GT scale) |", "| Constant mean motion |", "x r_s", "pitch r_k", "Sim(3)", "ground truth", "## Per-pair errors", "| 02 | VOCAL (this run) | 119 |",
+                   "## Where the drift is made", "| true heading and forward |"):
         assert needle in text
     first_bin, counts = next(iter(turns.items()))
     assert "## Per-pair errors by turn rate" in text and f"| {first_bin} | VOCAL (this run) | {counts['pairs']} |" in text

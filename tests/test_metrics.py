@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import math
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -345,29 +344,18 @@ def test_devkit_lengths_include_800_m_segments() -> None:
     assert d["per_length"]["800"]["t_rel"] == pytest.approx(2.0 * 801 / 800, rel=1e-6)
 
 
-# --------------------------------------------------------------------------- benchmark smoke
-def test_drift_sources_finds_a_heading_error_in_the_heading(tmp_path: Path) -> None:
-    """benchmarks/drift_sources.py on a run whose only error is a heading bias: with the true
-    heading the drift is gone, with the true forward motion it is not."""
-    repo = Path(__file__).resolve().parents[1]
-    sys.path.insert(0, str(repo))
-    try:
-        from benchmarks import drift_sources
-    finally:
-        sys.path.remove(str(repo))
+def test_with_truth_puts_a_heading_error_in_the_heading():
+    """A trajectory whose only error is a heading bias: with the true heading its drift is gone,
+    with the true forward motion it is not, and with every DoF true it is the ground truth."""
     rel = np.zeros((600, 6))
     rel[:, 2] = 1.0 + 0.2 * np.sin(np.arange(600) / 40.0)
     rel[:, 4] = 0.01 * np.sin(np.arange(600) / 25.0)
     est = rel.copy()
-    est[:, 4] += 0.002  # a heading bias: 0.11 degrees a frame
-    data, run = tmp_path / "data", tmp_path / "run"
+    est[:, 4] += 0.002  # 0.11 degrees a frame
     to_poses = lambda v: geometry.chain(np.stack([geometry.se3_from_6dof(x) for x in v]))  # noqa: E731
-    kitti.write_poses(data / "poses" / "00.txt", to_poses(rel))
-    kitti.write_poses(run / "eval" / "poses" / "00.txt", to_poses(est))
-    (run / "config.json").write_text(json.dumps({"data": {"root": str(data), "test_sequences": ["00"]}}))
-    payload = drift_sources.main([str(run), "--json", str(tmp_path / "out.json")])
-    rows = {r["variant"]: r for r in payload["runs"][0]["rows"]}
-    assert rows["as predicted"]["t_rel"] > 5.0
-    assert rows["true heading (pitch)"]["t_rel"] < 0.01 and rows["true rotation"]["r_rel"] < 1e-6
-    assert rows["true forward (z)"]["t_rel"] == pytest.approx(rows["as predicted"]["t_rel"], rel=0.2)
-    assert json.loads((tmp_path / "out.json").read_text())["runs"][0]["sequences"] == ["00"]
+    gt, est_poses = to_poses(rel), to_poses(est)
+    drift = {name: metrics.kitti_drift(gt, metrics.with_truth(gt, est_poses, dofs)) for name, dofs in metrics.DRIFT_SOURCES.items()}
+    assert metrics.kitti_drift(gt, est_poses)["t_rel"] > 5.0
+    assert drift["true heading"]["t_rel"] < 0.01 and drift["true heading"]["r_rel"] < 1e-6
+    assert drift["true forward"]["t_rel"] == pytest.approx(metrics.kitti_drift(gt, est_poses)["t_rel"], rel=0.2)
+    np.testing.assert_allclose(metrics.with_truth(gt, est_poses, ("x", "y", "z", "roll", "pitch", "yaw")), gt, atol=1e-9)

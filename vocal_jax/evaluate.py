@@ -6,7 +6,8 @@ Two modes:
   from the flow cache (the run's own, or for a foreign ``--data`` root, ``OUT/flow_cache`` or
   ``--cache``: never inside the data root); the prediction is :mod:`vocal_jax.predict`'s
   (``OUT/poses/NN.txt``, ``.tum``, ``_motion.csv``); then the trajectories are scored with the
-  devkit's drift, per-pair errors (any clip length, and by turn rate), ATE and RPE, beside two
+  devkit's drift (and where it is made: the drift again with the true heading or forward motion),
+  per-pair errors (any clip length, and by turn rate), ATE and RPE, beside two
   baselines (the classical one read back from the flow cache where it was kept), and the
   features are ranked against the ground truth (paper Table 1) along the principal directions
   the checkpoint stores (fitted on training pairs).
@@ -124,6 +125,7 @@ def _evaluate_sequences(
     methods: dict[str, dict[str, Any]] = {m: {"kitti": {}, "pairs": {}, "ate": {}} for m in (("classical", "constant_mean") if classical else ("constant_mean",))}
     segments: dict[str, list] = {"vocal": [], **{m: [] for m in methods}}
     pairs: dict[str, list[pair_errors.PairErrors]] = {method: [] for method in segments}
+    sources: dict[str, dict[str, metrics.SegmentErrors]] = {v: {} for v in metrics.DRIFT_SOURCES}
     for name in progress_bar(names, desc="eval", unit="seq", enabled=progress):
         seq = opened[name]
         trajectory = predict_trajectory(run, pipeline.eval_batches(cache_path, name, batch_size=run.batch_size))
@@ -138,6 +140,8 @@ def _evaluate_sequences(
             target["kitti"][name], target["ate"][name] = scores["kitti"], scores["ate"]
             target["pairs"][name] = pair_errors.pair_summary(pairs[method][-1])
         results["rpe"][name] = metrics.relative_pose_error(seq.poses, trajectory.poses)
+        for variant, dofs in metrics.DRIFT_SOURCES.items():
+            sources[variant][name] = metrics.segment_errors(seq.poses, metrics.with_truth(seq.poses, trajectory.poses, dofs))
         rows = trajectory.rows
         results["ranking"][name] = {
             dof: ranking.rank_correlations(rows["features"][h], rows["labels"][:, h], *directions[h]) for h, dof in enumerate(DOF_NAMES)
@@ -146,6 +150,10 @@ def _evaluate_sequences(
     results["kitti"]["all"] = metrics.drift_summary(segments["vocal"])
     results["pairs"]["all"] = pair_errors.pair_summary(pairs["vocal"])
     results["pairs_by_turn"] = pair_errors.by_turn(pairs["vocal"])
+    results["drift_sources"] = {
+        variant: {"all": metrics.drift_summary(list(per_seq.values())), **{n: metrics.drift_summary(seg) for n, seg in per_seq.items()}}
+        for variant, per_seq in sources.items()
+    }
     for method in methods:
         methods[method]["kitti"]["all"] = metrics.drift_summary(segments[method])
         methods[method]["pairs"]["all"] = pair_errors.pair_summary(pairs[method])

@@ -44,6 +44,7 @@ from typing import Any
 
 import numpy as np
 
+from vocal_jax import DOF_NAMES, geometry
 # Poses beyond it overflow the alignment and drift arithmetic; read_poses refuses them too.
 from vocal_jax.data.kitti import MAX_POSE_VALUE
 
@@ -299,6 +300,38 @@ def kitti_drift(gt_poses: np.ndarray, est_poses: np.ndarray, **options: Any) -> 
     """
     seg = segment_errors(gt_poses, est_poses, **options)
     return drift_summary(seg, lengths=options.get("lengths", DEVKIT_LENGTHS))
+
+
+DRIFT_SOURCES: dict[str, tuple[str, ...]] = {
+    "true heading": ("pitch",),
+    "true forward": ("z",),
+    "true heading and forward": ("pitch", "z"),
+}
+"""Where a drift is made: the DoFs that :func:`with_truth` takes from the ground truth, by name."""
+
+
+def with_truth(gt_poses: np.ndarray, est_poses: np.ndarray, dofs: Sequence[str]) -> np.ndarray:
+    """The estimated trajectory re-chained with ``dofs`` of every pair's motion taken from the truth.
+
+    A drift that falls to a few per cent with the true heading (``pitch``, docs/conventions.md
+    §2) was a heading problem; one that falls with the true forward motion (``z``), a speed one.
+
+    Args:
+      gt_poses, est_poses: (n, 4, 4) world-from-camera poses, frame for frame.
+      dofs: names of ``vocal_jax.DOF_NAMES``.
+
+    Returns:
+      (n, 4, 4) poses chained from the identity.
+
+    >>> gt = np.tile(np.eye(4), (4, 1, 1)); gt[:, 2, 3] = np.arange(4.0)
+    >>> est = gt.copy(); est[:, 2, 3] *= 2                  # twice the speed
+    >>> with_truth(gt, est, ("z",))[:, 2, 3].tolist()
+    [0.0, 1.0, 2.0, 3.0]
+    """
+    est6, gt6 = geometry.relative_6dof(est_poses), geometry.relative_6dof(gt_poses)
+    idx = [DOF_NAMES.index(d) for d in dofs]
+    est6[:, idx] = gt6[:, idx]
+    return geometry.chain(np.stack([geometry.se3_from_6dof(v) for v in est6]))
 
 
 def read_pose_pair(gt_path: str | os.PathLike, est_path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
