@@ -359,3 +359,7 @@ def test_with_truth_puts_a_heading_error_in_the_heading():
     assert drift["true heading"]["t_rel"] < 0.01 and drift["true heading"]["r_rel"] < 1e-6
     assert drift["true forward"]["t_rel"] == pytest.approx(metrics.kitti_drift(gt, est_poses)["t_rel"], rel=0.2)
     np.testing.assert_allclose(metrics.with_truth(gt, est_poses, ("x", "y", "z", "roll", "pitch", "yaw")), gt, atol=1e-9)
+    with pytest.raises(ValueError, match=r"\['heading'\] are not DoF names"):
+        metrics.with_truth(gt, est_poses, ("heading",))
+    with pytest.raises(ValueError, match="must match frame for frame"):
+        metrics.with_truth(gt, est_poses[:-1], ("z",))

@@ -323,11 +323,18 @@ def with_truth(gt_poses: np.ndarray, est_poses: np.ndarray, dofs: Sequence[str])
     Returns:
       (n, 4, 4) poses chained from the identity.
 
+    Raises:
+      ValueError: on poses :func:`check_pose_pair` refuses, or a name that is not a DoF's.
+
     >>> gt = np.tile(np.eye(4), (4, 1, 1)); gt[:, 2, 3] = np.arange(4.0)
     >>> est = gt.copy(); est[:, 2, 3] *= 2                  # twice the speed
     >>> with_truth(gt, est, ("z",))[:, 2, 3].tolist()
     [0.0, 1.0, 2.0, 3.0]
     """
+    gt_poses, est_poses = check_pose_pair(gt_poses, est_poses)
+    unknown = [d for d in dofs if d not in DOF_NAMES]
+    if unknown:
+        raise ValueError(f"with_truth: {unknown} are not DoF names; the six are {list(DOF_NAMES)}")
     est6, gt6 = geometry.relative_6dof(est_poses), geometry.relative_6dof(gt_poses)
     idx = [DOF_NAMES.index(d) for d in dofs]
     est6[:, idx] = gt6[:, idx]
