@@ -1,4 +1,4 @@
-"""Trajectory metrics: KITTI drift exactly as the official devkit computes it, ATE and RPE.
+"""Trajectory metrics: KITTI drift exactly as the official devkit computes it, where it is made, ATE and RPE.
 
 KITTI drift (docs/conventions.md §6; the devkit's ``evaluate_odometry.cpp``, reproduced step by step):
 
@@ -28,6 +28,10 @@ differs from the devkit where rotation errors are small, because the devkit's fl
 rarely where float32 distance sums over kilometres move a segment's end by one frame.
 Means over segments are taken in float64 either way; the devkit sums them in float32, which is
 what is left of the difference for bins of 1000s of segments.
+
+Where a drift is made: :func:`with_truth` chains a trajectory again with some of each pair's
+six numbers taken from the ground truth (the heading, the forward motion: :data:`DRIFT_SOURCES`),
+whose drift ``eval`` reports beside the drift itself.
 
 ATE and RPE come from evo. What is defined on a clip shorter than the devkit's shortest segment
 (per-pair errors) is :mod:`vocal_jax.pair_errors`; the feature ranking of paper Table 1 is
