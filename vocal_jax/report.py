@@ -165,15 +165,6 @@ def world_table(by_world: dict[str, Any], method: str = "vocal") -> str:
     return text + "\n"
 
 
-def source_table(results: dict[str, Any], sequences: list[str]) -> str:
-    """t_rel and r_rel as predicted and with DoFs taken from the truth, overall and per sequence."""
-    rows = {"as predicted": results["kitti"], **results["drift_sources"]}
-    text = "| Trajectory | all | " + " | ".join(sequences) + " |\n|---|---|" + "---|" * len(sequences) + "\n"
-    for name, drift in rows.items():
-        text += f"| {name} | " + " | ".join(f"{fmt(drift[s]['t_rel'])} / {fmt(drift[s]['r_rel'])}" for s in ["all", *sequences]) + " |\n"
-    return text
-
-
 def _by_method(results: dict[str, Any], key: str, method: str) -> dict[str, Any]:
     """``results[key]`` under ``method``, then each baseline's ``key`` entry under its own name."""
     return {method: results[key], **{m: r[key] for m, r in results.get("baselines", {}).items() if key in r}}
@@ -195,7 +186,8 @@ def write(out: str | Path, results: dict[str, Any], *, notes: list[str], method:
     if "drift_sources" in results and results["kitti"]["all"]["segments"]:
         text += ("## Where the drift is made (t_rel % / r_rel deg/100 m)\n\n"
                  "The same trajectories chained again with some of each pair's six numbers taken from the ground truth: "
-                 "the heading (pitch), the forward motion (z), or both.\n\n" + source_table(results, sequences) + "\n")
+                 "the heading (pitch), the forward motion (z), or both.\n\n"
+                 + drift_table({"as predicted": results["kitti"], **results["drift_sources"]}, sequences) + "\n")
     if "pairs" in results:
         text += "## Per-pair errors (any clip length)\n\n" + pair_table(_by_method(results, "pairs", method), sequences) + "\n"
     if "pairs_by_turn" in results:
