@@ -352,8 +352,7 @@ def test_with_truth_puts_a_heading_error_in_the_heading():
     rel[:, 4] = 0.01 * np.sin(np.arange(600) / 25.0)
     est = rel.copy()
     est[:, 4] += 0.002  # 0.11 degrees a frame
-    to_poses = lambda v: geometry.chain(np.stack([geometry.se3_from_6dof(x) for x in v]))  # noqa: E731
-    gt, est_poses = to_poses(rel), to_poses(est)
+    gt, est_poses = (geometry.chain(geometry.se3_from_6dof(v)) for v in (rel, est))
     drift = {name: metrics.kitti_drift(gt, metrics.with_truth(gt, est_poses, dofs)) for name, dofs in metrics.DRIFT_SOURCES.items()}
     assert metrics.kitti_drift(gt, est_poses)["t_rel"] > 5.0
     assert drift["true heading"]["t_rel"] < 0.01 and drift["true heading"]["r_rel"] < 1e-6

@@ -342,7 +342,7 @@ def with_truth(gt_poses: np.ndarray, est_poses: np.ndarray, dofs: Sequence[str])
     est6, gt6 = geometry.relative_6dof(est_poses), geometry.relative_6dof(gt_poses)
     idx = [DOF_NAMES.index(d) for d in dofs]
     est6[:, idx] = gt6[:, idx]
-    return geometry.chain(np.stack([geometry.se3_from_6dof(v) for v in est6]))
+    return geometry.chain(geometry.se3_from_6dof(est6))
 
 
 def read_pose_pair(gt_path: str | os.PathLike, est_path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
