@@ -21,7 +21,6 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
-from vocal_jax import rnc_loss as rnc
 from vocal_jax.rnc_loss import rnc_loss, sup_rnc_loss
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
@@ -394,37 +393,6 @@ def test_shard_map_on_two_host_devices() -> None:
     out = subprocess.run([sys.executable, "-c", _TWO_DEVICE_SCRIPT], env=env, capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr[-3000:]
     assert out.stdout.strip().endswith("ok")
-
-
-def test_parallel_path_matches_sequential_path() -> None:
-    # CPU runs the sequential passes; accelerators run the parallel ones: both must agree.
-    rng = np.random.default_rng(0)
-    n = 33
-    s = jnp.asarray(rng.normal(size=(n, n)) * 30, jnp.float32)
-    # The (position, row) layout: each column is one anchor's sorted keys, with tie runs.
-    keys = np.sort(rng.integers(0, 8, size=(n, n)), axis=0)
-    keys[:, 3] = 0  # a masked anchor: no real pair in its row
-    first = jnp.asarray(np.concatenate([np.ones((1, n), bool), keys[1:] != keys[:-1]], axis=0))
-    real = jnp.asarray(keys != 0)
-    total_seq, log_w_seq = rnc._contrast_sequential(s, first, real)
-    total_par, log_w_par = rnc._contrast_parallel(s, first, real)
-    np.testing.assert_allclose(total_seq, total_par, rtol=1e-5)
-    np.testing.assert_allclose(log_w_seq, log_w_par, rtol=1e-5)
-    np.testing.assert_allclose(
-        rnc._share_sequential(s, log_w_seq, real), rnc._share_parallel(s, log_w_par, real), rtol=1e-5, atol=1e-7
-    )
-    assert float(total_seq[3]) == 0.0
-
-
-def test_row_argsort_is_a_stable_argsort() -> None:
-    rng = np.random.default_rng(0)
-    for n in (2, 7, 64, 300):
-        # Values differ in the high and the low radix digit, with many ties.
-        keys = (rng.integers(0, 6, size=(n, n)).astype(np.uint32) << 28) | rng.integers(0, 3, size=(n, n)).astype(np.uint32)
-        np.testing.assert_array_equal(rnc._row_argsort(jnp.asarray(keys)), np.argsort(keys, axis=1, kind="stable"))
-    with jax.enable_x64(True):
-        keys = rng.integers(0, 2**62, size=(40, 40), dtype=np.uint64) >> rng.integers(0, 62, size=(40, 40)).astype(np.uint64)
-        np.testing.assert_array_equal(rnc._row_argsort(jnp.asarray(keys)), np.argsort(keys, axis=1, kind="stable"))
 
 
 # --------------------------------------------------------------------------- SupRNC and errors

@@ -13,27 +13,19 @@ Algorithm, O(n² log n) time and O(n²) memory, no Python loop over rows:
 1. Logits from the Gram matrix (one matmul, never an n×n×d difference tensor), the features
    first centred and scaled by a constant so that huge and tiny scales neither overflow nor
    underflow. A custom VJP gives the distances' closed-form gradient, 0 at zero distance.
-2. Each row's label distances become unsigned sort keys (the bit pattern of a non-negative
-   float orders like the float); the anchor itself and masked rows get the key 0, below every
-   real distance, so they fall outside every denominator.
-3. Each row is argsorted once by an LSD radix sort of two one-operand uint32 sorts of
-   ``digit · 2^b + position`` (a one-operand integer sort is several times faster on CPU than
-   a sort carrying a payload); equal distances end up side by side.
-4. In that order the denominator of pair (i, j) is the reverse cumulative log-sum-exp of row i
-   read at the first position of j's tie group: the tie rule exactly. A row's sum is
-   Σ_groups size · tail − Σ s, computed in one sweep.
-5. A custom VJP: the gradient is a forward cumulative log-sum-exp over the tie groups, so the
-   backward pass never differentiates through a scan; one scatter puts it back in place.
+2. The ranking (:mod:`vocal_jax.rank_contrast`): each row's label distances become sort keys,
+   each row is argsorted once, and in that order the tie rule's denominators are reverse
+   cumulative log-sum-exps, summed in one sweep, with a custom VJP that never differentiates
+   through a scan.
 
-On CPU the sweeps are sequential ``lax.scan``s vectorised across rows; on accelerators they
-are parallel prefix scans. Log-space throughout, so any logit range is exact (temperature 0.05
-and huge features included). Computation is in float32 at least (bf16 features are promoted; float64 stays float64).
+Log-space throughout, so any logit range is exact (temperature 0.05 and huge features
+included). Computation is in float32 at least (bf16 features are promoted; float64 stays
+float64).
 """
 
 from __future__ import annotations
 
 import inspect
-import math
 from typing import Any, Literal
 
 import jax
@@ -41,6 +33,7 @@ import jax.numpy as jnp
 from jax import lax
 
 from vocal_jax import paper
+from vocal_jax.rank_contrast import EXCLUDED_KEY, label_keys, ranked_contrast, row_argsort, take_rows
 
 # The paper's τ and λ (docs/conventions.md §5), the defaults of both losses.
 DEFAULT_TEMPERATURE = paper.TEMPERATURE
@@ -53,8 +46,6 @@ MAX_ROWS = 1 << 15
 # Gram-matrix squared distances below this many ulps of ‖a‖² + ‖b‖² are rounding noise of
 # the Gram identity; they are set to exactly 0 so duplicated rows get distance 0 on any backend.
 _GRAM_NOISE_ULPS = 8.0
-_SORT_BLOCKS = 4  # row blocks sorted as independent operations (see _sort_rows)
-_EXCLUDED_KEY = 0  # sort key of the anchor itself and of masked rows: below every distance
 
 LabelDistance = Literal["l1", "l2"]
 FeatureSimilarity = Literal["l2", "cosine"]
@@ -266,14 +257,14 @@ def _rnc_flat(
 ) -> jax.Array:
     """RNC on (n, d) features, (n, k) labels and an (n,) mask, all shapes already checked."""
     logits = _pair_logits(features, valid, temperature, feature_similarity)
-    keys = _label_keys(lax.stop_gradient(labels), valid, label_distance)
-    perm = _row_argsort(keys)
-    sorted_keys = _take_rows(keys, perm)
+    keys = label_keys(lax.stop_gradient(labels), valid, label_distance)
+    perm = row_argsort(keys)
+    sorted_keys = take_rows(keys, perm)
     starts = sorted_keys[:, 1:] != sorted_keys[:, :-1]
     first = jnp.concatenate([jnp.ones_like(starts, shape=(starts.shape[0], 1)), starts], axis=1)
     # The scans run positions-major, (position, row): each sequential step then reads one
     # contiguous row. Gathers stay row-major, where they are cache-friendly.
-    per_row = _ranked_contrast(logits, perm, first.T, (sorted_keys != _EXCLUDED_KEY).T)
+    per_row = ranked_contrast(logits, perm, first.T, (sorted_keys != EXCLUDED_KEY).T)
     m = jnp.sum(valid).astype(logits.dtype)
     pairs = m * (m - 1.0)
     return jnp.where(pairs > 0, jnp.sum(per_row) / jnp.maximum(pairs, 1.0), 0.0)
@@ -330,170 +321,3 @@ def _pairwise_distances_bwd(residuals: tuple[jax.Array, jax.Array], cot: jax.Arr
 
 
 _pairwise_distances.defvjp(_pairwise_distances_fwd, _pairwise_distances_bwd)
-
-
-def _label_keys(labels: jax.Array, valid: jax.Array, distance: str) -> jax.Array:
-    """(n, n) unsigned sort keys of d_ij: 0 on the diagonal and for masked rows or columns.
-
-    A non-negative float's bit pattern, read as an unsigned integer, orders like the float;
-    one is added so that 0 stays free for the excluded pairs. "l2" keys the squared
-    distance: the same order and the same ties as the distance.
-    """
-    dtype = jnp.promote_types(labels.dtype, jnp.float32)
-    y = labels.astype(dtype)
-    d = jnp.zeros((y.shape[0], y.shape[0]), dtype)
-    for c in range(y.shape[1]):  # label components (k is small): keeps memory at n², not n²·k
-        diff = y[:, None, c] - y[None, :, c]
-        d = d + (jnp.abs(diff) if distance == "l1" else diff * diff)
-    uint = jnp.uint64 if dtype == jnp.float64 else jnp.uint32
-    n = y.shape[0]
-    keep = valid[:, None] & valid[None, :] & ~jnp.eye(n, dtype=bool)
-    return jnp.where(keep, lax.bitcast_convert_type(d, uint) + 1, jnp.asarray(_EXCLUDED_KEY, uint))
-
-
-def _take_rows(a: jax.Array, idx: jax.Array) -> jax.Array:
-    """``take_along_axis(a, idx, axis=1)`` for (n, n) arrays, as one flat gather (faster on CPU)."""
-    rows, cols = idx.shape
-    flat = idx + cols * lax.broadcasted_iota(jnp.int32, idx.shape, 0)
-    return a.reshape(-1)[flat.reshape(-1)].reshape(rows, cols)
-
-
-def _row_argsort(keys: jax.Array) -> jax.Array:
-    """Stable argsort of each row of (n, n) unsigned keys: an LSD radix sort of sorts.
-
-    Each pass sorts one uint32 of ``digit · 2^b + position``, a one-operand integer sort
-    (several times faster on CPU than a sort carrying a payload); positions from the previous
-    pass break the ties, which keeps the passes stable.
-    """
-    n = keys.shape[-1]
-    bits = max(1, (n - 1).bit_length())  # of a column index in [0, n)
-    width = 32 - bits
-    low = jnp.uint32((1 << bits) - 1)
-    pos = lax.broadcasted_iota(jnp.uint32, keys.shape, 1)
-    order = None
-    for shift in range(0, 8 * keys.dtype.itemsize, width):  # 2 passes for 32-bit keys, 3 for 64
-        digit = ((keys >> shift) & ((1 << width) - 1)).astype(jnp.uint32)
-        if order is not None:
-            digit = _take_rows(digit, order)
-        step = (_sort_rows((digit << bits) | pos) & low).astype(jnp.int32)
-        order = step if order is None else _take_rows(order, step)
-    return order
-
-
-def _sort_rows(x: jax.Array) -> jax.Array:
-    """``jnp.sort(x, axis=-1)`` as independent sorts of row blocks. One XLA sort runs on one
-    CPU core; the CPU runtime runs independent operations concurrently, so blocks use both."""
-    bounds = [round(k * x.shape[0] / _SORT_BLOCKS) for k in range(_SORT_BLOCKS + 1)]
-    blocks = [jnp.sort(x[lo:hi], axis=-1) for lo, hi in zip(bounds[:-1], bounds[1:]) if hi > lo]
-    return blocks[0] if len(blocks) == 1 else jnp.concatenate(blocks, axis=0)
-
-
-@jax.custom_vjp
-def _ranked_contrast(logits: jax.Array, perm: jax.Array, first: jax.Array, real: jax.Array) -> jax.Array:
-    """Per anchor row, Σ_j −log(exp s_ij / Σ_{k: d_ik ≥ d_ij} exp s_ik) over the real pairs.
-
-    Args:
-      logits: (n, n) s_ij.
-      perm: (n, n) ``perm[i, p]``: row i's column at sorted position p (ascending label
-        distance, ties side by side).
-      first: (n, n) positions-major, ``first[p, i]``: whether p starts a tie group of row i.
-      real: (n, n) positions-major: whether the pair is real (not the anchor, not masked).
-
-    Returns:
-      (n,) the rows' sums.
-    """
-    return _ranked_contrast_fwd(logits, perm, first, real)[0]
-
-
-Residuals = tuple[jax.Array, jax.Array, jax.Array, jax.Array]
-
-
-def _ranked_contrast_fwd(
-    logits: jax.Array, perm: jax.Array, first: jax.Array, real: jax.Array
-) -> tuple[jax.Array, Residuals]:
-    # A row shift leaves every term unchanged and keeps the exponents of the backward ≤ 0.
-    shifted = _take_rows(logits - lax.stop_gradient(jnp.max(logits, axis=-1, keepdims=True)), perm).T
-    per_row, log_weight = lax.platform_dependent(
-        shifted, first, real, cpu=_contrast_sequential, default=_contrast_parallel
-    )
-    return per_row, (shifted, log_weight, perm, real)
-
-
-def _ranked_contrast_bwd(residuals: Residuals, g: jax.Array) -> tuple[jax.Array, None, None, None]:
-    shifted, log_weight, perm, real = residuals
-    grad_sorted = lax.platform_dependent(
-        shifted, log_weight, real, cpu=_share_sequential, default=_share_parallel
-    )
-    # One flat scatter (each (row, column) once): under vmap much faster than a 2-D index scatter.
-    n = perm.shape[0]
-    flat = (perm + n * lax.broadcasted_iota(jnp.int32, perm.shape, 0)).reshape(-1)
-    grad = jnp.zeros(n * n, grad_sorted.dtype).at[flat].set((grad_sorted * g[None, :]).T.reshape(-1), unique_indices=True)
-    return grad.reshape(n, n), None, None, None
-
-
-_ranked_contrast.defvjp(_ranked_contrast_fwd, _ranked_contrast_bwd)
-
-# The two passes, over the sorted positions p (axis 0; rows on axis 1). With
-# tail_p = log Σ_{q ≥ p} exp s_q and size_g the number of real pairs in the tie group that
-# starts at g, a row's sum is Σ_g size_g · tail_g − Σ_real s, and its gradient is
-# ∂/∂s_q = Σ_{g ≤ q} size_g · exp(s_q − tail_g) − real_q: a forward cumulative LSE of
-# log_weight_g = log size_g − tail_g. Two implementations of each: on CPU a sequential
-# ``lax.scan`` over the positions, vectorised across rows, fuses each pass into one sweep and is
-# several times faster than a parallel prefix scan (``lax.cumlogsumexp`` even lowers to an
-# O(n²) reduce-window there); on accelerators the parallel scans avoid n serial steps.
-
-
-def _contrast_sequential(s: jax.Array, first: jax.Array, real: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """Row sums and log-weights in one reverse sweep over the sorted positions."""
-
-    def step(carry: tuple[jax.Array, ...], position: tuple[jax.Array, ...]) -> tuple[tuple[jax.Array, ...], jax.Array]:
-        tail, count, total = carry
-        s_p, first_p, real_p = position
-        tail = jnp.logaddexp(tail, s_p)
-        count = count + real_p.astype(s_p.dtype)
-        size = jnp.where(first_p, count, 0.0)
-        total = total + size * tail - jnp.where(real_p, s_p, 0.0)
-        log_weight = jnp.where(size > 0, jnp.log(jnp.maximum(size, 1.0)) - tail, -jnp.inf)
-        return (tail, jnp.where(first_p, 0.0, count), total), log_weight
-
-    # "_like": inside shard_map the carry must vary over the same mesh axes as the data.
-    zero = jnp.zeros_like(s[0])
-    (_, _, total), log_weight = lax.scan(step, (zero - jnp.inf, zero, zero), (s, first, real), reverse=True)
-    return total, log_weight
-
-
-def _contrast_parallel(s: jax.Array, first: jax.Array, real: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """:func:`_contrast_sequential` with parallel prefix scans."""
-    n = s.shape[0]
-    tail = lax.associative_scan(jnp.logaddexp, s, reverse=True, axis=0)
-    pos = lax.broadcasted_iota(jnp.int32, s.shape, 0)
-    later_firsts = jnp.concatenate([jnp.where(first, pos, n)[1:], jnp.full_like(pos[:1], n)], axis=0)
-    size = lax.associative_scan(jnp.minimum, later_firsts, reverse=True, axis=0) - pos
-    size = jnp.where(first & real, size, 0).astype(s.dtype)
-    total = jnp.sum(size * tail - jnp.where(real, s, 0.0), axis=0)
-    log_weight = jnp.where(size > 0, jnp.log(jnp.maximum(size, 1.0)) - tail, -jnp.inf)
-    return total, log_weight
-
-
-def _share_from_cumulative(s: jax.Array, cum: jax.Array, real: jax.Array, n: int) -> jax.Array:
-    # The share is at most the number of pairs n; the clamp only matters where rounding at
-    # huge logit scales (|s| ~ 1e20) would otherwise give exp(large) = inf.
-    share = jnp.exp(jnp.minimum(s + cum, math.log(n)))
-    return jnp.where(real, share - 1.0, 0.0)
-
-
-def _share_sequential(s: jax.Array, log_weight: jax.Array, real: jax.Array) -> jax.Array:
-    """∂(row sum)/∂s at each sorted position, in one forward sweep."""
-
-    def step(cum: jax.Array, position: tuple[jax.Array, ...]) -> tuple[jax.Array, jax.Array]:
-        s_p, log_weight_p, real_p = position
-        cum = jnp.logaddexp(cum, log_weight_p)
-        return cum, _share_from_cumulative(s_p, cum, real_p, s.shape[0])
-
-    return lax.scan(step, jnp.full_like(s[0], -jnp.inf), (s, log_weight, real))[1]
-
-
-def _share_parallel(s: jax.Array, log_weight: jax.Array, real: jax.Array) -> jax.Array:
-    """:func:`_share_sequential` with a parallel prefix scan."""
-    cum = lax.associative_scan(jnp.logaddexp, log_weight, axis=0)
-    return _share_from_cumulative(s, cum, real, s.shape[0])
