@@ -1,0 +1,177 @@
+"""Which part of the flow window carries a trained model's heading error on a real clip.
+
+On the real on-ramp (KITTI 01, frames 0–50) the default reads the sharp turns about 3× worse
+than it reads sharp turns on our renders, even when the renders replay the clip's own motion
+(benchmarks/RESULTS.md, "Real clips"). This benchmark finds where in the window the difference
+is. It takes the clip's pairs that turn at least ``--min-turn`` degrees (pitch, the heading:
+docs/conventions.md §2) and renders the same motion in each of ``--worlds`` (the clip's
+ground-truth poses replayed by the simulator, the run's frame size). For every source (real,
+each world; the clip is read as it is, so its camera should be the run's, as 01's is) and
+every band of the model's window (the top, middle and bottom thirds of the centre crop):
+
+- **Farneback**: the median horizontal flow over the band divided by the median horizontal
+  flow that the true rotation alone gives there (points at infinity), and the share of "dead"
+  pixels (|flow| < 1 px). On the band at the horizon both are nearly the rotation's.
+- **The model**: the run's reading of the turn (predicted ÷ true pitch, median and quartiles),
+  its heading error (degrees, median) and its forward-speed ratio, on the pairs as they are and
+  on hybrids: the real window with one band taken from a render of the same pair, the render
+  with that band taken from the real window, and the real window with the band zeroed. A band
+  whose swap moves the reading towards the render's carries the gap.
+
+Run::
+
+    python benchmarks/heading_gap.py --run runs/synthetic --json benchmarks/results/heading_gap.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import pathlib
+import sys
+import tempfile
+from collections.abc import Sequence
+from typing import Any
+
+import cv2
+import numpy as np
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+import harness  # noqa: E402
+
+from vocal_jax import geometry  # noqa: E402
+from vocal_jax.data import kitti  # noqa: E402
+from vocal_jax.flow import FlowWindow, pair_flow  # noqa: E402
+from vocal_jax.predict import LoadedRun, flow_batches, load_run, predict_trajectory  # noqa: E402
+from vocal_jax.synth.dataset import synthesize  # noqa: E402
+
+KITTI_REAL = pathlib.Path(__file__).resolve().parents[2] / "shared" / "data" / "kitti-real"
+BANDS = ("top", "middle", "bottom")
+DEAD_PX = 1.0
+PITCH = 4  # the heading's index among the six DoFs (docs/conventions.md §2)
+
+
+def rotation_flow_u(k: np.ndarray, rotation: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    """(len(rows), len(cols)) horizontal flow (px) of points at infinity under ``rotation``."""
+    u, v = np.meshgrid(cols.astype(np.float64), rows.astype(np.float64))
+    ray = np.linalg.solve(k, np.stack([u.ravel(), v.ravel(), np.ones(u.size)]))
+    q = k @ (rotation @ ray)
+    return (q[0] / q[2] - u.ravel()).reshape(u.shape)
+
+
+def window_flows(seq: kitti.KittiSequence, pairs: np.ndarray, window: FlowWindow) -> tuple[np.ndarray, np.ndarray]:
+    """The network windows of ``pairs`` (P, S, S, 2), and the crop at full resolution (P, C, C, 2)."""
+    full = FlowWindow("crop", window.crop, window.crop, margin=window.margin)
+    frames = {i: kitti.read_image(seq.images[i]) for i in sorted({*pairs, *(pairs + 1)})}
+    net = np.stack([pair_flow(frames[i], frames[i + 1], window) for i in pairs])
+    crop = np.stack([pair_flow(frames[i], frames[i + 1], full) for i in pairs])
+    return net, crop
+
+
+def band_rows(size: int) -> dict[str, slice]:
+    """The window's thirds, top to bottom."""
+    return {name: slice(b * size // 3, (b + 1) * size // 3) for b, name in enumerate(BANDS)}
+
+
+def farneback_bands(seq: kitti.KittiSequence, pairs: np.ndarray, crop_flow: np.ndarray, crop: int) -> dict[str, dict[str, float]]:
+    """Per band: median over pairs of Farneback's ÷ the rotation's horizontal flow, dead share."""
+    k = seq.intrinsics
+    h, w = kitti.read_image(seq.images[0]).shape
+    top, left = (h - crop) // 2, (w - crop) // 2
+    rows, cols = np.arange(top, top + crop), np.arange(left, left + crop)
+    out: dict[str, dict[str, float]] = {}
+    for name, sl in band_rows(crop).items():
+        ratios, dead = [], []
+        for p, i in enumerate(pairs):
+            rot = np.linalg.inv(seq.poses[i + 1]) @ seq.poses[i]
+            ru = rotation_flow_u(k, rot[:3, :3], rows[sl], cols)
+            f = crop_flow[p, sl]
+            ratios.append(float(np.median(f[..., 0]) / np.median(ru)))
+            dead.append(float(np.mean(np.hypot(f[..., 0], f[..., 1]) < DEAD_PX)))
+        out[name] = {"rotation_ratio": float(np.median(ratios)), "dead_share": float(np.median(dead))}
+    return out
+
+
+def reading(run: LoadedRun, flows: np.ndarray, truth: np.ndarray) -> dict[str, float]:
+    """The model's turn ratio (median, quartiles), heading error (deg) and speed ratio on ``flows``."""
+    motion = predict_trajectory(run, flow_batches(list(flows), run.batch_size), keep_features=False).motion
+    ratio = motion[:, PITCH] / truth[:, PITCH]
+    q1, q2, q3 = np.percentile(ratio, [25, 50, 75])
+    return {
+        "turn_ratio": float(q2), "turn_ratio_q1": float(q1), "turn_ratio_q3": float(q3),
+        "heading_err_deg": float(np.degrees(np.median(np.abs(motion[:, PITCH] - truth[:, PITCH])))),
+        "speed_ratio": float(np.median(motion[:, 2] / truth[:, 2])),
+    }  # fmt: skip
+
+
+def run(args: argparse.Namespace) -> dict[str, Any]:
+    cv2.setNumThreads(1)
+    model = load_run(args.run)
+    window = model.window
+    real = kitti.open_sequence(args.kitti, args.sequence)
+    truth_all = geometry.relative_6dof(real.poses)
+    pairs = np.flatnonzero(np.abs(np.degrees(truth_all[:, PITCH])) >= args.min_turn)
+    if len(pairs) == 0:
+        raise SystemExit(f"{args.kitti}/sequences/{args.sequence}: no pair turns {args.min_turn}° or more")
+    truth = truth_all[pairs]
+    h, w = kitti.read_image(real.images[0]).shape
+    sources: dict[str, kitti.KittiSequence] = {"real": real}
+    rows: list[dict[str, Any]] = []
+    with tempfile.TemporaryDirectory(prefix="vocal-heading-gap-") as tmp:
+        for world in args.worlds:
+            root = pathlib.Path(tmp) / world
+            synthesize(root, [args.sequence], frames=None, poses=real.poses, seed=args.seed, size=(w, h), progress=False, worlds=world)
+            sources[world] = kitti.open_sequence(root, args.sequence)
+        net: dict[str, np.ndarray] = {}
+        for name, seq in sources.items():
+            net[name], crop = window_flows(seq, pairs, window)
+            rows.append({"source": name, "flows": "as they are", **reading(model, net[name], truth), "bands": farneback_bands(seq, pairs, crop, window.crop)})
+            print(f"{name} done", flush=True)
+    for world in args.worlds:
+        for band, sl in band_rows(window.size).items():
+            x = net["real"].copy()
+            x[:, sl] = net[world][:, sl]
+            rows.append({"source": "real", "flows": f"{band} from {world}", **reading(model, x, truth)})
+            x = net[world].copy()
+            x[:, sl] = net["real"][:, sl]
+            rows.append({"source": world, "flows": f"{band} from real", **reading(model, x, truth)})
+    for band, sl in band_rows(window.size).items():
+        x = net["real"].copy()
+        x[:, sl] = 0.0
+        rows.append({"source": "real", "flows": f"{band} zeroed", **reading(model, x, truth)})
+    config = {"run": str(args.run), "step": model.step, "kitti": str(args.kitti), "sequence": args.sequence, "min_turn_deg": args.min_turn}
+    return {"config": {**config, "worlds": args.worlds, "seed": args.seed, "pairs": len(pairs)}, "rows": rows}
+
+
+COLUMNS = [
+    ("source", "source", "s"), ("flows", "flows", "s"), ("turn_ratio", "turn ratio", ".3f"), ("turn_ratio_q1", "q1", ".3f"),
+    ("turn_ratio_q3", "q3", ".3f"), ("heading_err_deg", "heading err deg", ".3f"), ("speed_ratio", "speed ratio", ".3f"),
+]
+
+
+def report(payload: dict[str, Any]) -> str:
+    m, c = payload["machine"], payload["config"]
+    lines = [f"{m['cpu']} (commit {m.get('git_commit')}); {c['pairs']} pairs of {c['sequence']} turning ≥ {c['min_turn_deg']}°"]
+    for row in payload["rows"]:
+        if "bands" in row:
+            bands = "  ".join(f"{b}: {v['rotation_ratio']:.2f} of the rotation, {v['dead_share']:.2f} dead" for b, v in row["bands"].items())
+            lines.append(f"Farneback, {row['source']}: {bands}")
+    return "\n".join(lines) + "\n" + harness.format_table(payload["rows"], COLUMNS)
+
+
+def options() -> argparse.ArgumentParser:
+    p = harness.parser(__doc__)
+    p.add_argument("--run", type=pathlib.Path, required=True, help="a trained run folder")
+    p.add_argument("--kitti", type=pathlib.Path, default=KITTI_REAL, help="KITTI-layout root of the real clip")
+    p.add_argument("--sequence", default="01")
+    p.add_argument("--worlds", nargs="+", default=["street", "suburb"], help="families to render the clip's motion in")
+    p.add_argument("--min-turn", type=float, default=1.5, help="degrees of heading change a pair at least")
+    p.add_argument("--seed", type=int, default=0)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
+    return harness.main(options(), run, report, argv, packages=("jax", "numpy", "opencv-python-headless"))
+
+
+if __name__ == "__main__":
+    main()
