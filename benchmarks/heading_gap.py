@@ -13,7 +13,8 @@ every band of the model's window (the top, middle and bottom thirds of the centr
   flow that the true rotation alone gives there (points at infinity), and the share of "dead"
   pixels (|flow| < 1 px). On the band at the horizon both are nearly the rotation's.
 - **The model**: the run's reading of the turn (predicted ÷ true pitch, median and quartiles),
-  its heading error (degrees, median) and its forward-speed ratio, on the pairs as they are and
+  its heading error (degrees, median), its forward-speed ratio and forward-speed error (%,
+  median of |predicted − true| ÷ true z), on the pairs as they are and
   on hybrids: the real window with one band taken from a render of the same pair, the render
   with that band taken from the real window, and the real window with the band zeroed. A band
   whose swap moves the reading towards the render's carries the gap.
@@ -100,6 +101,7 @@ def reading(run: LoadedRun, flows: np.ndarray, truth: np.ndarray) -> dict[str, f
         "turn_ratio": float(q2), "turn_ratio_q1": float(q1), "turn_ratio_q3": float(q3),
         "heading_err_deg": float(np.degrees(np.median(np.abs(motion[:, PITCH] - truth[:, PITCH])))),
         "speed_ratio": float(np.median(motion[:, 2] / truth[:, 2])),
+        "speed_err_pct": float(100.0 * np.median(np.abs(motion[:, 2] - truth[:, 2]) / np.abs(truth[:, 2]))),
     }  # fmt: skip
 
 
@@ -145,6 +147,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 COLUMNS = [
     ("source", "source", "s"), ("flows", "flows", "s"), ("turn_ratio", "turn ratio", ".3f"), ("turn_ratio_q1", "q1", ".3f"),
     ("turn_ratio_q3", "q3", ".3f"), ("heading_err_deg", "heading err deg", ".3f"), ("speed_ratio", "speed ratio", ".3f"),
+    ("speed_err_pct", "speed err %", ".1f"),
 ]
 
 
