@@ -88,4 +88,19 @@ def test_a_failed_restore_leaves_no_tracebacks_behind(tmp_path):
         assert seen == [other]
         reader.close()
     finally:
-        sys.unraisablehook = previous
+        # As in any process after a failed restore: late callbacks stay dropped (pytest's own
+        # hook would report them as warnings of whichever test runs next).
+        checkpoints._drop_closed_loop_callbacks(previous)
+
+
+def test_a_restore_that_works_gives_the_hook_back(tmp_path):
+    """The callbacks are held from the start of every restore (they arrive before a failure
+    reaches `restore`); one that works puts back the hook it found, and hides nothing."""
+    hook = sys.unraisablehook
+    manager = checkpoints.make_manager(tmp_path, keep=1)
+    checkpoints.save(manager, 1, _tree(1), loader={}, meta=_meta(1))
+    checkpoints.finish(manager)
+    reader = checkpoints.make_manager(tmp_path, keep=1, read_only=True)
+    state, _, meta = checkpoints.restore(reader, 1, checkpoints.abstract_like(_tree(1)))
+    assert meta.step == 1 and sys.unraisablehook is hook
+    reader.close()

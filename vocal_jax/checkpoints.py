@@ -180,17 +180,23 @@ def restore(manager: ocp.CheckpointManager, step: int, abstract_state: Any) -> t
       CheckpointError: the step cannot be restored (a deleted or truncated file, another model),
         naming the step, the reason, and the steps there are.
     """
+    previous, held = sys.unraisablehook, []
+    sys.unraisablehook = _holding_closed_loop_callbacks(previous, held)
     try:
         out = manager.restore(
             step,
             args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract_state), loader=ocp.args.JsonRestore(), meta=ocp.args.JsonRestore()),
         )
     except Exception as e:  # tensorstore, pytree and JSON errors all mean the same: unusable
-        _drop_closed_loop_callbacks()
+        _drop_closed_loop_callbacks(previous)
         raise CheckpointError(
             f"{Path(manager.directory) / str(step)}: checkpoint step {step} cannot be restored ({_reason(e)}); "
             f"steps here: {sorted(manager.all_steps())}"
         ) from e
+    except BaseException:  # Ctrl-C, SIGTERM: not a damaged checkpoint
+        _stop_holding(previous, held)
+        raise
+    _stop_holding(previous, held)
     try:
         meta = Meta.from_json(out["meta"])
     except (KeyError, TypeError, ValueError) as e:
@@ -201,7 +207,33 @@ def restore(manager: ocp.CheckpointManager, step: int, abstract_state: Any) -> t
 _CLOSED_LOOP = "Event loop is closed"
 
 
-def _drop_closed_loop_callbacks() -> None:
+def _is_closed_loop_callback(unraisable: Any) -> bool:
+    return unraisable.object is None and isinstance(unraisable.exc_value, RuntimeError) and str(unraisable.exc_value) == _CLOSED_LOOP
+
+
+def _holding_closed_loop_callbacks(previous: Callable[[Any], None], held: list) -> Callable[[Any], None]:
+    """The hook for the time of one restore: "Event loop is closed" callbacks go to ``held``,
+    everything else to ``previous``. They start arriving while orbax still unwinds a failure,
+    before :func:`restore` sees the exception, so the hold starts before the restore does."""
+
+    def hook(unraisable: Any) -> None:
+        if _is_closed_loop_callback(unraisable):
+            held.append(unraisable)
+            return
+        previous(unraisable)
+
+    return hook
+
+
+def _stop_holding(previous: Callable[[Any], None], held: list) -> None:
+    """After a restore that worked: the hook it found again, and what was held passed on to it
+    (a restore that worked has no reason to leave such callbacks, so none is hidden)."""
+    sys.unraisablehook = previous
+    for unraisable in held:
+        previous(unraisable)
+
+
+def _drop_closed_loop_callbacks(previous: Callable[[Any], None]) -> None:
     """Keep a failed restore's leftover reads from printing tracebacks.
 
     When one array of a restore fails, orbax closes its event loop while tensorstore is still
@@ -210,16 +242,15 @@ def _drop_closed_loop_callbacks() -> None:
     hundreds of tracebacks around the one-line error (291 for a tree of 300 arrays). They say
     nothing the :class:`CheckpointError` does not, so exactly those are dropped, for the rest of
     the process (they keep arriving after the error); every other unraisable exception goes to
-    the hook that was there before.
+    ``previous``, the hook that was there before the restore.
     """
-    previous = sys.unraisablehook
     if getattr(previous, "drops_closed_loop_callbacks", False):
+        sys.unraisablehook = previous
         return
 
     def hook(unraisable: Any) -> None:
-        if unraisable.object is None and isinstance(unraisable.exc_value, RuntimeError) and str(unraisable.exc_value) == _CLOSED_LOOP:
-            return
-        previous(unraisable)
+        if not _is_closed_loop_callback(unraisable):
+            previous(unraisable)
 
     hook.drops_closed_loop_callbacks = True  # type: ignore[attr-defined]
     sys.unraisablehook = hook
