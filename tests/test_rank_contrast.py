@@ -37,10 +37,7 @@ def test_ranked_contrast_is_the_tie_rule_summed_per_anchor() -> None:
     valid = np.ones(n, bool)
     valid[5] = False
     keys = rank_contrast.label_keys(jnp.asarray(labels), jnp.asarray(valid), "l1")
-    perm = rank_contrast.row_argsort(keys)
-    sorted_keys = rank_contrast.take_rows(keys, perm)
-    first = jnp.concatenate([jnp.ones((n, 1), bool), sorted_keys[:, 1:] != sorted_keys[:, :-1]], axis=1)
-    got = np.asarray(rank_contrast.ranked_contrast(jnp.asarray(logits), perm, first.T, (sorted_keys != rank_contrast.EXCLUDED_KEY).T))
+    got = np.asarray(rank_contrast.ranked_contrast(jnp.asarray(logits), *rank_contrast.sorted_ties(keys)))
     d = np.abs(labels - labels.T)
     want = np.zeros(n)
     for i in range(n):

@@ -12,7 +12,8 @@ for every anchor i (docs/conventions.md §5: ties count, j itself is in its deno
    :data:`EXCLUDED_KEY`, below every real distance, so they fall outside every denominator.
 2. :func:`row_argsort`: each row argsorted once by an LSD radix sort of two one-operand uint32
    sorts of ``digit · 2^b + position`` (a one-operand integer sort is several times faster on
-   CPU than a sort carrying a payload); equal distances end up side by side.
+   CPU than a sort carrying a payload); equal distances end up side by side, and
+   :func:`sorted_ties` marks where each tie group starts.
 3. :func:`ranked_contrast`: in that order the denominator of pair (i, j) is the reverse
    cumulative log-sum-exp of row i read at the first position of j's tie group; a row's sum is
    Σ_groups size · tail − Σ s, computed in one sweep. Its custom VJP is a forward cumulative
@@ -88,6 +89,23 @@ def row_argsort(keys: jax.Array) -> jax.Array:
         step = (_sort_rows((digit << bits) | pos) & low).astype(jnp.int32)
         order = step if order is None else take_rows(order, step)
     return order
+
+
+def sorted_ties(keys: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Each row's order of its (n, n) keys and its tie groups, as :func:`ranked_contrast` reads them.
+
+    Returns:
+      ``(perm, first, real)``: ``perm`` (n, n) row-major, :func:`row_argsort`'s order; ``first``
+      and ``real`` (n, n) positions-major (``[p, i]``): whether sorted position p of row i starts
+      a tie group, and whether its pair is real (its key is not :data:`EXCLUDED_KEY`).
+    """
+    perm = row_argsort(keys)
+    sorted_keys = take_rows(keys, perm)
+    starts = sorted_keys[:, 1:] != sorted_keys[:, :-1]
+    first = jnp.concatenate([jnp.ones_like(starts, shape=(starts.shape[0], 1)), starts], axis=1)
+    # The scans run positions-major, (position, row): each sequential step then reads one
+    # contiguous row. Gathers stay row-major, where they are cache-friendly.
+    return perm, first.T, (sorted_keys != EXCLUDED_KEY).T
 
 
 def _sort_rows(x: jax.Array) -> jax.Array:

@@ -33,7 +33,7 @@ import jax.numpy as jnp
 from jax import lax
 
 from vocal_jax import paper
-from vocal_jax.rank_contrast import EXCLUDED_KEY, label_keys, ranked_contrast, row_argsort, take_rows
+from vocal_jax.rank_contrast import label_keys, ranked_contrast, sorted_ties
 
 # The paper's τ and λ (docs/conventions.md §5), the defaults of both losses.
 DEFAULT_TEMPERATURE = paper.TEMPERATURE
@@ -257,14 +257,8 @@ def _rnc_flat(
 ) -> jax.Array:
     """RNC on (n, d) features, (n, k) labels and an (n,) mask, all shapes already checked."""
     logits = _pair_logits(features, valid, temperature, feature_similarity)
-    keys = label_keys(lax.stop_gradient(labels), valid, label_distance)
-    perm = row_argsort(keys)
-    sorted_keys = take_rows(keys, perm)
-    starts = sorted_keys[:, 1:] != sorted_keys[:, :-1]
-    first = jnp.concatenate([jnp.ones_like(starts, shape=(starts.shape[0], 1)), starts], axis=1)
-    # The scans run positions-major, (position, row): each sequential step then reads one
-    # contiguous row. Gathers stay row-major, where they are cache-friendly.
-    per_row = ranked_contrast(logits, perm, first.T, (sorted_keys != EXCLUDED_KEY).T)
+    perm, first, real = sorted_ties(label_keys(lax.stop_gradient(labels), valid, label_distance))
+    per_row = ranked_contrast(logits, perm, first, real)
     m = jnp.sum(valid).astype(logits.dtype)
     pairs = m * (m - 1.0)
     return jnp.where(pairs > 0, jnp.sum(per_row) / jnp.maximum(pairs, 1.0), 0.0)
