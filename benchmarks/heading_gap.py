@@ -41,7 +41,7 @@ import harness  # noqa: E402
 
 from vocal_jax import geometry  # noqa: E402
 from vocal_jax.data import kitti  # noqa: E402
-from vocal_jax.flow import FlowWindow, pair_flow  # noqa: E402
+from vocal_jax.flow import FlowWindow, cut_window, pair_flow  # noqa: E402
 from vocal_jax.predict import LoadedRun, flow_batches, load_run, predict_trajectory  # noqa: E402
 from vocal_jax.synth.dataset import synthesize  # noqa: E402
 
@@ -60,12 +60,15 @@ def rotation_flow_u(k: np.ndarray, rotation: np.ndarray, rows: np.ndarray, cols:
 
 
 def window_flows(seq: kitti.KittiSequence, pairs: np.ndarray, window: FlowWindow) -> tuple[np.ndarray, np.ndarray]:
-    """The network windows of ``pairs`` (P, S, S, 2), and the crop at full resolution (P, C, C, 2)."""
+    """The network windows of ``pairs`` (P, S, S, 2), and the crop at full resolution (P, C, C, 2).
+
+    Farneback runs once a pair, on the run's region; the network window is that crop cut as the
+    run cuts it (a C×C field's centre C×C window is itself).
+    """
     full = FlowWindow("crop", window.crop, window.crop, margin=window.margin)
     frames = {i: kitti.read_image(seq.images[i]) for i in sorted({*pairs, *(pairs + 1)})}
-    net = np.stack([pair_flow(frames[i], frames[i + 1], window) for i in pairs])
     crop = np.stack([pair_flow(frames[i], frames[i + 1], full) for i in pairs])
-    return net, crop
+    return np.stack([cut_window(c, window) for c in crop]), crop
 
 
 def band_rows(size: int) -> dict[str, slice]:
@@ -79,12 +82,13 @@ def farneback_bands(seq: kitti.KittiSequence, pairs: np.ndarray, crop_flow: np.n
     h, w = kitti.read_image(seq.images[0]).shape
     top, left = (h - crop) // 2, (w - crop) // 2
     rows, cols = np.arange(top, top + crop), np.arange(left, left + crop)
+    # A direction of camera i is seen by camera i + 1 turned by the transpose of the motion's rotation.
+    rotations = np.swapaxes(geometry.relative_motions(seq.poses)[pairs, :3, :3], 1, 2)
     out: dict[str, dict[str, float]] = {}
     for name, sl in band_rows(crop).items():
         ratios, dead = [], []
-        for p, i in enumerate(pairs):
-            rot = np.linalg.inv(seq.poses[i + 1]) @ seq.poses[i]
-            ru = rotation_flow_u(k, rot[:3, :3], rows[sl], cols)
+        for p in range(len(pairs)):
+            ru = rotation_flow_u(k, rotations[p], rows[sl], cols)
             f = crop_flow[p, sl]
             ratios.append(float(np.median(f[..., 0]) / np.median(ru)))
             dead.append(float(np.mean(np.hypot(f[..., 0], f[..., 1]) < DEAD_PX)))
@@ -109,6 +113,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     cv2.setNumThreads(1)
     model = load_run(args.run)
     window = model.window
+    if window.mode == "resize":
+        raise SystemExit(f"{args.run}: trained on the whole frame resized (flow_mode resize); this benchmark cuts the window's thirds of a centre crop")
     real = kitti.open_sequence(args.kitti, args.sequence)
     truth_all = geometry.relative_6dof(real.poses)
     pairs = np.flatnonzero(np.abs(np.degrees(truth_all[:, PITCH])) >= args.min_turn)
