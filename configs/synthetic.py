@@ -15,12 +15,12 @@ Run::
     vocal-jax eval runs/synthetic
 
 Expected on a 2-core CPU: the whole first run (rendering, flow, training, eval) in under ten
-minutes (9.5 and 9.9 measured on two quiet days; twice that on a slow one). On the validation drive the
-mean |error| of pitch is about a tenth of that of predicting the training mean, and of z
-0.37–0.45 of it over three seeds, 0.077–0.094 m a frame (``runs/synthetic/metrics.jsonl``).
+minutes (9.5 and 9.9 measured on two quiet days; twice that on a slow one). On the validation
+drive the mean |error| of pitch is about a tenth of that of predicting the training mean, and
+of z 0.37–0.45 of it over three seeds, 0.077–0.094 m a frame (``runs/synthetic/metrics.jsonl``).
 Over the four test drives t_rel is 16.5–18.6 % and r_rel 6.4–8.5 deg/100 m over three seeds
-(18.6 % / 8.5 with seed 0), most of it made in the sharpest turns. The worlds' asphalt is as untrackable
-for Farneback as real asphalt, with lane markings on it, their skies are as flat as real
+(18.6 % / 8.5 with seed 0), most of it made in the sharpest turns. The worlds' asphalt is as
+untrackable for Farneback as real asphalt, with lane markings on it, their skies are as flat as real
 KITTI's (renderer 6's look), and four manoeuvres in ten are ramps, sharp curves at speed. On
 the two real clips of ``../shared/data/kitti-real`` the forward speed is then off by 12–14 %
 (highway on-ramp) and 5–18 % (residential street), three seeds (benchmarks/RESULTS.md, "First

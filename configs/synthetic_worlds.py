@@ -19,8 +19,8 @@ Expected on a 2-core CPU, in about 30 minutes from an empty cache (train 26, eva
 16–18 % and r_rel 7–8.5 deg/100 m over the six test drives in the two runs measured (the
 classical baseline with the true scale: 8 % / 5), in-family and out-of-family alike; on the real
 residential clip of ``../shared/data/kitti-real`` a forward-speed error of 3–5 %, on the real
-on-ramp about 50 % (its ``kitti`` drives take no ramps). Renderer 6's untrackable asphalt costs drift here: at renderer 3 the same config reached
-5.0 %. Each measured run, with its times, machine and commit, is in benchmarks/RESULTS.md
+on-ramp about 50 % (its ``kitti`` drives take no ramps). Renderer 6's untrackable asphalt costs
+drift here: at renderer 3 the same config reached 5.0 %. Each measured run, with its times, machine and commit, is in benchmarks/RESULTS.md
 ("Synthetic worlds", "Real clips").
 
 ``--config synthetic_worlds:runlocal``: a seconds-long smoke variant.
