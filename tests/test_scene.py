@@ -119,6 +119,34 @@ def test_road_markings_are_painted_where_the_family_puts_them() -> None:
     assert np.median(off) < fam.looks[0].mean + 30
 
 
+def test_a_highway_has_asphalt_between_verges_and_rails_beyond_them() -> None:
+    """On a straight highway road the lane's pixels show the pavement (its depth is that of a
+    plane PAVEMENT_LIFT above the ground), the verge between the asphalt's edge and the rail
+    shows the ground (grass) at the ground's depth, the right rail stands where the family puts
+    it, and the rail's metal has detail across its height only."""
+    fam = dataclasses.replace(FAMILIES["highway"], sun=None, traffic=dataclasses.replace(FAMILIES["highway"].traffic, lead=0.0, oncoming=0.0))
+    poses = geometry.chain(geometry.se3_from_6dof(np.tile([0, 0, 1.0, 0, 0, 0], (60, 1))))
+    world = scene.build_world(poses, seed=1, family=fam)
+    k = dataset.kitti_intrinsics()
+    _, depth = render(world, poses[20], k, dataset.KITTI_SIZE)
+    fx, cx, fy, cy = k[0, 0], k[0, 2], k[1, 1], k[1, 2]
+    edge = fam.pavement.lateral[1]
+    rail = world.vertices[world.material == scene.RAIL]
+    right = rail[rail[..., 0].mean(axis=1) > 0]  # the path runs along +z from x = 0
+    assert fam.barrier.right[0] <= np.median(right[..., 0]) <= fam.barrier.right[1]
+    tall = right[..., 1].max(axis=1) - right[..., 1].min(axis=1) - scene.FOOT  # the ground is level here
+    assert fam.barrier.height[0] - 1e-6 <= tall.min() and tall.max() <= fam.barrier.height[1] + 1e-6
+    for v in range(int(cy) + 40, int(cy) + 120, 20):
+        z_lane = (road.CAMERA_HEIGHT - scene.PAVEMENT_LIFT) * fy / (v - cy)
+        assert depth[v, int(round(cx + fx * 0.8 / z_lane))] == pytest.approx(z_lane, rel=1e-3)
+        z_verge = road.CAMERA_HEIGHT * fy / (v - cy)
+        lateral = 0.5 * (edge + np.median(right[..., 0]))
+        assert depth[v, int(round(cx + fx * lateral / z_verge))] == pytest.approx(z_verge, rel=1e-3)
+    metal = world.materials[scene.RAIL].levels[0].astype(float)
+    assert metal.std(axis=1).max() < 4.0 < metal.mean(axis=1).std()
+    assert (world.material == scene.PAINT).sum() > len(fam.markings)  # the hatched stretches
+
+
 def test_ground_height_is_the_ground_polygons_height() -> None:
     """ground_height interpolates the height field on the cells' own triangles: points sampled on
     every ground polygon get that polygon's plane height back."""

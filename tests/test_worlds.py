@@ -28,7 +28,10 @@ def test_families_differ_in_what_they_build() -> None:
     for name, w in worlds.items():
         has_foliage = bool((w.material == scene.FOLIAGE).any())
         assert has_foliage == FAMILIES[name].uses_foliage, name
-        assert len(w.materials) == (5 if FAMILIES[name].uses_foliage else 4)
+        used = FAMILIES[name].optional_materials
+        assert len(w.materials) == scene.FOLIAGE + max((i + 1 for i, u in enumerate(used) if u), default=0), name
+        for index, u in zip((scene.FOLIAGE, scene.PAVEMENT, scene.RAIL), used):
+            assert bool((w.material == index).any()) == u, (name, index)
 
     def facade_height(w) -> float:
         facades = w.vertices[w.material == scene.FACADE]

@@ -4,7 +4,9 @@
 *whole* path (:mod:`vocal_jax.synth.road`), so that no path, however long or looped, runs
 through geometry: a ground height field ``CAMERA_HEIGHT`` below the camera, blocks beside the
 path (buildings, fences, hedges, openings), objects along it (parked cars, poles, kiosks,
-trees), markings painted on the road, and a sky box at infinity. A polygon within
+trees), markings painted on the road, and a sky box at infinity (where a family asks for them
+also a pavement of its own texture laid on the ground, whose texture is then the verges',
+hatched paint and guard rails). A polygon within
 ``CLEARANCE`` of any point of the path (the ground and its markings: within
 ``GROUND_CLEARANCE``) is dropped, and facades are cut where the inner side of a tight turn
 folds over.
@@ -50,13 +52,14 @@ LANE_MARGIN = 1.5
 """Extra lateral clearance (m) of objects on the left where oncoming traffic drives."""
 FACADE_GAIN, OBJECT_GAIN = ((0.7, 1.25), (-25.0, 25.0)), ((0.6, 1.3), (-30.0, 30.0))
 """Ranges of the brightness gain and offset drawn per facade block and per object."""
-GROUND, FACADE, OBJECT, PAINT, FOLIAGE = 0, 1, 2, 3, 4
-"""Material indices (foliage only in the families that use it)."""
+GROUND, FACADE, OBJECT, PAINT, FOLIAGE, PAVEMENT, RAIL = 0, 1, 2, 3, 4, 5, 6
+"""Material indices. The last three are made only for the families that use them (up to the
+last one a family uses; one it skips below that is a flat placeholder that no polygon uses)."""
 MATERIAL_OF = {"facade": FACADE, "object": OBJECT, "foliage": FOLIAGE}
-TEXTURE_SIZE = (2048, 2048, 1024, 8, 1024)
-"""Texture side (texels) of the ground, facade, object, paint and foliage materials."""
-TEXEL = (0.015, 0.025, 0.01, 0.05, 0.02)
-"""Texel size (m) at mip level 0 of the ground, facade, object, paint and foliage materials."""
+TEXTURE_SIZE = (2048, 2048, 1024, 8, 1024, 2048, 64)
+"""Texture side (texels) of the ground, facade, object, paint, foliage, pavement and rail materials."""
+TEXEL = (0.015, 0.025, 0.01, 0.05, 0.02, 0.015, 0.0125)
+"""Texel size (m) at mip level 0 of the ground, facade, object, paint, foliage, pavement and rail materials."""
 PAINT_GREY = 200
 """The paint material's one grey: road markings are flat (one mip level, so a marking is drawn
 in one piece at any depth), each marking's gain sets its own grey."""
@@ -74,8 +77,19 @@ ground, its height (m) above the ground (so it never z-fights with it), and how 
 varies between worlds."""
 SUN_PEAK = 1.3
 """Brightness factor of a surface facing the sun squarely (one facing away: SUN_PEAK · ambient)."""
+PAVEMENT_STRIP, PAVEMENT_LIFT = 2.0, 0.01
+"""A pavement is laid in strips at most this wide (m), this far (m) above the ground (and below
+the markings, MARKING_LIFT)."""
+RAIL_PIECE = 4.0
+"""A guard rail's longest straight piece (m): its top stays within centimetres of its height above a sloping road."""
+RAIL_RIBS = ((0.15, 205.0), (0.35, 150.0), (0.5, 190.0), (1.0, 85.0))
+"""A rail's grey by height in its texture period (0.8 m, about its height; fractions of it, from
+the top): the upper ridge's highlight, the groove, the lower ridge, the shadow beneath."""
+RAGGED_PIECE = (2.0, 4.0)
+"""Range of the length (m) of a ragged block's pieces, each of its own height."""
 # The extra features of a family draw from their own streams of the seed.
 FOLIAGE_STREAM, TREE_STREAM, SUN_STREAM, MARKING_STREAM = 0xF01, 0x7EE, 0x5A9, 0x11E
+PAVEMENT_STREAM, HATCH_STREAM, RAIL_STREAM, RAGGED_STREAM = 0xA5F, 0x4A7, 0x4A1, 0x2A6
 
 
 def pink_noise(rng: np.random.Generator, n: int, *, beta: float = 1.0) -> np.ndarray:
@@ -132,10 +146,27 @@ def make_materials(rng: np.random.Generator, family: Family = FAMILIES["street"]
         up = -d[..., 1] / np.sqrt((d * d).sum(-1))  # sine of the elevation
         base = np.where(up > 0, hi_mean + hi_rise * np.sqrt(np.abs(up)), lo_mean + lo_rise * up)
         faces.append(_to_uint8(base + (c0 + c1 * np.clip(up, 0, 1)) * pink_noise(rng, SKY_SIZE, beta=beta)))
-    if family.uses_foliage:
-        leaves = _texture(np.random.default_rng([seed, FOLIAGE_STREAM]), TEXTURE_SIZE[FOLIAGE], family.looks[-1], windows=False)
-        materials.append(Material(mip_pyramid(_to_uint8(leaves)), texel=TEXEL[FOLIAGE]))
+    used = family.optional_materials
+    for index in range(FOLIAGE, FOLIAGE + max((i + 1 for i, u in enumerate(used) if u), default=0)):
+        if not used[index - FOLIAGE]:
+            tex = np.full((8, 8), PAINT_GREY, np.uint8)
+        elif index == FOLIAGE:
+            tex = _to_uint8(_texture(np.random.default_rng([seed, FOLIAGE_STREAM]), TEXTURE_SIZE[FOLIAGE], family.looks[-1], windows=False))
+        elif index == PAVEMENT:
+            tex = _to_uint8(_texture(np.random.default_rng([seed, PAVEMENT_STREAM]), TEXTURE_SIZE[PAVEMENT], family.pavement.look, windows=False))
+        else:
+            tex = _rail_texture(np.random.default_rng([seed, RAIL_STREAM]))
+        materials.append(Material(mip_pyramid(tex), texel=TEXEL[index]))
     return tuple(materials), tuple(faces)
+
+
+def _rail_texture(rng: np.random.Generator) -> np.ndarray:
+    """(n, n) uint8 texture of a guard rail's metal: ribs across its rows (height), a faint grain
+    and nothing else along its columns (the length of the rail)."""
+    n = TEXTURE_SIZE[RAIL]
+    frac = (np.arange(n) + 0.5) / n
+    grey = np.select([frac < edge for edge, _ in RAIL_RIBS], [g for _, g in RAIL_RIBS])
+    return _to_uint8(grey[:, None] + 2.0 * rng.standard_normal((n, n)))
 
 
 def _ground_heights(st: dict[str, np.ndarray]) -> tuple[np.ndarray, dict[tuple[int, int], float]]:
@@ -201,20 +232,95 @@ def _markings(rng: np.random.Generator, r: Road, family: Family, height: dict[tu
             starts = np.arange(rng.uniform(0.0, period), end - mark.dash[0], period)
             spans = [(a, a + mark.dash[0]) for a in starts]
         for a, b in spans:
-            s = np.append(np.arange(a, b, STATION_STEP), b)
-            st = r.at(s)
-            ok = 1.0 - mark.lateral * np.interp(s, r.stations["s"], r.stations["curvature"]) >= FOLD_MIN
-            centre = st["pos"] + mark.lateral * st["right"]
-            centre[:, 1] = ground_height(centre[:, [0, 2]], height) - MARKING_LIFT
-            half = 0.5 * mark.width * st["right"]
-            for run in _unfolded_runs(ok):
-                for i, j in (run[[p, q]] for p, q in _chords(centre[run], MARKING_TOL, MARKING_PIECE)):
-                    quad = np.stack([centre[i] - half[i], centre[i] + half[i], centre[j] + half[j], centre[j] - half[j]])
-                    quad[:, 1] = ground_height(quad[:, [0, 2]], height) - MARKING_LIFT
-                    normal = np.cross(quad, np.roll(quad, -1, axis=0)).sum(axis=0)
-                    polys.append(quad if normal[1] < 0 else quad[::-1].copy())  # y is down: face up
-                    gains.append(gain)
+            quads = _band(r, height, mark.lateral, mark.width, a, b, MARKING_LIFT)
+            polys += quads
+            gains += [gain] * len(quads)
     return polys, gains
+
+
+def _band(r: Road, height: dict[tuple[int, int], float], lateral: float, width: float, a: float, b: float, lift: float) -> list[np.ndarray]:
+    """Flat quads (4, 3) of a band ``width`` m wide centred ``lateral`` m right of the path, from
+    arc length ``a`` to ``b``, ``lift`` m above the ground, wound to face up; cut where its
+    offset line folds over (the inner side of a tight turn)."""
+    s = np.append(np.arange(a, b, STATION_STEP), b)
+    st = r.at(s)
+    ok = 1.0 - lateral * np.interp(s, r.stations["s"], r.stations["curvature"]) >= FOLD_MIN
+    centre = st["pos"] + lateral * st["right"]
+    centre[:, 1] = ground_height(centre[:, [0, 2]], height) - lift
+    half = 0.5 * width * st["right"]
+    polys = []
+    for run in _unfolded_runs(ok):
+        for i, j in (run[[p, q]] for p, q in _chords(centre[run], MARKING_TOL, MARKING_PIECE)):
+            quad = np.stack([centre[i] - half[i], centre[i] + half[i], centre[j] + half[j], centre[j] - half[j]])
+            quad[:, 1] = ground_height(quad[:, [0, 2]], height) - lift
+            polys.append(_face_up(quad))
+    return polys
+
+
+def _face_up(quad: np.ndarray) -> np.ndarray:
+    """The quad wound so that its visible side faces up (y is down)."""
+    normal = np.cross(quad, np.roll(quad, -1, axis=0)).sum(axis=0)
+    return quad if normal[1] < 0 else quad[::-1].copy()
+
+
+def _pavement(r: Road, family: Family, height: dict[tuple[int, int], float]) -> list[np.ndarray]:
+    """The family's asphalt across its pavement's lateral extent, in strips of at most
+    PAVEMENT_STRIP m, PAVEMENT_LIFT above the ground (the verges beyond it are the ground)."""
+    if family.pavement is None:
+        return []
+    left, right = family.pavement.lateral
+    count = int(np.ceil((right - left) / PAVEMENT_STRIP))
+    width = (right - left) / count
+    end = r.stations["s"][-1]
+    return [quad for k in range(count) for quad in _band(r, height, left + (k + 0.5) * width, width, 0.0, end, PAVEMENT_LIFT)]
+
+
+def _hatches(rng: np.random.Generator, r: Road, family: Family, height: dict[tuple[int, int], float]) -> list[np.ndarray]:
+    """The family's hatched paint: slanted bars across its band, in stretches along the road."""
+    hatch = family.hatch
+    if hatch is None:
+        return []
+    (a, b), end = hatch.band, r.stations["s"][-1]
+    slant = (b - a) / np.tan(np.radians(hatch.angle))  # how far along the road a bar runs
+    along = hatch.stripe / np.sin(np.radians(hatch.angle))  # a bar's width along the road
+    polys = []
+    start = rng.uniform(0.0, hatch.spacing[1])
+    while start < end:
+        length = rng.uniform(*hatch.length)
+        for s0 in np.arange(start, min(start + length, end - slant - along), along + hatch.gap):
+            s = np.array([s0, s0 + along, s0 + along + slant, s0 + slant])
+            lat = np.array([a, a, b, b])
+            curvature = np.interp(s, r.stations["s"], r.stations["curvature"])
+            if (1.0 - lat * curvature < FOLD_MIN).any():
+                continue
+            st = r.at(s)
+            quad = st["pos"] + lat[:, None] * st["right"]
+            quad[:, 1] = ground_height(quad[:, [0, 2]], height) - MARKING_LIFT
+            polys.append(_face_up(quad))
+        start += rng.uniform(*hatch.spacing)
+    return polys
+
+
+def _rails(rng: np.random.Generator, st: dict[str, np.ndarray], family: Family) -> list[np.ndarray]:
+    """The family's guard rails: vertical bands (4, 3) along the whole road on each side that has
+    one, in straight pieces of at most RAIL_PIECE m."""
+    barrier = family.barrier
+    if barrier is None:
+        return []
+    polys = []
+    for side, offsets in ((1.0, barrier.right), (-1.0, barrier.left)):
+        if offsets is None:
+            continue
+        offset, tall = rng.uniform(*offsets), rng.uniform(*barrier.height)
+        ok = 1.0 - side * offset * st["curvature"] >= FOLD_MIN
+        q = st["pos"] + side * offset * st["right"]
+        for run in _unfolded_runs(ok):
+            for a, b in _chords(q[run][:, [0, 2]], FACADE_TOL, RAIL_PIECE):
+                qa, qb = q[run[a]], q[run[b]]
+                g = st["ground"][run[a : b + 1]]
+                bottom, top = g.max() + FOOT, g.min() - tall
+                polys.append(np.array([[qa[0], bottom, qa[2]], [qb[0], bottom, qb[2]], [qb[0], top, qb[2]], [qa[0], top, qa[2]]]))
+    return polys
 
 
 def _unfolded_runs(ok: np.ndarray) -> list[np.ndarray]:
@@ -243,12 +349,13 @@ def _chords(q: np.ndarray, tol: float = FACADE_TOL, longest: float = FACADE_PIEC
     return out
 
 
-def _facades(rng: np.random.Generator, st: dict[str, np.ndarray], family: Family) -> tuple[list[np.ndarray], list[int], list[tuple[float, float]]]:
+def _facades(rng: np.random.Generator, st: dict[str, np.ndarray], family: Family, *, seed: int) -> tuple[list[np.ndarray], list[int], list[tuple[float, float]]]:
     """Vertical rectangles in blocks along both sides of the path (the family's block kinds).
 
     Returns:
       polygons (4, 3), their materials and their brightness gains.
     """
+    rag = np.random.default_rng([seed, RAGGED_STREAM])
     probs = np.array([blk.probability for blk in family.blocks])
     polys, materials, gains = [], [], []
     for side in (-1.0, 1.0):
@@ -263,10 +370,12 @@ def _facades(rng: np.random.Generator, st: dict[str, np.ndarray], family: Family
                 ok = 1.0 - side * offset * st["curvature"][idx] >= FOLD_MIN
                 q = st["pos"][idx] + side * offset * st["right"][idx]
                 for run in _unfolded_runs(ok):
-                    for a, b in _chords(q[run][:, [0, 2]]):
+                    piece = rag.uniform(*RAGGED_PIECE) if blk.ragged else FACADE_PIECE
+                    for a, b in _chords(q[run][:, [0, 2]], FACADE_TOL, piece):
                         qa, qb = q[run[a]], q[run[b]]
                         g = st["ground"][idx[run[a : b + 1]]]
-                        bottom, top = g.max() + FOOT, g.min() - height
+                        tall = height * (1.0 + blk.ragged * rag.uniform(-1.0, 1.0)) if blk.ragged else height
+                        bottom, top = g.max() + FOOT, g.min() - tall
                         polys.append(np.array([[qa[0], bottom, qa[2]], [qb[0], bottom, qb[2]], [qb[0], top, qb[2]], [qa[0], top, qa[2]]]))
                         materials.append(MATERIAL_OF[blk.material])
                         gains.append(gain)
@@ -371,9 +480,11 @@ def _tex_axes(rng: np.random.Generator, polys: np.ndarray, material: np.ndarray)
     axes[rows, 0, pick[:, 0]] = 1.0
     axes[rows, 1, pick[:, 1]] = 1.0
     period = np.array([n * t for n, t in zip(TEXTURE_SIZE, TEXEL)])[material]
-    offsets = np.concatenate([rng.uniform(0, 1, size=(3, 2)), np.zeros((2, 2))])  # paint is flat: no offset
-    if (material == FOLIAGE).any():  # drawn last, so worlds without foliage keep their offsets
-        offsets[FOLIAGE] = rng.uniform(0, 1, size=2)
+    offsets = np.concatenate([rng.uniform(0, 1, size=(3, 2)), np.zeros((4, 2))])  # paint is flat: no offset
+    # Drawn last, so worlds without these keep their offsets (a rail's ribs need none: they run along it).
+    for optional in (FOLIAGE, PAVEMENT):
+        if (material == optional).any():
+            offsets[optional] = rng.uniform(0, 1, size=2)
     offset = offsets[material] * period[:, None]
     coord = np.einsum("pai,pi->pa", axes[:, :, :3], polys.mean(axis=1)) + offset
     axes[:, :, 3] = offset - period[:, None] * np.round(coord / period[:, None])
@@ -424,14 +535,23 @@ def build_world(poses: np.ndarray, *, seed: int, family: Family = FAMILIES["stre
 
     cells, height = _ground_heights(st)
     ground = _ground(cells, height)
-    facades, facade_material, facade_gain = _facades(rng, st, family)
+    facades, facade_material, facade_gain = _facades(rng, st, family, seed=seed)
     boxes = _objects(rng, st, family, seed=seed)
     marks, mark_gain = _markings(np.random.default_rng([seed, MARKING_STREAM]), r, family, height)
-    polys = ground + marks + facades
-    keep = np.concatenate([_clear(ground + marks, path_tree, path, GROUND_CLEARANCE), _clear(facades, path_tree, path, clearance)])
-    material = [GROUND] * len(ground) + [PAINT] * len(marks) + facade_material
-    gain = [(1.0, 0.0)] * len(ground) + mark_gain + facade_gain
-    two_sided = [False] * (len(ground) + len(marks)) + [True] * len(facades)
+    pavement = _pavement(r, family, height)
+    hatches = _hatches(np.random.default_rng([seed, HATCH_STREAM]), r, family, height)
+    marks += hatches
+    mark_gain += [(1.0, 0.0)] * len(hatches)
+    rails = _rails(np.random.default_rng([seed, RAIL_STREAM]), st, family)
+    facades += rails
+    facade_material += [RAIL] * len(rails)
+    facade_gain += [(1.0, 0.0)] * len(rails)
+    flat = ground + pavement + marks
+    polys = flat + facades
+    keep = np.concatenate([_clear(flat, path_tree, path, GROUND_CLEARANCE), _clear(facades, path_tree, path, clearance)])
+    material = [GROUND] * len(ground) + [PAVEMENT] * len(pavement) + [PAINT] * len(marks) + facade_material
+    gain = [(1.0, 0.0)] * (len(ground) + len(pavement)) + mark_gain + facade_gain
+    two_sided = [False] * len(flat) + [True] * len(facades)
     for faces, mat, g in boxes:
         box_ok = _clear(faces, path_tree, path, clearance).all()
         polys += faces

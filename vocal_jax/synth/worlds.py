@@ -13,8 +13,9 @@ function of its family and its seed.
 ``street`` is the original world: urban blocks, uniform light, no traffic, an ideal camera. The
 others change layout, textures, light, traffic and camera together, so that a model trained on
 some families can be tested on families it never saw (``configs/synthetic_worlds.py``,
-docs/conventions.md §10). Every family's ground is as untrackable fine grain and its sky as
-bright and flat as real KITTI's, and most roads carry markings; ``textured`` is ``street`` (its
+docs/conventions.md §10). Every family's asphalt is as untrackable fine grain and its sky as
+bright and flat as real KITTI's, and most roads carry markings; ``highway`` lays its asphalt as a
+pavement between grass verges (the ground), with guard rails beyond them; ``textured`` is ``street`` (its
 markings too) with the ground and sky textured everywhere, as all worlds were before renderer 4,
 for the tests that check geometry on well-posed pixels.
 """
@@ -33,7 +34,8 @@ class Block:
     """A kind of street block beside the path: its odds, lateral distance and height ranges (m).
 
     ``material`` is ``"facade"``, ``"object"`` (fences), ``"foliage"`` (hedges) or ``None`` for
-    an opening, which stays empty.
+    an opening, which stays empty. A ``ragged`` block's top is not one line: it is cut in pieces
+    of 2–4 m, each ``height × (1 ± ragged)`` tall, as tree crowns stand against the sky.
     """
 
     kind: str
@@ -41,6 +43,7 @@ class Block:
     offset: Range
     height: Range
     material: str | None
+    ragged: float = 0.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -75,6 +78,40 @@ class Look:
     contrast: float
     beta: float
     grain: float
+
+
+@dataclasses.dataclass(frozen=True)
+class Pavement:
+    """Asphalt of its own look across ``lateral`` (m, as a :class:`Marking`'s), for families whose
+    ground beyond the road is another (verges: the family's ground look is then the verges')."""
+
+    lateral: Range
+    look: Look
+
+
+@dataclasses.dataclass(frozen=True)
+class Hatch:
+    """Hatched paint beside the lane, as at a motorway's merges: ``stripe``-wide (m) bars slanted
+    ``angle`` degrees to the road, ``gap`` m apart along it, across the ``band`` (m, lateral, as a
+    :class:`Marking`'s), in stretches of ``length`` m, ``spacing`` m apart (start to start)."""
+
+    band: Range
+    stripe: float = 0.5
+    gap: float = 2.5
+    angle: float = 35.0
+    length: Range = (30.0, 90.0)
+    spacing: Range = (90.0, 200.0)
+
+
+@dataclasses.dataclass(frozen=True)
+class Barrier:
+    """A guard rail: a continuous low band along the road, beyond ``right`` and ``left`` (lateral
+    ranges, m; ``None``: none on that side), ``height`` m tall, its metal ribbed along its length
+    (no detail along the road, so its flow along itself is not observable, as on a real rail)."""
+
+    right: Range | None = (3.4, 4.6)
+    left: Range | None = (5.5, 7.5)
+    height: Range = (0.7, 0.8)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -130,10 +167,18 @@ class Family:
     camera: CameraEffects = CameraEffects()
     sky: Sky = REAL_SKY
     markings: tuple[Marking, ...] = ()
+    pavement: Pavement | None = None  # None: one ground everywhere
+    hatch: Hatch | None = None
+    barrier: Barrier | None = None
 
     @property
     def uses_foliage(self) -> bool:
         return any(b.material == "foliage" for b in self.blocks) or any(t.kind == "tree" for t in self.things)
+
+    @property
+    def optional_materials(self) -> tuple[bool, bool, bool]:
+        """Whether its worlds use foliage, a pavement of its own and a guard rail."""
+        return (self.uses_foliage, self.pavement is not None, self.barrier is not None)
 
 
 CAR = ((1.6, 1.9), (3.8, 4.8), (1.3, 1.7))
@@ -244,6 +289,31 @@ FAMILIES: dict[str, Family] = {
         traffic=Traffic(lead=0.3, oncoming=0.5, speed=(10.0, 20.0)),
         camera=dataclasses.replace(CAR_CAMERA, exposure=0.05, noise=2.5, shutter=0.01),
         markings=(RURAL_DASHES, RIGHT_EDGE, Marking(-4.8, width=0.15)),
+    ),
+    # An open road out of town, as the real on-ramp (KITTI 01): grass verges beyond the asphalt,
+    # guard rails, dark treelines tens of metres off, low brush, hatched paint at merges, traffic
+    # at speed. Its trees have the look that Farneback follows as on real trees, the darker, smoother
+    # foliage measured in benchmarks/RESULTS.md ("Where in the window the on-ramp's heading error is").
+    "highway": Family(
+        "highway",
+        blocks=(
+            Block("treeline", 0.45, (10.0, 35.0), (8.0, 18.0), "foliage", ragged=0.15),
+            Block("brush", 0.3, (5.0, 9.0), (1.0, 2.5), "foliage", ragged=0.25),
+            Block("open", 0.25, (0.0, 0.0), (0.0, 0.0), None),
+        ),
+        things=(Thing("tree", 0.35, TREE, (2.0, 12.0)), Thing("pole", 0.65, ((0.1, 0.15), (0.1, 0.15), (0.9, 1.2)), (0.3, 1.0))),
+        looks=(Look(78.0, 14.0, 1.0, 7.0), Look(135.0, 30.0, 1.0, 8.0), Look(150.0, 30.0, 0.8, 0.0), Look(80.0, 25.0, 1.2, 3.0)),
+        block_length=(40.0, 150.0),
+        object_gap=(20.0, 60.0),
+        windows=False,
+        sun=(20.0, 55.0),
+        ambient=0.45,
+        traffic=Traffic(lead=0.3, oncoming=0.6, speed=(15.0, 25.0)),
+        camera=CAR_CAMERA,
+        markings=(Marking(-LANE_OFFSET / 2, dash=(6.0, 12.0)), Marking(2.0, width=0.25), Marking(-LANE_OFFSET - 1.9, width=0.25)),
+        pavement=Pavement((-LANE_OFFSET - 2.3, 2.6), Look(105.0, 6.0, 0.8, 20.0)),
+        hatch=Hatch(band=(-LANE_OFFSET - 1.7, -0.3)),
+        barrier=Barrier(),
     ),
 }
 """The built-in families, by name."""
