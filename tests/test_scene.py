@@ -9,7 +9,7 @@ import pytest
 from scipy.spatial import cKDTree
 
 from vocal_jax import geometry
-from vocal_jax.synth import dataset, road, scene
+from vocal_jax.synth import dataset, ground, road, scene
 from vocal_jax.synth.paths import car_path
 from vocal_jax.synth.render import render
 from vocal_jax.synth.worlds import FAMILIES
@@ -95,30 +95,6 @@ def test_depth_varies_from_road_to_sky() -> None:
     assert (bins > 0.05).all(), bins  # near road and objects, facades, far geometry, sky
 
 
-def test_road_markings_are_painted_where_the_family_puts_them() -> None:
-    """On a straight road, the countryside's solid right edge line (1.75 m right of the path,
-    MARKING_LIFT above the ground) shows at u = cx + fx·1.75/z on the row whose paint depth is z,
-    at the paint's grey, with bare asphalt a lane's width further out; its depth is the paint's."""
-    fam = dataclasses.replace(FAMILIES["countryside"], sun=None)
-    edge = next(m for m in fam.markings if m.dash is None and m.lateral > 0)
-    poses = geometry.chain(geometry.se3_from_6dof(np.tile([0, 0, 1.0, 0, 0, 0], (60, 1))))
-    world = scene.build_world(poses, seed=1, family=fam)
-    paint = world.material == scene.PAINT
-    assert paint.sum() >= len(fam.markings)
-    k = dataset.kitti_intrinsics()
-    image, depth = render(world, poses[20], k, dataset.KITTI_SIZE)
-    fx, cx, fy, cy = k[0, 0], k[0, 2], k[1, 1], k[1, 2]
-    on, off = [], []
-    for v in range(int(cy) + 30, int(cy) + 120, 10):
-        z = (road.CAMERA_HEIGHT - scene.MARKING_LIFT) * fy / (v - cy)
-        u = int(round(cx + fx * edge.lateral / z))
-        on.append(image[v, u])
-        off.append(image[v, u + int(fx * 1.5 / z)])
-        assert depth[v, u] == pytest.approx(z, rel=0.01)
-    assert abs(np.median(on) - edge.grey) <= scene.MARKING_JITTER + 1
-    assert np.median(off) < fam.looks[0].mean + 30
-
-
 def test_a_highway_has_asphalt_between_verges_and_rails_beyond_them() -> None:
     """On a straight highway road the lane's pixels show the pavement (its depth is that of a
     plane PAVEMENT_LIFT above the ground), the verge between the asphalt's edge and the rail
@@ -137,7 +113,7 @@ def test_a_highway_has_asphalt_between_verges_and_rails_beyond_them() -> None:
     tall = right[..., 1].max(axis=1) - right[..., 1].min(axis=1) - scene.FOOT  # the ground is level here
     assert fam.barrier.height[0] - 1e-6 <= tall.min() and tall.max() <= fam.barrier.height[1] + 1e-6
     for v in range(int(cy) + 40, int(cy) + 120, 20):
-        z_lane = (road.CAMERA_HEIGHT - scene.PAVEMENT_LIFT) * fy / (v - cy)
+        z_lane = (road.CAMERA_HEIGHT - ground.PAVEMENT_LIFT) * fy / (v - cy)
         assert depth[v, int(round(cx + fx * 0.8 / z_lane))] == pytest.approx(z_lane, rel=1e-3)
         z_verge = road.CAMERA_HEIGHT * fy / (v - cy)
         lateral = 0.5 * (edge + np.median(right[..., 0]))
@@ -147,16 +123,3 @@ def test_a_highway_has_asphalt_between_verges_and_rails_beyond_them() -> None:
     assert (world.material == scene.PAINT).sum() > len(fam.markings)  # the hatched stretches
 
 
-def test_ground_height_is_the_ground_polygons_height() -> None:
-    """ground_height interpolates the height field on the cells' own triangles: points sampled on
-    every ground polygon get that polygon's plane height back."""
-    poses = car_path(120, seed=4)
-    r = road.road(poses)
-    cells, height = scene._ground_heights(r.stations)
-    polys = np.stack(scene._ground(cells, height))
-    rng = np.random.default_rng(0)
-    a, b = rng.uniform(0, 1, (2, len(polys), 1))
-    # A point inside each polygon (a triangle repeats its last vertex): barycentric in v0, v1, v2.
-    w0, w1 = np.minimum(a, 1 - b), b * (1 - np.minimum(a, 1 - b))
-    pts = w0 * polys[:, 0] + w1 * polys[:, 1] + (1 - w0 - w1) * polys[:, 2]
-    np.testing.assert_allclose(scene.ground_height(pts[:, [0, 2]], height), pts[:, 1], atol=scene.PLANAR_TOL)

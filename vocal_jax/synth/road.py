@@ -5,7 +5,8 @@ replayed trajectories whose first camera is tilted still get level ground. Stati
 ``STATION_STEP`` m of horizontal arc length carry the path's position, tangent, right vector,
 curvature and ground height; they run on ``PATH_EXTENSION`` m straight beyond both ends of the
 path, so the end frames look down a street. The scene (:mod:`vocal_jax.synth.scene`) places
-facades and objects from the stations, and the traffic (:mod:`vocal_jax.synth.traffic`) drives
+facades and objects from the stations (in straight pieces, :func:`chords`, cut where an offset
+line folds over, :func:`unfolded_runs`), and the traffic (:mod:`vocal_jax.synth.traffic`) drives
 along them.
 """
 
@@ -23,6 +24,9 @@ STATION_STEP = 1.0
 """Arc-length spacing (m) of the path stations that facades and objects are placed from."""
 PATH_EXTENSION = 120.0
 """The stations run on this far (m) straight beyond both ends of the path."""
+FOLD_MIN = 0.3
+"""A line offset from the path is cut where it shrinks below this share of the path's length
+(the inner side of tight turns, where it folds over)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -131,6 +135,32 @@ def _stations(level_poses: np.ndarray) -> dict[str, np.ndarray]:
     curvature = np.gradient(heading, STATION_STEP)
     right = np.stack([tangent[:, 2], np.zeros(len(grid)), -tangent[:, 0]], axis=1)
     return {"pos": pts, "tangent": tangent, "right": right, "curvature": curvature, "s": grid, "ground": pts[:, 1] + CAMERA_HEIGHT}
+
+
+def unfolded_runs(ok: np.ndarray) -> list[np.ndarray]:
+    """Index runs, at least two long, of consecutive stations where ``ok`` (an offset line does
+    not fold over, as on the inner side of a tight turn)."""
+    runs = np.split(np.arange(len(ok)), np.flatnonzero(np.diff(ok.astype(int)) != 0) + 1)
+    return [run for run in runs if len(run) >= 2 and ok[run[0]]]
+
+
+def chords(q: np.ndarray, tol: float, longest: float) -> list[tuple[int, int]]:
+    """Greedy straight pieces (index pairs) of a polyline (n, 2 or 3): each deviates at most
+    ``tol`` (m) from the points it skips and is at most ``longest`` (m) long."""
+    out, a = [], 0
+    while a < len(q) - 1:
+        b = a + 1
+        while b + 1 < len(q):
+            chord = q[b + 1] - q[a]
+            length = np.linalg.norm(chord)
+            off = q[a + 1 : b + 1] - q[a]
+            dev = np.linalg.norm(off - np.outer(off @ chord / length**2, chord), axis=1).max()
+            if length > longest or dev > tol:
+                break
+            b += 1
+        out.append((a, b))
+        a = b
+    return out
 
 
 def check_poses(poses: np.ndarray) -> np.ndarray:

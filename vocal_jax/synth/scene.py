@@ -13,8 +13,8 @@ folds over.
 
 Surfaces are textured by world coordinates (the two levelled axes across a polygon's dominant
 normal axis) with tileable 1/f noise (the ground faint, as real asphalt is), so coplanar pieces
-look alike where they meet; road markings are flat paint on the ground's height field, lifted
-``MARKING_LIFT`` above it; the sky is bright and nearly flat, as real skies are. A family with
+look alike where they meet; road markings are flat paint on the ground's height field
+(:mod:`vocal_jax.synth.ground`); the sky is bright and nearly flat, as real skies are. A family with
 a sun shades each polygon by Lambert's law (its brightness is fixed in the world, so shading
 moves with the scene as texture does; cast shadows are not drawn). Everything is a function of
 the family and the seed; each feature beyond the original street world (foliage, trees, sun,
@@ -27,8 +27,10 @@ import numpy as np
 import scipy.fft
 from scipy.spatial import cKDTree
 
+from vocal_jax.synth import ground as groundlib
+from vocal_jax.synth.ground import PAINT_GREY
 from vocal_jax.synth.render import SKY_FACES, Polygons, make_polygons
-from vocal_jax.synth.road import STATION_STEP, Road, road
+from vocal_jax.synth.road import FOLD_MIN, STATION_STEP, chords, road, unfolded_runs
 from vocal_jax.synth.texture import Material, mip_pyramid
 from vocal_jax.synth.worlds import FAMILIES, Family
 
@@ -36,14 +38,9 @@ CLEARANCE = 3.0
 """No facade or object comes closer than this (m) to any point of the path."""
 GROUND_CLEARANCE = 1.0
 """No ground polygon comes closer than this (m) to any point of the path."""
-GROUND_CELL, GROUND_RADIUS, GROUND_SMOOTH = 12.0, 45.0, 8.0
-"""Ground grid cell (m); the grid covers cells within GROUND_RADIUS of the path; heights are a
-Gaussian (σ = GROUND_SMOOTH m) average of the ground under the path."""
-PLANAR_TOL = 1e-3
-"""A ground cell is one quad when its corners are this coplanar (m), else two triangles."""
-FACADE_PIECE, FACADE_TOL, FOLD_MIN = 10.0, 0.15, 0.3
-"""Longest facade piece (m); chord tolerance (m) of its polyline; an offset point is dropped
-where the offset curve shrinks below FOLD_MIN of the path's speed (inner side of tight turns)."""
+FACADE_PIECE, FACADE_TOL = 10.0, 0.15
+"""Longest facade piece (m); chord tolerance (m) of its polyline (cut where the offset curve folds
+over: :data:`vocal_jax.synth.road.FOLD_MIN`)."""
 FOOT = 1.0
 """Facades and objects reach this far (m) below the ground, so none floats."""
 TRUNK = (0.25, 0.45)
@@ -60,26 +57,13 @@ TEXTURE_SIZE = (2048, 2048, 1024, 8, 1024, 2048, 64)
 """Texture side (texels) of the ground, facade, object, paint, foliage, pavement and rail materials."""
 TEXEL = (0.015, 0.025, 0.01, 0.05, 0.02, 0.015, 0.0125)
 """Texel size (m) at mip level 0 of the ground, facade, object, paint, foliage, pavement and rail materials."""
-PAINT_GREY = 200
-"""The paint material's one grey: road markings are flat (one mip level, so a marking is drawn
-in one piece at any depth), each marking's gain sets its own grey."""
 SKY_SIZE = 1024
 """Texture side of a sky-box face (a face spans 90°, about 1400 pixels at KITTI's focal)."""
 WINDOW_GRID, WINDOW_SHADE = 16, 0.45
 """Facade windows per texture period in each direction (a 3.2 m grid); panes keep this
 fraction of the wall's brightness."""
-GROUND_NEIGHBOURS = 64
-"""Stations averaged into the height of each ground-grid corner."""
-_CELL_CORNERS = ((0, 0), (1, 0), (1, 1), (0, 1))
-MARKING_PIECE, MARKING_TOL, MARKING_LIFT, MARKING_JITTER = 12.0, 0.01, 0.02, 15.0
-"""A road marking's longest straight piece (m), its largest deviation (m) from the curve and the
-ground, its height (m) above the ground (so it never z-fights with it), and how far its grey
-varies between worlds."""
 SUN_PEAK = 1.3
 """Brightness factor of a surface facing the sun squarely (one facing away: SUN_PEAK · ambient)."""
-PAVEMENT_STRIP, PAVEMENT_LIFT = 2.0, 0.01
-"""A pavement is laid in strips at most this wide (m), this far (m) above the ground (and below
-the markings, MARKING_LIFT)."""
 RAIL_PIECE = 4.0
 """A guard rail's longest straight piece (m): its top stays within centimetres of its height above a sloping road."""
 RAIL_RIBS = ((0.15, 205.0), (0.35, 150.0), (0.5, 190.0), (1.0, 85.0))
@@ -169,138 +153,6 @@ def _rail_texture(rng: np.random.Generator) -> np.ndarray:
     return _to_uint8(grey[:, None] + 2.0 * rng.standard_normal((n, n)))
 
 
-def _ground_heights(st: dict[str, np.ndarray]) -> tuple[np.ndarray, dict[tuple[int, int], float]]:
-    """The ground grid: (c, 2) integer cells within GROUND_RADIUS of the stations, and the
-    height (levelled y) of every cell corner."""
-    xz = st["pos"][:, [0, 2]]
-    lo = np.floor((xz.min(axis=0) - GROUND_RADIUS) / GROUND_CELL).astype(int)
-    hi = np.ceil((xz.max(axis=0) + GROUND_RADIUS) / GROUND_CELL).astype(int)
-    ix, iz = np.meshgrid(np.arange(lo[0], hi[0]), np.arange(lo[1], hi[1]), indexing="ij")
-    cells = np.stack([ix.ravel(), iz.ravel()], axis=1)
-    dist, _ = cKDTree(xz).query((cells + 0.5) * GROUND_CELL)
-    cells = cells[dist <= GROUND_RADIUS]
-    corners = np.unique(np.concatenate([cells + d for d in _CELL_CORNERS]), axis=0)
-    k = min(GROUND_NEIGHBOURS, len(st["s"]))
-    d, nearest = cKDTree(xz).query(corners * GROUND_CELL, k=k)
-    d, nearest = d.reshape(len(corners), k), nearest.reshape(len(corners), k)
-    w = np.exp(-(d**2 - d[:, :1] ** 2) / (2 * GROUND_SMOOTH**2))
-    return cells, {tuple(c): h for c, h in zip(corners.tolist(), (w * st["ground"][nearest]).sum(1) / w.sum(1))}
-
-
-def _ground(cells: np.ndarray, height: dict[tuple[int, int], float]) -> list[np.ndarray]:
-    """Height-field cells (quads, or the triangle pairs (v0, v1, v2), (v0, v2, v3) where not planar)."""
-    polys = []
-    for cx, cz in cells.tolist():
-        v = [np.array([(cx + dx) * GROUND_CELL, height[(cx + dx, cz + dz)], (cz + dz) * GROUND_CELL]) for dx, dz in _CELL_CORNERS]
-        if abs(v[0][1] + v[2][1] - v[1][1] - v[3][1]) < PLANAR_TOL:
-            polys.append(np.stack(v))
-        else:
-            polys += [np.stack([v[0], v[1], v[2], v[2]]), np.stack([v[0], v[2], v[3], v[3]])]
-    return polys
-
-
-def ground_height(xz: np.ndarray, height: dict[tuple[int, int], float]) -> np.ndarray:
-    """(n,) height (levelled y) of the ground polygons of :func:`_ground` at points ``xz`` (n, 2).
-
-    A cell's triangles are (v0, v1, v2) where its local u ≥ w and (v0, v2, v3) elsewhere; on a
-    planar quad the two agree to within PLANAR_TOL.
-    """
-    cell = np.floor(xz / GROUND_CELL).astype(int)
-    u, w = (xz / GROUND_CELL - cell).T
-    h = np.array([[height[(cx + dx, cz + dz)] for dx, dz in _CELL_CORNERS] for cx, cz in cell.tolist()]).reshape(-1, 4)
-    lower = h[:, 0] + u * (h[:, 1] - h[:, 0]) + w * (h[:, 2] - h[:, 1])
-    upper = h[:, 0] + u * (h[:, 2] - h[:, 3]) + w * (h[:, 3] - h[:, 0])
-    return np.where(u >= w, lower, upper)
-
-
-def _markings(rng: np.random.Generator, r: Road, family: Family, height: dict[tuple[int, int], float]) -> tuple[list[np.ndarray], list[tuple[float, float]]]:
-    """The family's road markings: straight quads (at most MARKING_PIECE m, within MARKING_TOL of
-    the curve) MARKING_LIFT above the ground, of paint at each marking's grey (each world draws
-    its dash phases and its paint's grey ± MARKING_JITTER).
-
-    Returns:
-      polygons (4, 3), wound to face up, and their brightness gains.
-    """
-    polys, gains = [], []
-    end = r.stations["s"][-1]
-    for mark in family.markings:
-        gain = ((mark.grey + rng.uniform(-MARKING_JITTER, MARKING_JITTER)) / PAINT_GREY, 0.0)
-        if mark.dash is None:
-            spans = [(0.0, end)]
-        else:
-            period = mark.dash[0] + mark.dash[1]
-            starts = np.arange(rng.uniform(0.0, period), end - mark.dash[0], period)
-            spans = [(a, a + mark.dash[0]) for a in starts]
-        for a, b in spans:
-            quads = _band(r, height, mark.lateral, mark.width, a, b, MARKING_LIFT)
-            polys += quads
-            gains += [gain] * len(quads)
-    return polys, gains
-
-
-def _band(r: Road, height: dict[tuple[int, int], float], lateral: float, width: float, a: float, b: float, lift: float) -> list[np.ndarray]:
-    """Flat quads (4, 3) of a band ``width`` m wide centred ``lateral`` m right of the path, from
-    arc length ``a`` to ``b``, ``lift`` m above the ground, wound to face up; cut where its
-    offset line folds over (the inner side of a tight turn)."""
-    s = np.append(np.arange(a, b, STATION_STEP), b)
-    st = r.at(s)
-    ok = 1.0 - lateral * np.interp(s, r.stations["s"], r.stations["curvature"]) >= FOLD_MIN
-    centre = st["pos"] + lateral * st["right"]
-    centre[:, 1] = ground_height(centre[:, [0, 2]], height) - lift
-    half = 0.5 * width * st["right"]
-    polys = []
-    for run in _unfolded_runs(ok):
-        for i, j in (run[[p, q]] for p, q in _chords(centre[run], MARKING_TOL, MARKING_PIECE)):
-            quad = np.stack([centre[i] - half[i], centre[i] + half[i], centre[j] + half[j], centre[j] - half[j]])
-            quad[:, 1] = ground_height(quad[:, [0, 2]], height) - lift
-            polys.append(_face_up(quad))
-    return polys
-
-
-def _face_up(quad: np.ndarray) -> np.ndarray:
-    """The quad wound so that its visible side faces up (y is down)."""
-    normal = np.cross(quad, np.roll(quad, -1, axis=0)).sum(axis=0)
-    return quad if normal[1] < 0 else quad[::-1].copy()
-
-
-def _pavement(r: Road, family: Family, height: dict[tuple[int, int], float]) -> list[np.ndarray]:
-    """The family's asphalt across its pavement's lateral extent, in strips of at most
-    PAVEMENT_STRIP m, PAVEMENT_LIFT above the ground (the verges beyond it are the ground)."""
-    if family.pavement is None:
-        return []
-    left, right = family.pavement.lateral
-    count = int(np.ceil((right - left) / PAVEMENT_STRIP))
-    width = (right - left) / count
-    end = r.stations["s"][-1]
-    return [quad for k in range(count) for quad in _band(r, height, left + (k + 0.5) * width, width, 0.0, end, PAVEMENT_LIFT)]
-
-
-def _hatches(rng: np.random.Generator, r: Road, family: Family, height: dict[tuple[int, int], float]) -> list[np.ndarray]:
-    """The family's hatched paint: slanted bars across its band, in stretches along the road."""
-    hatch = family.hatch
-    if hatch is None:
-        return []
-    (a, b), end = hatch.band, r.stations["s"][-1]
-    slant = (b - a) / np.tan(np.radians(hatch.angle))  # how far along the road a bar runs
-    along = hatch.stripe / np.sin(np.radians(hatch.angle))  # a bar's width along the road
-    polys = []
-    start = rng.uniform(0.0, hatch.spacing[1])
-    while start < end:
-        length = rng.uniform(*hatch.length)
-        for s0 in np.arange(start, min(start + length, end - slant - along), along + hatch.gap):
-            s = np.array([s0, s0 + along, s0 + along + slant, s0 + slant])
-            lat = np.array([a, a, b, b])
-            curvature = np.interp(s, r.stations["s"], r.stations["curvature"])
-            if (1.0 - lat * curvature < FOLD_MIN).any():
-                continue
-            st = r.at(s)
-            quad = st["pos"] + lat[:, None] * st["right"]
-            quad[:, 1] = ground_height(quad[:, [0, 2]], height) - MARKING_LIFT
-            polys.append(_face_up(quad))
-        start += rng.uniform(*hatch.spacing)
-    return polys
-
-
 def _rails(rng: np.random.Generator, st: dict[str, np.ndarray], family: Family) -> list[np.ndarray]:
     """The family's guard rails: vertical bands (4, 3) along the whole road on each side that has
     one, in straight pieces of at most RAIL_PIECE m."""
@@ -314,39 +166,13 @@ def _rails(rng: np.random.Generator, st: dict[str, np.ndarray], family: Family) 
         offset, tall = rng.uniform(*offsets), rng.uniform(*barrier.height)
         ok = 1.0 - side * offset * st["curvature"] >= FOLD_MIN
         q = st["pos"] + side * offset * st["right"]
-        for run in _unfolded_runs(ok):
-            for a, b in _chords(q[run][:, [0, 2]], FACADE_TOL, RAIL_PIECE):
+        for run in unfolded_runs(ok):
+            for a, b in chords(q[run][:, [0, 2]], FACADE_TOL, RAIL_PIECE):
                 qa, qb = q[run[a]], q[run[b]]
                 g = st["ground"][run[a : b + 1]]
                 bottom, top = g.max() + FOOT, g.min() - tall
                 polys.append(np.array([[qa[0], bottom, qa[2]], [qb[0], bottom, qb[2]], [qb[0], top, qb[2]], [qa[0], top, qa[2]]]))
     return polys
-
-
-def _unfolded_runs(ok: np.ndarray) -> list[np.ndarray]:
-    """Index runs, at least two long, of consecutive stations where ``ok`` (an offset line does
-    not fold over, as on the inner side of a tight turn)."""
-    runs = np.split(np.arange(len(ok)), np.flatnonzero(np.diff(ok.astype(int)) != 0) + 1)
-    return [run for run in runs if len(run) >= 2 and ok[run[0]]]
-
-
-def _chords(q: np.ndarray, tol: float = FACADE_TOL, longest: float = FACADE_PIECE) -> list[tuple[int, int]]:
-    """Greedy straight pieces (index pairs) of a polyline (n, 2 or 3): each deviates at most
-    ``tol`` (m) from the points it skips and is at most ``longest`` (m) long."""
-    out, a = [], 0
-    while a < len(q) - 1:
-        b = a + 1
-        while b + 1 < len(q):
-            chord = q[b + 1] - q[a]
-            length = np.linalg.norm(chord)
-            off = q[a + 1 : b + 1] - q[a]
-            dev = np.linalg.norm(off - np.outer(off @ chord / length**2, chord), axis=1).max()
-            if length > longest or dev > tol:
-                break
-            b += 1
-        out.append((a, b))
-        a = b
-    return out
 
 
 def _facades(rng: np.random.Generator, st: dict[str, np.ndarray], family: Family, *, seed: int) -> tuple[list[np.ndarray], list[int], list[tuple[float, float]]]:
@@ -369,9 +195,9 @@ def _facades(rng: np.random.Generator, st: dict[str, np.ndarray], family: Family
                 idx = np.flatnonzero((st["s"] >= s) & (st["s"] < s + length + STATION_STEP))
                 ok = 1.0 - side * offset * st["curvature"][idx] >= FOLD_MIN
                 q = st["pos"][idx] + side * offset * st["right"][idx]
-                for run in _unfolded_runs(ok):
+                for run in unfolded_runs(ok):
                     piece = rag.uniform(*RAGGED_PIECE) if blk.ragged else FACADE_PIECE
-                    for a, b in _chords(q[run][:, [0, 2]], FACADE_TOL, piece):
+                    for a, b in chords(q[run][:, [0, 2]], FACADE_TOL, piece):
                         qa, qb = q[run[a]], q[run[b]]
                         g = st["ground"][idx[run[a : b + 1]]]
                         tall = height * (1.0 + blk.ragged * rag.uniform(-1.0, 1.0)) if blk.ragged else height
@@ -533,13 +359,13 @@ def build_world(poses: np.ndarray, *, seed: int, family: Family = FAMILIES["stre
     path_tree = cKDTree(path)
     materials, sky = make_materials(rng, family, seed=seed)
 
-    cells, height = _ground_heights(st)
-    ground = _ground(cells, height)
+    cells, height = groundlib.height_field(st)
+    ground = groundlib.ground_polygons(cells, height)
     facades, facade_material, facade_gain = _facades(rng, st, family, seed=seed)
     boxes = _objects(rng, st, family, seed=seed)
-    marks, mark_gain = _markings(np.random.default_rng([seed, MARKING_STREAM]), r, family, height)
-    pavement = _pavement(r, family, height)
-    hatches = _hatches(np.random.default_rng([seed, HATCH_STREAM]), r, family, height)
+    marks, mark_gain = groundlib.markings(np.random.default_rng([seed, MARKING_STREAM]), r, family, height)
+    pavement = groundlib.pavement(r, family, height)
+    hatches = groundlib.hatches(np.random.default_rng([seed, HATCH_STREAM]), r, family, height)
     marks += hatches
     mark_gain += [(1.0, 0.0)] * len(hatches)
     rails = _rails(np.random.default_rng([seed, RAIL_STREAM]), st, family)
