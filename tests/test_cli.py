@@ -82,7 +82,7 @@ def test_synth_world_options_and_their_errors(tmp_path, capsys):
     # A camera option replaces the family's camera; the options not given are off.
     assert made["camera"] == {"exposure": 0.0, "vignette": 0.0, "noise": 2.0, "shutter": 0.0, "distortion": [0.0, 0.0]}
     assert cli.main(["synth", "--out", str(tmp_path / "e"), "--world", "mars"]) == 2
-    assert "unknown world family 'mars' (known: street, downtown, suburb, parking, countryside, textured)" in capsys.readouterr().err
+    assert "unknown world family 'mars' (known: street, downtown, suburb, parking, countryside, highway, textured)" in capsys.readouterr().err
     assert cli.main(["synth", "--out", str(tmp_path / "e"), "--shutter", "0.2"]) == 2
     assert "shutter" in capsys.readouterr().err
     assert cli.main(["sweep", "--fractions", "0.5", "--variety", "1"]) == 2

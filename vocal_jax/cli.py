@@ -297,7 +297,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--depth", action="store_true", help="also write depth maps (sequences/NN/depth/*.npy)")
     p.add_argument("--drives", default="random", choices=("random", "kitti"), help="motion prior: random (default) or kitti (KITTI's training speeds)")
     p.add_argument("--world", default="street", metavar="FAMILY",
-                   help="world family: street (default), downtown, suburb, parking, countryside (layout, textures, light, traffic, camera); textured: street with the ground and sky textured everywhere (for tests)")
+                   help="world family: street (default), downtown, suburb, parking, countryside, highway (layout, textures, light, traffic, camera); textured: street with the ground and sky textured everywhere (for tests)")
     g = p.add_argument_group("camera (any of these replaces the family's camera; the ones not given are off)")
     g.add_argument("--exposure", type=float, default=None, help="σ of the frame-to-frame log-gain change (e.g. 0.05)")
     g.add_argument("--vignette", type=float, default=None, help="brightness lost in the corners, 0 ≤ v < 1")
