@@ -1,11 +1,11 @@
-"""The built-in default: VOCAL on rendered KITTI-layout sequences of five world families, on a CPU.
+"""The built-in default: VOCAL on rendered KITTI-layout sequences of six world families, on a CPU.
 
 On first use it renders the thirteen drives below into the user cache folder
 (``~/.cache/vocal-jax/<data.synthetic.name>/``; the training and validation drives only as the
 window the flow reads, docs/conventions.md §1), computes their Farneback flow on that window
 plus a margin (§3, centre crop then resized to ``model.input_size``) and trains six narrow
-ResNet-18 heads. It trains on eight drives of three world families (street, downtown, suburb:
-§10) and tests on two of them (05 street, 06 suburb) and on two families it never saw
+ResNet-18 heads. It trains on eight drives of four world families (street, downtown, suburb,
+highway: §10) and tests on two of them (05 street, 06 suburb) and on two families it never saw
 (07 parking, 08 countryside); the report's "Drift by world family" compares them. Everything
 downstream (labels, loss, checkpoints, evaluation) is the code path that real KITTI takes.
 
@@ -16,15 +16,16 @@ Run::
 
 Expected on a 2-core CPU: the whole first run (rendering, flow, training, eval) in under ten
 minutes (9.5 and 9.9 measured on two quiet days; twice that on a slow one). On the validation
-drive the mean |error| of pitch is about a tenth of that of predicting the training mean, and
-of z 0.37–0.45 of it over three seeds, 0.077–0.094 m a frame (``runs/synthetic/metrics.jsonl``).
-Over the four test drives t_rel is 16.5–18.6 % and r_rel 6.4–8.5 deg/100 m over three seeds
-(18.6 % / 8.5 with seed 0), most of it made in the sharpest turns. The worlds' asphalt is as
+drive the mean |error| of pitch is 0.13–0.15 of that of predicting the training mean, and of z
+0.38–0.46 of it over three seeds, 0.078–0.094 m a frame (``runs/synthetic/metrics.jsonl``).
+Over the four test drives t_rel is 16.0–18.5 % and r_rel 7.4–8.1 deg/100 m over three seeds
+(18.5 % / 7.4 with seed 0), most of it made in the sharpest turns. The worlds' asphalt is as
 untrackable for Farneback as real asphalt, with lane markings on it, their skies are as flat as real
-KITTI's (renderer 6's look), and four manoeuvres in ten are ramps, sharp curves at speed. On
-the two real clips of ``../shared/data/kitti-real`` the forward speed is then off by 12–14 %
-(highway on-ramp) and 5–18 % (residential street), three seeds (benchmarks/RESULTS.md, "First
-run", "The six stems as one"). Each measured run (stage times, drift, machine, commit) is in
+KITTI's (renderer 6's look), four manoeuvres in ten are ramps, sharp curves at speed, and two
+of the drives are highways (verges, guard rails, dark treelines). On the two real clips of
+``../shared/data/kitti-real`` the forward speed is then off by 9–16 % (highway on-ramp) and
+5–12 % (residential street), and the on-ramp's sharp turns by 0.13–0.25°, three seeds
+(benchmarks/RESULTS.md, "Real clips": "A highway family"). Each measured run (stage times, drift, machine, commit) is in
 benchmarks/RESULTS.md, "First run"; ``configs/synthetic_worlds.py`` trains on more.
 
 ``--config synthetic:runlocal``: a seconds-long smoke variant (tiny data and network).
@@ -47,10 +48,13 @@ import ml_collections
 from vocal_jax.config import base_config
 
 
-# docs/conventions.md §10: train on three families, test on two of them and on two never seen.
+# docs/conventions.md §10: train on four families, test on two of them and on two never seen.
+# Two of the eight training drives are highways (open verges, guard rails, dark treelines: the
+# real on-ramp's scenery), which read the real clips better over three seeds, at the same cost
+# (benchmarks/RESULTS.md, "Real clips": "A highway family").
 WORLDS = (
-    "00=street", "01=downtown", "02=suburb", "03=downtown", "04=street", "05=street", "06=suburb", "07=parking", "08=countryside",
-    "09=street", "10=downtown", "11=suburb", "12=street",
+    "00=street", "01=downtown", "02=suburb", "03=highway", "04=street", "05=street", "06=suburb", "07=parking", "08=countryside",
+    "09=street", "10=downtown", "11=suburb", "12=highway",
 )
 
 

@@ -75,12 +75,12 @@ def test_built_in_configs_and_their_runlocal_variants():
     assert tuple(kitti.model.stage_sizes) == (2, 2, 2, 2)  # ResNet-18 (§4)
     synthetic = config_lib.load_config(None)  # the default
     assert synthetic.data.synthetic.enabled and synthetic.data.synthetic.name == "synthetic-v2"
-    # Trained on street, downtown and suburb; tested on two of those and on two families never seen.
+    # Trained on street, downtown, suburb and highway; tested on two of those and on two families never seen.
     from vocal_jax.synth.worlds import parse_worlds
 
     worlds = parse_worlds(synthetic.data.synthetic.worlds, ())
     seen = {worlds[n] for n in synthetic.data.train_sequences}
-    assert seen == {"street", "downtown", "suburb"}
+    assert seen == {"street", "downtown", "suburb", "highway"}
     assert {worlds[n] in seen for n in synthetic.data.test_sequences} == {True, False}
     with pytest.raises(config_lib.ConfigError, match="data.synthetic.drives must be 'random' or 'kitti'"):
         config_lib.validate(config_lib.apply_overrides(config_lib.load_config(None), ["data.synthetic.drives=fast"]))
