@@ -111,11 +111,12 @@ def _texture(rng: np.random.Generator, n: int, look, *, windows: bool) -> np.nda
 
 
 def make_materials(rng: np.random.Generator, family: Family = FAMILIES["street"], *, seed: int = 0) -> tuple[tuple[Material, ...], tuple[np.ndarray, ...]]:
-    """The ground, facade, object, paint (and foliage) textures with mip levels, and the six sky-box faces.
+    """The ground, facade, object, paint (and foliage, pavement, rail) textures with mip levels, and the six sky-box faces.
 
     The sky is brighter above the horizon and a hazy, ground-like grey below it (what shows
     through gaps beyond the ground's edge), with clouds of 1/f noise: points at infinity. The
-    foliage texture, made only for families that use it, draws from its own stream of ``seed``.
+    foliage, pavement and rail textures, made only for families that use them, each draw from
+    their own stream of ``seed``, so the other textures are the same with them or without.
     """
     f32 = np.float32
     textures = [_texture(rng, n, look, windows=m == FACADE and family.windows) for m, (n, look) in enumerate(zip(TEXTURE_SIZE[:3], family.looks[:3]))]
