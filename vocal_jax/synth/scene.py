@@ -23,6 +23,8 @@ markings) draws from its own random stream, so adding one leaves the others' lay
 
 from __future__ import annotations
 
+from collections.abc import Callable, Iterator
+
 import numpy as np
 import scipy.fft
 from scipy.spatial import cKDTree
@@ -161,19 +163,31 @@ def _rails(rng: np.random.Generator, st: dict[str, np.ndarray], family: Family) 
     if barrier is None:
         return []
     polys = []
+    everywhere = np.arange(len(st["s"]))
     for side, offsets in ((1.0, barrier.right), (-1.0, barrier.left)):
         if offsets is None:
             continue
         offset, tall = rng.uniform(*offsets), rng.uniform(*barrier.height)
-        ok = 1.0 - side * offset * st["curvature"] >= FOLD_MIN
-        q = st["pos"] + side * offset * st["right"]
-        for run in unfolded_runs(ok):
-            for a, b in chords(q[run][:, [0, 2]], FACADE_TOL, RAIL_PIECE):
-                qa, qb = q[run[a]], q[run[b]]
-                g = st["ground"][run[a : b + 1]]
-                bottom, top = g.max() + FOOT, g.min() - tall
-                polys.append(np.array([[qa[0], bottom, qa[2]], [qb[0], bottom, qb[2]], [qb[0], top, qb[2]], [qa[0], top, qa[2]]]))
+        polys += [_upright(qa, qb, g, tall) for qa, qb, g in _offset_pieces(st, everywhere, side * offset, lambda: RAIL_PIECE)]
     return polys
+
+
+def _offset_pieces(st: dict[str, np.ndarray], idx: np.ndarray, lateral: float, piece: Callable[[], float]) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """The straight pieces of the line ``lateral`` m right of the stations ``idx`` (cut where it
+    folds over): each piece's two ends (3,) and the ground heights (k,) of the stations it spans.
+    ``piece()`` gives the longest piece of each unfolded run, drawn as the run starts."""
+    ok = 1.0 - lateral * st["curvature"][idx] >= FOLD_MIN
+    q = st["pos"][idx] + lateral * st["right"][idx]
+    for run in unfolded_runs(ok):
+        for a, b in chords(q[run][:, [0, 2]], FACADE_TOL, piece()):
+            yield q[run[a]], q[run[b]], st["ground"][idx[run[a : b + 1]]]
+
+
+def _upright(qa: np.ndarray, qb: np.ndarray, ground: np.ndarray, tall: float) -> np.ndarray:
+    """(4, 3) vertical rectangle from ``qa`` to ``qb``: from FOOT below the lowest ground under it
+    to ``tall`` above the highest (y is down)."""
+    bottom, top = ground.max() + FOOT, ground.min() - tall
+    return np.array([[qa[0], bottom, qa[2]], [qb[0], bottom, qb[2]], [qb[0], top, qb[2]], [qa[0], top, qa[2]]])
 
 
 def _facades(rng: np.random.Generator, st: dict[str, np.ndarray], family: Family, *, seed: int) -> tuple[list[np.ndarray], list[int], list[tuple[float, float]]]:
@@ -194,18 +208,12 @@ def _facades(rng: np.random.Generator, st: dict[str, np.ndarray], family: Family
             gain = (rng.uniform(*FACADE_GAIN[0]), rng.uniform(*FACADE_GAIN[1]))
             if blk.material is not None:
                 idx = np.flatnonzero((st["s"] >= s) & (st["s"] < s + length + STATION_STEP))
-                ok = 1.0 - side * offset * st["curvature"][idx] >= FOLD_MIN
-                q = st["pos"][idx] + side * offset * st["right"][idx]
-                for run in unfolded_runs(ok):
-                    piece = rag.uniform(*RAGGED_PIECE) if blk.ragged else FACADE_PIECE
-                    for a, b in chords(q[run][:, [0, 2]], FACADE_TOL, piece):
-                        qa, qb = q[run[a]], q[run[b]]
-                        g = st["ground"][idx[run[a : b + 1]]]
-                        tall = height * (1.0 + blk.ragged * rag.uniform(-1.0, 1.0)) if blk.ragged else height
-                        bottom, top = g.max() + FOOT, g.min() - tall
-                        polys.append(np.array([[qa[0], bottom, qa[2]], [qb[0], bottom, qb[2]], [qb[0], top, qb[2]], [qa[0], top, qa[2]]]))
-                        materials.append(MATERIAL_OF[blk.material])
-                        gains.append(gain)
+                piece = (lambda: rag.uniform(*RAGGED_PIECE)) if blk.ragged else (lambda: FACADE_PIECE)
+                for qa, qb, g in _offset_pieces(st, idx, side * offset, piece):
+                    tall = height * (1.0 + blk.ragged * rag.uniform(-1.0, 1.0)) if blk.ragged else height
+                    polys.append(_upright(qa, qb, g, tall))
+                    materials.append(MATERIAL_OF[blk.material])
+                    gains.append(gain)
             s += length
     return polys, materials, gains
 
