@@ -15,8 +15,8 @@ Run::
     vocal-jax eval runs/synthetic
 
 Expected on a 2-core CPU: the whole first run (rendering, flow, training, eval) in about ten
-minutes (10.2 and 10.5 measured on one day, when the drives before the two highway drives took
-9.8; 9.5 and 9.9 for those on two quiet days before; twice that on a slow day). On the validation
+minutes (8.4 measured on a quiet afternoon; 10.2 and 10.5 the same morning, when the drives
+before the two highway drives took 9.8; twice that on a slow day). On the validation
 drive the mean |error| of pitch is 0.13–0.15 of that of predicting the training mean, and of z
 0.38–0.46 of it over three seeds, 0.078–0.094 m a frame (``runs/synthetic/metrics.jsonl``).
 Over the four test drives t_rel is 16.0–18.5 % and r_rel 7.4–8.1 deg/100 m over three seeds
