@@ -251,3 +251,48 @@ def test_frames_of_another_camera_are_resampled_to_the_models(run, tmp_path, cap
                           (["--images", str(images), "--fy", "300"], "--fy/--cx/--cy need --fx")):
         assert _predict(run_dir, *bad, "--out", str(tmp_path / "bad")) == 2
         assert fragment in capsys.readouterr().err
+
+
+def test_the_mirror_average_gives_the_mirrored_motion_of_a_mirrored_window(run, session_trained_run):
+    """With the mirror average, a window and its mirror (flow.mirror_flow) get mirrored motions
+    (geometry.mirror_6dof) exactly; the model alone does not: the average is what makes it so."""
+    from vocal_jax.data import pipeline
+    from vocal_jax.flow import mirror_flow
+    from vocal_jax.predict import load_run, predict_trajectory
+
+    run_dir, _ = run
+    cache = session_trained_run.cache
+
+    def mirrored(batches):
+        for batch, valid in batches:
+            yield {**batch, "flow": mirror_flow(batch["flow"])}, valid
+
+    def motions(mirror_average: bool) -> tuple[np.ndarray, np.ndarray]:
+        loaded = load_run(run_dir, mirror_average=mirror_average)
+        assert loaded.mirror_average is mirror_average
+        batches = lambda: pipeline.eval_batches(cache, "02", batch_size=loaded.batch_size)  # noqa: E731
+        return predict_trajectory(loaded, batches()).motion, predict_trajectory(loaded, mirrored(batches())).motion
+
+    plain, plain_of_mirror = motions(False)
+    averaged, averaged_of_mirror = motions(True)
+    np.testing.assert_allclose(averaged_of_mirror, geometry.mirror_6dof(averaged), rtol=1e-6, atol=1e-9)
+    assert not np.allclose(plain_of_mirror, geometry.mirror_6dof(plain), rtol=1e-3, atol=1e-6)
+    # The average lies between the model's two readings of every pair.
+    np.testing.assert_allclose(averaged, 0.5 * (plain + geometry.mirror_6dof(plain_of_mirror)), rtol=1e-6, atol=1e-9)
+
+
+def test_eval_says_whether_it_averaged_with_the_mirror(run, tmp_path):
+    """`--no-mirror-average` and `--mirror-average` override the run's eval.mirror_average; the
+    metrics and the report say which was used, and the poses differ."""
+    run_dir, foreign = run
+    assert json.loads((run_dir / "config.json").read_text())["eval"]["mirror_average"] is False  # the default's
+    poses = {}
+    for flag in ("--no-mirror-average", "--mirror-average"):
+        out = tmp_path / flag
+        args = ["eval", str(run_dir), "--data", str(foreign), "--sequences", "02", "--out", str(out), "--no-progress", "--no-classical", flag]
+        assert cli.main(args) == 0
+        saved = json.loads((out / "metrics.json").read_text())
+        assert saved["checkpoint"]["mirror_average"] is (flag == "--mirror-average")
+        assert ("mirror average" in (out / "report.md").read_text()) is (flag == "--mirror-average")
+        poses[flag] = kitti.read_poses(out / "poses" / "02.txt")
+    assert not np.allclose(poses["--no-mirror-average"], poses["--mirror-average"], atol=1e-9)

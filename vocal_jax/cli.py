@@ -184,7 +184,7 @@ def _eval(args: argparse.Namespace) -> None:
         out = args.out or args.run_dir / "eval"
         check_output_dir(out, inputs=[args.data] if args.data else [])  # never over the data it reads
         res = evaluate_run(args.run_dir, data_root=args.data, cache_dir=args.cache, sequences=args.sequences, out=out, step=args.step,
-                           classical=not args.no_classical, progress=not args.no_progress)
+                           classical=not args.no_classical, mirror_average=args.mirror_average, progress=not args.no_progress)
     overall, pairs = res["kitti"]["all"], res["pairs"]["all"]
     if overall["segments"]:
         print(f"t_rel {overall['t_rel']:.2f} %  r_rel {overall['r_rel']:.2f} deg/100 m over {overall['segments']} segments")
@@ -243,7 +243,7 @@ def _predict(args: argparse.Namespace) -> None:
             args.parser.error("--calib/--fx/--fy/--cx/--cy go with --images or --video (a KITTI sequence's camera is its calib.txt)")
         footages = [dataclasses.replace(f, camera=_footage_camera(args, f.size)) for f in footages]
     check_output_dir(args.out, inputs=[args.data] if args.data else [])  # never over a data root's poses/ or sequences/
-    run = load_run(args.run_dir, step=args.step)
+    run = load_run(args.run_dir, step=args.step, mirror_average=args.mirror_average)
     with WorkerPool(args.workers) as pool:  # one pool for every sequence of the command
         for source in footages:
             done = predict_footage(run, source, args.out, workers=pool, resize=args.resize, progress=not args.no_progress)
@@ -254,6 +254,12 @@ def _predict(args: argparse.Namespace) -> None:
         if missing:
             print(f"vocal-jax: note: the KITTI server expects all of 11–21; missing here: {', '.join(missing)}", file=sys.stderr)
         print(f"submission: {write_submission(args.out, names)} ({len(names)} sequences)")
+
+
+def _mirror_average_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--mirror-average", action=argparse.BooleanOptionalAction, default=None,
+                   help="average each pair's motion with its mirrored flow window's, mirrored back (twice the model's work; "
+                        "default: the run's eval.mirror_average)")
 
 
 def _footage_camera(args: argparse.Namespace, size: tuple[int, int]) -> Camera:
@@ -327,6 +333,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, help="output folder (default RUN_DIR/eval, or RESULTS/eval)")
     p.add_argument("--step", default="best", type=_step, help="checkpoint: best (default), latest, or a step number")
     p.add_argument("--no-classical", action="store_true", help="skip the classical VO baseline")
+    _mirror_average_option(p)
     p.add_argument("--results", type=Path, help="score this folder of NN.txt pose files instead of a run")
     p.add_argument("--gt-poses", type=Path, help="ground-truth pose folder (with --results)")
 
@@ -340,6 +347,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sequences", nargs="+", help="sequences of --data (e.g. 11 12 …)")
     p.add_argument("--step", default="best", type=_step, help="checkpoint: best (default), latest, or a step number")
     p.add_argument("--every", type=int, default=1, help="with --video: keep every N-th frame (default 1)")
+    _mirror_average_option(p)
     p.add_argument("--fps", type=float, default=None, help="frame rate for the TUM timestamps (default: times.txt, the video's own, else 10)")
     p.add_argument("--resize", type=_size, default=None, metavar="WxH", help="resize frames to WxH before the flow (e.g. to the training size)")
     g = p.add_argument_group("camera of --images/--video (frames of another camera than the model's are resampled to it; KITTI: calib.txt)")

@@ -50,6 +50,7 @@ def evaluate_run(
     out: str | Path | None = None,
     step: str | int = "best",
     classical: bool = True,
+    mirror_average: bool | None = None,
     progress: bool = True,
 ) -> dict[str, Any]:
     """Evaluate a trained run on its test sequences (or ``sequences``); see the module docstring.
@@ -64,12 +65,14 @@ def evaluate_run(
       out: output folder (default ``RUN_DIR/eval``).
       step: ``"best"``, ``"latest"`` or a step number.
       classical: also run the classical VO baseline.
+      mirror_average: average each pair's motion with its mirrored window's (docs/conventions.md
+        §9); None: the run's ``eval.mirror_average``.
       progress: progress bars.
 
     Returns:
       The metrics written to ``OUT/metrics.json``.
     """
-    run = load_run(run_dir, step=step)
+    run = load_run(run_dir, step=step, mirror_average=mirror_average)
     c = run.config
     out = Path(out or Path(run_dir) / "eval")
     own_root = Path(c.data.root).expanduser()
@@ -121,7 +124,7 @@ def _evaluate_sequences(
     meta = run.meta
     directions = [(meta.ranking_mean[h], meta.ranking_direction[h]) for h in range(len(DOF_NAMES))]
 
-    results: dict[str, Any] = {"checkpoint": {"run": str(run_dir), "step": run.step}, "kitti": {}, "pairs": {}, "ate": {}, "rpe": {}, "ranking": {}}
+    results: dict[str, Any] = {"checkpoint": {"run": str(run_dir), "step": run.step, "mirror_average": run.mirror_average}, "kitti": {}, "pairs": {}, "ate": {}, "rpe": {}, "ranking": {}}
     methods: dict[str, dict[str, Any]] = {m: {"kitti": {}, "pairs": {}, "ate": {}} for m in (("classical", "constant_mean") if classical else ("constant_mean",))}
     segments: dict[str, list] = {"vocal": [], **{m: [] for m in methods}}
     pairs: dict[str, list[pair_errors.PairErrors]] = {method: [] for method in segments}
@@ -166,6 +169,8 @@ def _evaluate_sequences(
     plots.drift_vs_length(summaries, out / "figures" / "drift_vs_length.png")
     plots.drift_vs_speed(summaries, out / "figures" / "drift_vs_speed.png")
     notes = [f"Checkpoint: step {run.step} of {run_dir} ({'lowest validation loss' if step == 'best' else step}).", f"Sequences from {root}."]
+    if run.mirror_average:
+        notes.append("Each pair's motion is the mean of the model's on its flow window and, mirrored back, on the mirrored window (mirror average).")
     if set(c.data.val_sequences) & set(names):
         notes.append(f"The checkpoint was selected on validation sequences {', '.join(c.data.val_sequences)}, which are also test sequences here.")
     notes.append(f"Feature-ranking principal directions: fitted on {meta.ranking_pairs} training pairs when the checkpoint was saved (stored in it).")

@@ -17,6 +17,7 @@ from jax.sharding import Mesh
 from jax.sharding import PartitionSpec as P
 
 from vocal_jax.data.pipeline import Batch
+from vocal_jax.flow import mirror_flow
 from vocal_jax.lowering import Kernels
 from vocal_jax.models import VocalHead, apply_heads
 from vocal_jax.parallel import DATA_AXIS, global_batch, to_host
@@ -46,6 +47,7 @@ def predict_rows(
     batches: Iterable[tuple[Batch, int]],
     *,
     noise: tuple[int, float] | None = None,
+    mirror: bool = False,
     keep_features: bool = True,
 ) -> dict[str, np.ndarray]:
     """Run ``predict`` over padded global batches and keep the valid rows.
@@ -57,27 +59,34 @@ def predict_rows(
       batches: ``(batch, valid)`` pairs as :func:`vocal_jax.data.pipeline.fixed_batches` yields.
       noise: ``(seed, sigma)``: also predict on a noisy view of each flow (host-drawn, seeded),
         for a validation loss with the training loss's two-view structure.
+      mirror: also predict on each flow's left–right mirror (:func:`vocal_jax.flow.mirror_flow`),
+        for the mirror average of docs/conventions.md §9 (its features are not kept).
       keep_features: False drops the features (footage of any length: memory stays small).
 
     Returns:
       ``{"features": (6, n, D), "predictions": (6, n), "labels": (n, 6)}`` (+ ``"view_features"``,
-      ``"view_predictions"`` with ``noise``); predictions standardised. Without labels in the
+      ``"view_predictions"`` with ``noise``; ``"mirror_predictions"`` (6, n), the mirrored
+      windows' predictions as the heads give them, not mirrored back, with ``mirror``);
+      predictions standardised. Without labels in the
       batches (footage), no ``"labels"``; without batches, an empty dict.
     """
     count, index = jax.process_count(), jax.process_index()
     rng = np.random.default_rng(noise[0]) if noise else None
-    out: dict[str, list[np.ndarray]] = {k: [] for k in ("features", "predictions", "labels", "view_features", "view_predictions")}
+    out: dict[str, list[np.ndarray]] = {
+        k: [] for k in ("features", "predictions", "labels", "view_features", "view_predictions", "mirror_predictions")
+    }
     for batch, valid in batches:
         local = len(batch["flow"]) // count
         rows = slice(index * local, (index + 1) * local)
-        inputs = [batch["flow"]]
+        inputs = [("", batch["flow"])]
         if rng is not None:
-            inputs.append(batch["flow"] + rng.normal(scale=noise[1], size=batch["flow"].shape).astype(np.float32))
-        for k, flow in enumerate(inputs):
+            inputs.append(("view_", batch["flow"] + rng.normal(scale=noise[1], size=batch["flow"].shape).astype(np.float32)))
+        if mirror:
+            inputs.append(("mirror_", mirror_flow(batch["flow"])))
+        for prefix, flow in inputs:
             (x,) = global_batch(mesh, flow[rows])
             f, p = predict(variables, x)
-            prefix = "" if k == 0 else "view_"
-            if keep_features:
+            if keep_features and prefix != "mirror_":
                 out[prefix + "features"].append(to_host(f)[:, :valid])
             out[prefix + "predictions"].append(to_host(p)[:, :valid])
         if "label" in batch:

@@ -63,6 +63,9 @@ class LoadedRun:
       variables: stacked ``{"params", "batch_stats"}``.
       predict: the jitted prediction program.
       mesh: the device mesh it runs on.
+      mirror_average: each pair's motion is the mean of the model's on the window and, mirrored
+        back, on its mirror (docs/conventions.md §9); the run's ``eval.mirror_average`` unless
+        :func:`load_run` is told otherwise.
     """
 
     config: ml_collections.ConfigDict
@@ -70,6 +73,7 @@ class LoadedRun:
     variables: dict[str, Any]
     predict: Predict
     mesh: Any
+    mirror_average: bool = False
 
     @property
     def step(self) -> int:
@@ -88,10 +92,11 @@ class LoadedRun:
         return max(devices, (int(self.config.eval.batch_size) // devices) * devices)
 
 
-def load_run(run_dir: str | Path, *, step: str | int = "best") -> LoadedRun:
+def load_run(run_dir: str | Path, *, step: str | int = "best", mirror_average: bool | None = None) -> LoadedRun:
     """Rebuild the model of ``RUN_DIR/config.json`` and restore a checkpoint's variables.
 
     Reads the run's config here, once. Nothing is written: a run being trained can be loaded.
+    ``mirror_average``: None takes the run's ``eval.mirror_average`` (docs/conventions.md §9).
     """
     run_dir = Path(run_dir)
     config_path = run_dir / "config.json"
@@ -106,7 +111,9 @@ def load_run(run_dir: str | Path, *, step: str | int = "best") -> LoadedRun:
     abstract = abstract_train_state(model, tx, input_size=config.model.input_size, mesh=mesh)
     state, _, meta = restore(manager, chosen, abstract)
     variables = {"params": state.params, "batch_stats": state.batch_stats}
-    return LoadedRun(config=config, meta=meta, variables=variables, predict=make_predict(mesh, model, kernels=kernels), mesh=mesh)
+    mirror = bool(config.eval.mirror_average) if mirror_average is None else mirror_average
+    return LoadedRun(config=config, meta=meta, variables=variables, predict=make_predict(mesh, model, kernels=kernels), mesh=mesh,
+                     mirror_average=mirror)
 
 
 def flow_batches(flows: Iterable[np.ndarray], batch_size: int) -> Iterator[tuple[Batch, int]]:
@@ -146,11 +153,29 @@ def predict_trajectory(run: LoadedRun, batches: Iterable[tuple[Batch, int]], *, 
         or streamed (:func:`flow_batches`).
       keep_features: keep the (6, n, D) features (the ranking needs them; streaming does not).
     """
-    rows = predict_rows(run.predict, run.variables, run.mesh, batches, keep_features=keep_features)
+    rows = predict_rows(run.predict, run.variables, run.mesh, batches, mirror=run.mirror_average, keep_features=keep_features)
     if "predictions" not in rows:
         raise footage_lib.FootageError("no frame pairs to predict")
     motion = run.meta.labels.to_metric(rows["predictions"])
+    if run.mirror_average:
+        motion = mirror_average(motion, run.meta.labels.to_metric(rows["mirror_predictions"]))
     return Trajectory(motion=motion, poses=geometry.chain(geometry.se3_from_6dof(motion)), rows=rows)
+
+
+def mirror_average(motion: np.ndarray, mirrored: np.ndarray) -> np.ndarray:
+    """The mean of each pair's motion and, mirrored back, of its mirrored window's (docs/conventions.md §9).
+
+    Args:
+      motion: (n, 6) the model's motion on the windows, metres and radians.
+      mirrored: (n, 6) its motion on the mirrored windows (:func:`vocal_jax.flow.mirror_flow`).
+
+    Returns:
+      (n, 6): the mirror of a window gives the mirrored result, exactly.
+
+    >>> mirror_average(np.array([[0.1, 0.0, 1.0, 0.0, 0.02, 0.0]]), np.array([[-0.3, 0.0, 1.2, 0.0, -0.04, 0.0]])).round(3).tolist()
+    [[0.2, 0.0, 1.1, 0.0, 0.03, 0.0]]
+    """
+    return 0.5 * (np.asarray(motion) + geometry.mirror_6dof(np.asarray(mirrored)))
 
 
 # ---------------------------------------------------------------------------------------------
