@@ -282,17 +282,16 @@ def test_the_mirror_average_gives_the_mirrored_motion_of_a_mirrored_window(run, 
 
 
 def test_eval_says_whether_it_averaged_with_the_mirror(run, tmp_path):
-    """`--no-mirror-average` and `--mirror-average` override the run's eval.mirror_average; the
-    metrics and the report say which was used, and the poses differ."""
+    """Off by default, on with `--mirror-average`: the metrics and the report say which, and
+    the poses differ."""
     run_dir, foreign = run
-    assert json.loads((run_dir / "config.json").read_text())["eval"]["mirror_average"] is False  # the default's
     poses = {}
-    for flag in ("--no-mirror-average", "--mirror-average"):
-        out = tmp_path / flag
-        args = ["eval", str(run_dir), "--data", str(foreign), "--sequences", "02", "--out", str(out), "--no-progress", "--no-classical", flag]
+    for flags in ((), ("--mirror-average",)):
+        out = tmp_path / ("mirror" if flags else "plain")
+        args = ["eval", str(run_dir), "--data", str(foreign), "--sequences", "02", "--out", str(out), "--no-progress", "--no-classical", *flags]
         assert cli.main(args) == 0
         saved = json.loads((out / "metrics.json").read_text())
-        assert saved["checkpoint"]["mirror_average"] is (flag == "--mirror-average")
-        assert ("mirror average" in (out / "report.md").read_text()) is (flag == "--mirror-average")
-        poses[flag] = kitti.read_poses(out / "poses" / "02.txt")
-    assert not np.allclose(poses["--no-mirror-average"], poses["--mirror-average"], atol=1e-9)
+        assert saved["checkpoint"]["mirror_average"] is bool(flags)
+        assert ("mirror average" in (out / "report.md").read_text()) is bool(flags)
+        poses[bool(flags)] = kitti.read_poses(out / "poses" / "02.txt")
+    assert not np.allclose(poses[False], poses[True], atol=1e-9)

@@ -257,9 +257,8 @@ def _predict(args: argparse.Namespace) -> None:
 
 
 def _mirror_average_option(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--mirror-average", action=argparse.BooleanOptionalAction, default=None,
-                   help="average each pair's motion with its mirrored flow window's, mirrored back (twice the model's work; "
-                        "default: the run's eval.mirror_average)")
+    p.add_argument("--mirror-average", action="store_true",
+                   help="average each pair's motion with its mirrored flow window's, mirrored back (twice the model's work)")
 
 
 def _footage_camera(args: argparse.Namespace, size: tuple[int, int]) -> Camera:

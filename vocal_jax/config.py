@@ -94,9 +94,7 @@ def base_config() -> ml_collections.ConfigDict:
             pca_fit_pairs=2_048,  # training pairs that fit the ranking's principal directions (validation and eval)
         )
     )
-    # mirror_average: each pair's motion averaged with its mirrored window's (docs/conventions.md
-    # §9); off, as in the paper.
-    c.eval = ml_collections.ConfigDict(dict(batch_size=64, mirror_average=False))
+    c.eval = ml_collections.ConfigDict(dict(batch_size=64))
     return c
 
 

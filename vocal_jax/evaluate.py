@@ -50,7 +50,7 @@ def evaluate_run(
     out: str | Path | None = None,
     step: str | int = "best",
     classical: bool = True,
-    mirror_average: bool | None = None,
+    mirror_average: bool = False,
     progress: bool = True,
 ) -> dict[str, Any]:
     """Evaluate a trained run on its test sequences (or ``sequences``); see the module docstring.
@@ -66,7 +66,7 @@ def evaluate_run(
       step: ``"best"``, ``"latest"`` or a step number.
       classical: also run the classical VO baseline.
       mirror_average: average each pair's motion with its mirrored window's (docs/conventions.md
-        §9); None: the run's ``eval.mirror_average``.
+        §9; off: the paper's prediction).
       progress: progress bars.
 
     Returns:

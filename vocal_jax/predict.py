@@ -64,8 +64,7 @@ class LoadedRun:
       predict: the jitted prediction program.
       mesh: the device mesh it runs on.
       mirror_average: each pair's motion is the mean of the model's on the window and, mirrored
-        back, on its mirror (docs/conventions.md §9); the run's ``eval.mirror_average`` unless
-        :func:`load_run` is told otherwise.
+        back, on its mirror (docs/conventions.md §9; off: the paper's prediction).
     """
 
     config: ml_collections.ConfigDict
@@ -92,11 +91,11 @@ class LoadedRun:
         return max(devices, (int(self.config.eval.batch_size) // devices) * devices)
 
 
-def load_run(run_dir: str | Path, *, step: str | int = "best", mirror_average: bool | None = None) -> LoadedRun:
+def load_run(run_dir: str | Path, *, step: str | int = "best", mirror_average: bool = False) -> LoadedRun:
     """Rebuild the model of ``RUN_DIR/config.json`` and restore a checkpoint's variables.
 
     Reads the run's config here, once. Nothing is written: a run being trained can be loaded.
-    ``mirror_average``: None takes the run's ``eval.mirror_average`` (docs/conventions.md §9).
+    ``mirror_average``: predict with the mirror average (docs/conventions.md §9).
     """
     run_dir = Path(run_dir)
     config_path = run_dir / "config.json"
@@ -111,9 +110,8 @@ def load_run(run_dir: str | Path, *, step: str | int = "best", mirror_average: b
     abstract = abstract_train_state(model, tx, input_size=config.model.input_size, mesh=mesh)
     state, _, meta = restore(manager, chosen, abstract)
     variables = {"params": state.params, "batch_stats": state.batch_stats}
-    mirror = bool(config.eval.mirror_average) if mirror_average is None else mirror_average
     return LoadedRun(config=config, meta=meta, variables=variables, predict=make_predict(mesh, model, kernels=kernels), mesh=mesh,
-                     mirror_average=mirror)
+                     mirror_average=mirror_average)
 
 
 def flow_batches(flows: Iterable[np.ndarray], batch_size: int) -> Iterator[tuple[Batch, int]]:
