@@ -67,8 +67,8 @@ def predict_rows(
       ``{"features": (6, n, D), "predictions": (6, n), "labels": (n, 6)}`` (+ ``"view_features"``,
       ``"view_predictions"`` with ``noise``; ``"mirror_predictions"`` (6, n), the mirrored
       windows' predictions as the heads give them, not mirrored back, with ``mirror``);
-      predictions standardised. Without labels in the
-      batches (footage), no ``"labels"``; without batches, an empty dict.
+      predictions standardised. Without labels in the batches (footage), no ``"labels"``;
+      without batches, an empty dict.
     """
     count, index = jax.process_count(), jax.process_index()
     rng = np.random.default_rng(noise[0]) if noise else None
