@@ -60,6 +60,10 @@ def test_overrides_parse_literals_sequences_and_text():
     assert cfg.model.decoder == (8, 4)
     assert cfg.train.learning_rate == 1e-3 and cfg.train.steps == 500
     assert cfg.data.synthetic.enabled is False
+    config_lib.apply_overrides(cfg, ["data.synthetic.enabled=true"])  # lower case, as JSON and shells write it
+    assert cfg.data.synthetic.enabled is True
+    config_lib.apply_overrides(cfg, ["data.synthetic.enabled=false"])
+    assert cfg.data.synthetic.enabled is False
     with pytest.raises(config_lib.ConfigError, match=r"model.decoder expects a sequence of int"):
         config_lib.apply_overrides(cfg, ["model.decoder=a,b"])
 

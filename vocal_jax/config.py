@@ -10,9 +10,9 @@ everything below them receives plain values, never the config object.
 Overrides ``KEY=VALUE`` use dotted keys (``train.steps=500``). VALUE is a Python literal
 (``3``, ``1e-3``, ``'00'``, ``('00', '02')``); anything that is not a literal is a string, and a
 comma-separated string sets a sequence (``data.train_sequences=00,02``; digits are names there,
-so ``data.val_sequences=10`` means ``("10",)``). Unknown keys, values of the wrong type (a bool
-for a number, too), non-finite numbers and out-of-range values are refused with a message
-naming the key and what to write.
+so ``data.val_sequences=10`` means ``("10",)``); a bool key also takes ``true`` and ``false``.
+Unknown keys, values of the wrong type (a bool for a number, too), non-finite numbers and
+out-of-range values are refused with a message naming the key and what to write.
 """
 
 from __future__ import annotations
@@ -207,7 +207,9 @@ def apply_overrides(config: ml_collections.ConfigDict, overrides: Sequence[str])
         elif isinstance(current, str) and not isinstance(value, str):
             value = text  # '00' or '2' meant as text
         elif isinstance(current, bool) and not isinstance(value, bool):
-            raise ConfigError(f"--set {item!r}: {key} expects True or False, got {text!r}")
+            if text.strip().lower() not in ("true", "false"):  # as a shell user writes them, too
+                raise ConfigError(f"--set {item!r}: {key} expects True or False, got {text!r}")
+            value = text.strip().lower() == "true"
         elif isinstance(current, (int, float)) and not isinstance(current, bool) and isinstance(value, bool):
             # bool is an int in Python: train.steps=True would otherwise pass as 1.
             raise ConfigError(f"--set {item!r}: {key} expects {type(current).__name__}, got {text!r}")
