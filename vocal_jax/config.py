@@ -207,9 +207,10 @@ def apply_overrides(config: ml_collections.ConfigDict, overrides: Sequence[str])
         elif isinstance(current, str) and not isinstance(value, str):
             value = text  # '00' or '2' meant as text
         elif isinstance(current, bool) and not isinstance(value, bool):
-            if text.strip().lower() not in ("true", "false"):  # as a shell user writes them, too
+            word = text.strip().lower()  # true / false, as a shell user writes them, too
+            if word not in ("true", "false"):
                 raise ConfigError(f"--set {item!r}: {key} expects True or False, got {text!r}")
-            value = text.strip().lower() == "true"
+            value = word == "true"
         elif isinstance(current, (int, float)) and not isinstance(current, bool) and isinstance(value, bool):
             # bool is an int in Python: train.steps=True would otherwise pass as 1.
             raise ConfigError(f"--set {item!r}: {key} expects {type(current).__name__}, got {text!r}")

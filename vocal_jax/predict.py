@@ -2,7 +2,9 @@
 
 The one prediction path of the project: flow windows → fixed-size batches on all devices →
 the six heads → metres and radians (the training split's label statistics) → relative poses
-chained from the identity. ``vocal-jax eval`` takes its flows from the cache and scores the
+chained from the identity; with ``--mirror-average`` the heads also read each mirrored window,
+and its motion, mirrored back, is averaged in (:func:`mirror_average`, docs/conventions.md §9).
+``vocal-jax eval`` takes its flows from the cache and scores the
 result (:mod:`vocal_jax.evaluate`); ``vocal-jax predict`` streams them from a KITTI sequence
 (no poses needed), an image folder or a video (:mod:`vocal_jax.data.footage`) and writes, per
 sequence, into ``OUT``:
