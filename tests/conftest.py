@@ -133,7 +133,7 @@ class TrainedRun:
         120 frames, about 124 m: long enough for KITTI's 100 m drift segments) validates and tests.
       cache: its flow cache (every sequence computed).
       run: the run folder (:data:`TINY_SETS` and :data:`RUN_SETS`: checkpoints 8 and 12 kept; no
-        validation, so the best step is the latest).
+        validation, so the best step is the latest; a window 12 rows taller than the square).
       sets: the ``--set`` overrides it was trained with, paths included.
     """
 
@@ -161,7 +161,9 @@ def session_trained_run(tmp_path_factory: pytest.TempPathFactory) -> TrainedRun:
     root, cache = base / "data", base / "cache"
     dataset.synthesize(root, ["00", "01"], frames=24, seed=5, size=(320, 120), progress=False)
     dataset.synthesize(root, ["02"], frames=120, seed=5, size=(320, 120), progress=False, worlds="parking")
-    sets = (f"data.root={root}", f"data.cache={cache}", *TINY_SETS, *RUN_SETS)
+    # Its window reaches 12 rows below the centre square (a 32 × 36 input), so that eval and
+    # predict run the (rows, columns) window end to end; tests/test_loop.py's runs are square.
+    sets = (f"data.root={root}", f"data.cache={cache}", *TINY_SETS, *RUN_SETS, "data.crop_below=12")
     cfg = config_lib.load_config("synthetic:runlocal")
     config_lib.apply_overrides(cfg, list(sets))
     train_and_evaluate(cfg, base / "run", progress=False)

@@ -42,6 +42,14 @@ def test_reuse_and_invalidation(toy_root, tmp_path):
     # A changed parameter recomputes.
     assert cache.prepare(toy_root, out, ["00"], window=FlowWindow("crop_resize", crop=96, size=24), progress=False) == {"00": "computed"}
     assert cache.load_sequence(out, "00")[0].shape[1] == 24
+    # So does a window reaching below the centre square: (rows, columns) of its own aspect.
+    tall = FlowWindow("crop_resize", crop=96, size=24, below=8)
+    assert cache.prepare(toy_root, out, ["00"], window=tall, progress=False) == {"00": "computed"}
+    flows = cache.load_sequence(out, "00")[0]
+    assert flows.shape[1:] == (26, 24, 2)
+    seq = kitti.open_sequence(toy_root, "00")
+    direct = pair_flow(kitti.read_image(seq.images[0]), kitti.read_image(seq.images[1]), tall)
+    np.testing.assert_allclose(flows[0].astype(np.float32), direct, atol=2e-3 * (1 + np.abs(direct).max()))
     # A changed source file recomputes.
     img = toy_root / "sequences" / "00" / "image_0" / "000003.png"
     kitti.write_image(img, 255 - kitti.read_image(img))
@@ -64,7 +72,7 @@ def test_another_margin_or_an_older_cache_is_recomputed(toy_root, tmp_path, caps
     assert json.loads((out / "00" / "manifest.json").read_text())["window"]["margin"] == 4
     assert cache.prepare(toy_root, out, ["00"], window=SMALL, progress=False) == {"00": "computed"}
     assert "flow on the crop + 4 px); computing" in capsys.readouterr().err
-    assert json.loads((out / "00" / "manifest.json").read_text())["window"] == {"mode": "crop_resize", "crop": 96, "size": 32, "margin": FLOW_MARGIN}
+    assert json.loads((out / "00" / "manifest.json").read_text())["window"] == {"mode": "crop_resize", "crop": 96, "size": 32, "margin": FLOW_MARGIN, "below": 0}
     assert cache.prepare(toy_root, out, ["00"], window=SMALL, progress=False) == {"00": "cached"}
     # A version-2 manifest (full-frame flow, no margin) is not read as this one.
     path = out / "00" / "manifest.json"

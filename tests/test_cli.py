@@ -108,6 +108,7 @@ INVALID = [
     ("train.batch_size=1", "train.batch_size must be at least 2"),
     ("loss.temperature=0.0", "loss.temperature must be > 0"),
     ("data.crop=0", "data.crop must be ≥ 1"),
+    ("data.crop_below=-8", "data.crop_below must be ≥ 0"),
     ("model.bn_momentum=1.0", "model.bn_momentum must be in [0, 1)"),
     ("model.decoder=(8, 0)", "model.decoder must be a sequence of positive layer widths"),
     ("model.stage_sizes=(2, 0)", "model.stage_sizes must be a sequence of positive block counts"),

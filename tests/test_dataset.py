@@ -169,11 +169,12 @@ def test_synth_refuses_to_replace_a_sequence_but_the_cache_redraws_an_incomplete
 
 
 @pytest.mark.parametrize(
-    ("size", "crop", "margin"),
-    [((1241, 376), 224, 32), ((400, 160), 96, 32), ((400, 160), 96, 5), ((401, 161), 97, 13), ((400, 160), 150, 32), ((120, 100), 96, 32), ((400, 160), 96, 400)],
+    ("size", "crop", "margin", "below"),
+    [((1241, 376), 224, 32, 0), ((400, 160), 96, 32, 0), ((400, 160), 96, 5, 0), ((401, 161), 97, 13, 0), ((400, 160), 150, 32, 0), ((120, 100), 96, 32, 0),
+     ((400, 160), 96, 400, 0), ((1241, 376), 224, 32, 64), ((400, 160), 96, 5, 20)],
 )
-def test_the_training_window_holds_the_flow_region_and_shares_the_frames_centre_crop(size, crop, margin) -> None:
-    flow_window = FlowWindow("crop", crop, crop, margin)
+def test_the_training_window_holds_the_flow_region_and_shares_the_frames_centre_crop(size, crop, margin, below) -> None:
+    flow_window = FlowWindow("crop", crop, crop, margin, below)
     width, height = size
     region = flow_window.region(height, width)
     window = dataset.centred_window(size, crop, region, 1 << FarnebackParams().levels)
@@ -188,9 +189,10 @@ def test_the_training_window_holds_the_flow_region_and_shares_the_frames_centre_
     assert (r[0] + top, r[1] + top, r[2] + left, r[3] + left) == region
 
 
-def test_a_windowed_sequence_is_the_full_sequences_window_with_its_calibration_and_flow(tmp_path: Path) -> None:
+@pytest.mark.parametrize("below", [0, 20])
+def test_a_windowed_sequence_is_the_full_sequences_window_with_its_calibration_and_flow(tmp_path: Path, below: int) -> None:
     size, crop = (400, 160), 96
-    flow_window = FlowWindow("crop", crop, crop, 32)
+    flow_window = FlowWindow("crop", crop, crop, 32, below)
     window = dataset.centred_window(size, crop, flow_window.region(size[1], size[0]), 8)
     left, top, w, h = window
     common = dict(frames=3, seed=1, size=size, depth=True, progress=False, worlds="downtown")
@@ -238,5 +240,8 @@ def test_render_options_window_the_training_and_validation_drives_only() -> None
     assert set(options.windows) == {"00", "01", "02"}  # 03 is also a test drive: full frames
     assert options.windows["00"] == (472, 40, 296, 296)  # 5.3× fewer pixels than 1241×376
     assert options.record("01")["window"] == [472, 40, 296, 296] and "window" not in options.record("04")
+    c.data.crop_below = 64  # the window reaches row 364 of 376: the rendered window, every row
+    assert render_options(c).windows["00"] == (472, 0, 296, 376)
+    c.data.crop_below = 0
     c.data.flow_mode, c.model.input_size = "resize", 64
     assert render_options(c).windows == {}

@@ -75,6 +75,34 @@ def test_window_modes():
         flow.FlowWindow("stretch")
 
 
+def test_a_window_reaching_below_the_centre_square():
+    """docs/conventions.md §3: ``below`` rows more under the centre square, its top-left corner
+    the square's; ``crop_resize`` keeps the window's aspect."""
+    field = np.random.default_rng(2).normal(size=(300, 400, 2)).astype(np.float32)
+    tall = flow.FlowWindow("crop", 128, 128, below=40)
+    assert tall.shape == (168, 128) and tall.corner(300, 400) == (86, 136)
+    np.testing.assert_array_equal(flow.cut_window(field, tall), field[86 : 86 + 168, 136 : 136 + 128])
+    small = flow.FlowWindow("crop_resize", 128, 64, below=40)
+    assert small.shape == (84, 64)
+    np.testing.assert_allclose(flow.cut_window(field, small), flow.resize_flow(np.ascontiguousarray(field[86:254, 136:264]), 64, 84))
+    # The region reaches the window's new bottom edge plus the margin (snapped, clipped).
+    top, bottom, left, right = tall.region(300, 400)
+    square = flow.FlowWindow("crop", 128, 128).region(300, 400)
+    assert (top, left, right) == (square[0], square[2], square[3])
+    assert bottom == 288  # 86 + 168 + 32 = 286, up to the 8 px grid
+    # The corner moves up by half of what the frame loses: a 207-row frame still holds the
+    # window (rows 39–206), a 206-row one does not; it is refused before any work.
+    assert tall.fits(207, 400) and not tall.fits(206, 400)
+    with pytest.raises(flow.WindowError, match=r"400×206, smaller than the 128×168 \(40 rows below the centre square\) flow window \(data.crop / data.crop_below"):
+        tall.check_frames((400, 206), "clip")
+    with pytest.raises(ValueError, match="cannot cut the 128×168"):
+        flow.cut_window(field[:206], tall)
+    with pytest.raises(ValueError, match="resize mode takes the whole frame"):
+        flow.FlowWindow("resize", 128, 64, below=40)
+    with pytest.raises(ValueError, match="rows below the window"):
+        flow.FlowWindow(below=-1)
+
+
 def test_augment_is_keyed_gaussian_noise():
     x = jnp.zeros((64, 32, 32, 2))
     a = jax.jit(flow.augment)(jax.random.key(0), x)
@@ -197,6 +225,11 @@ def test_margin_flow_is_the_full_frame_flow_in_the_window(rendered_pair):
     # crop_resize cuts the same window, then resizes
     small = flow.FlowWindow("crop_resize", 96, 32)
     np.testing.assert_allclose(flow.pair_flow(a, b, small), flow.resize_flow(np.ascontiguousarray(got), 32, 32), atol=1e-6)
+    # and so does a window reaching 40 rows below the square (to row 192 of 200)
+    tall = flow.FlowWindow("crop", 96, 96, below=40)
+    full_tall = flow.cut_window(flow.farneback(a, b), tall)
+    err = np.linalg.norm(flow.pair_flow(a, b, tall) - full_tall, axis=-1)
+    assert full_tall.shape == (136, 96, 2) and err.mean() < 1e-3 * mag and err.max() < 0.05, (err.mean() / mag, err.max())
 
 
 def test_whole_frame_flow_where_the_window_needs_it(rendered_pair):

@@ -151,7 +151,7 @@ def _small(tmp_path: Path) -> list[str]:
         (_bad_video, "OpenCV cannot read a frame"),
         (_one_frame, "1 frame(s); the flow needs at least two"),
         (_mixed_sizes, "frame size 250×120 differs from the first frame's 240×120"),
-        (_small, "smaller than the 96×96 flow window (the model's"),
+        (_small, "smaller than the 96×108 (12 rows below the centre square) flow window (the model's"),
     ],
 )
 def test_bad_footage_is_one_line(run, tmp_path, capsys, make, message):

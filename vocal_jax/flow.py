@@ -52,17 +52,22 @@ class FlowWindow:
         flow field resized to ``size``×``size`` (vectors scaled by the resize factors);
         ``"crop_resize"``: the centre crop, then resized to ``size`` (small CPU models).
       crop: side of the centre window in source pixels.
-      size: side of the output; equals ``crop`` in ``"crop"`` mode.
+      size: side of the output; equals ``crop`` in ``"crop"`` mode. With ``below`` it is the
+        output's width, and its height keeps the window's aspect (:attr:`shape`).
       margin: in the window modes, Farneback runs on the window grown by this many pixels on
         each side (edges snapped outwards to the pyramid's 2^levels grid, clipped to the frame:
         :meth:`region`); a margin as large as the frame gives the full-frame flow. Unused in
         ``"resize"`` mode.
+      below: in the window modes, source rows the window reaches below the centre square: it is
+        ``crop`` wide and ``crop + below`` tall, its top-left corner the square's (0: the
+        square, the default; docs/conventions.md §3).
     """
 
     mode: FlowMode = "crop"
     crop: int = CROP_SIZE
     size: int = CROP_SIZE
     margin: int = FLOW_MARGIN
+    below: int = 0
 
     def __post_init__(self) -> None:
         if self.mode not in FLOW_MODES:
@@ -73,11 +78,36 @@ class FlowWindow:
             raise ValueError(f"crop and size must be positive; got crop={self.crop}, size={self.size}")
         if not isinstance(self.margin, int) or self.margin < 0:
             raise ValueError(f"the flow margin must be a whole number of pixels ≥ 0; got {self.margin!r}")
+        if not isinstance(self.below, int) or self.below < 0:
+            raise ValueError(f"the rows below the window must be a whole number of pixels ≥ 0; got {self.below!r}")
+        if self.mode == "resize" and self.below:
+            raise ValueError(f"the resize mode takes the whole frame: it has no rows below a window (got below={self.below})")
+
+    @property
+    def rows(self) -> int:
+        """Source rows of the window (``crop + below``; unused in ``"resize"`` mode)."""
+        return self.crop + self.below
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """(rows, columns) of the network input.
+
+        >>> FlowWindow().shape, FlowWindow("crop_resize", 224, 64, below=64).shape
+        ((224, 224), (82, 64))
+        """
+        if self.below == 0:
+            return self.size, self.size
+        return round(self.size * self.rows / self.crop), self.size
+
+    def corner(self, height: int, width: int) -> tuple[int, int]:
+        """(row, column) of the window's top-left corner in a (height, width) frame: the centre
+        square's, as :func:`center_crop` cuts it."""
+        return (height - self.crop) // 2, (width - self.crop) // 2
 
     def region(self, height: int, width: int, params: FarnebackParams = FarnebackParams()) -> tuple[int, int, int, int]:
         """The part of a (height, width) frame that Farneback runs on: (top, bottom, left, right).
 
-        The whole frame in ``"resize"`` mode; else the centre window (top-left at row
+        The whole frame in ``"resize"`` mode; else the window (top-left at row
         ``(height − crop) // 2``, column ``(width − crop) // 2``, as :func:`center_crop`) grown
         by ``margin`` on each side, its edges moved outwards to multiples of 2^levels px of the
         frame (the pyramid's coarsest step), and clipped to the frame (docs/conventions.md §3).
@@ -88,17 +118,19 @@ class FlowWindow:
         (0, 376, 408, 832)
         >>> FlowWindow("resize", size=64).region(376, 1241)
         (0, 376, 0, 1241)
+        >>> FlowWindow(below=64).region(376, 1241)
+        (40, 376, 472, 768)
         """
         if self.mode == "resize":
             return 0, height, 0, width
         step = 1 << params.levels
-        top, left = (height - self.crop) // 2, (width - self.crop) // 2
+        top, left = self.corner(height, width)
         r0, c0 = max(0, top - self.margin), max(0, left - self.margin)
-        r1, c1 = top + self.crop + self.margin, left + self.crop + self.margin
+        r1, c1 = top + self.rows + self.margin, left + self.crop + self.margin
         return r0 - r0 % step, min(height, -(-r1 // step) * step), c0 - c0 % step, min(width, -(-c1 // step) * step)
 
     def check_frames(self, size: tuple[int, int], where: str, *, hint: str | None = None) -> None:
-        """Refuse frames of ``size`` (width, height) that the centre window does not fit in.
+        """Refuse frames of ``size`` (width, height) that the window does not fit in.
 
         Args:
           size: (width, height) of the frames.
@@ -109,9 +141,24 @@ class FlowWindow:
           WindowError: naming ``where``, the frame size and the window.
         """
         width, height = size
-        if self.mode != "resize" and (self.crop > width or self.crop > height):
-            hint = hint or f"data.crop / --crop: choose a crop of at most {min(width, height)}, or the resize mode"
-            raise WindowError(f"{where}: frames are {width}×{height}, smaller than the {self.crop}×{self.crop} flow window ({hint})")
+        if self.mode != "resize" and not self.fits(height, width):
+            if hint is None:
+                smaller = "data.crop / data.crop_below: choose a smaller window" if self.below else f"data.crop / --crop: choose a crop of at most {min(width, height)}"
+                hint = f"{smaller}, or the resize mode"
+            raise WindowError(f"{where}: frames are {width}×{height}, smaller than the {self.describe()} flow window ({hint})")
+
+    def fits(self, height: int, width: int) -> bool:
+        """Whether the window lies inside a (height, width) frame (always in ``"resize"`` mode)."""
+        if self.mode == "resize":
+            return True
+        top, _ = self.corner(height, width)
+        return self.crop <= width and self.crop <= height and top + self.rows <= height
+
+    def describe(self) -> str:
+        """The window in source pixels, ``"224×224"`` or ``"224×288 (64 rows below the centre square)"``."""
+        if self.below == 0:
+            return f"{self.crop}×{self.crop}"
+        return f"{self.crop}×{self.rows} ({self.below} rows below the centre square)"
 
 
 class WindowError(ValueError):
@@ -151,7 +198,7 @@ class Camera:
         mode, whose size then matters too)."""
         if window.mode == "resize":
             return self.fx, self.fy, -self.cx, -self.cy, self.width, self.height
-        left, top = (self.width - window.crop) // 2, (self.height - window.crop) // 2
+        top, left = window.corner(self.height, self.width)
         return self.fx, self.fy, left - self.cx, top - self.cy
 
     def describe(self) -> str:
@@ -247,14 +294,22 @@ def resize_flow(flow: np.ndarray, width: int, height: int) -> np.ndarray:
 
 
 def cut_window(flow: np.ndarray, window: FlowWindow = FlowWindow()) -> np.ndarray:
-    """Apply a :class:`FlowWindow`: full-resolution (H, W, 2) → (size, size, 2) float32."""
-    if window.mode == "crop":
-        out = center_crop(flow, window.crop)
-    elif window.mode == "resize":
-        out = resize_flow(flow, window.size, window.size)
-    else:
-        out = resize_flow(np.ascontiguousarray(center_crop(flow, window.crop)), window.size, window.size)
-    return np.ascontiguousarray(out, dtype=np.float32)
+    """Apply a :class:`FlowWindow`: full-resolution (H, W, 2) → (*window.shape, 2) float32."""
+    rows, cols = window.shape
+    if window.mode == "resize":
+        return np.ascontiguousarray(resize_flow(flow, cols, rows), dtype=np.float32)
+    h, w = flow.shape[:2]
+    if not window.fits(h, w):
+        raise ValueError(f"cannot cut the {window.describe()} window from a {w}×{h} flow field (frames too small for this window)")
+    top, left = window.corner(h, w)
+    return _to_input(flow[top : top + window.rows, left : left + window.crop], window)
+
+
+def _to_input(piece: np.ndarray, window: FlowWindow) -> np.ndarray:
+    """The window's (rows, crop, 2) source-pixel flow as the network input (*window.shape, 2)."""
+    if window.mode == "crop_resize":
+        piece = resize_flow(np.ascontiguousarray(piece), window.shape[1], window.shape[0])
+    return np.ascontiguousarray(piece, dtype=np.float32)
 
 
 # The largest speed-scale augmentation factor (docs/conventions.md §9): beyond 2× the first-order
@@ -277,12 +332,12 @@ def drop_flow(flow: np.ndarray, field: np.ndarray, area: float) -> np.ndarray:
     asphalt at speed: benchmarks/RESULTS.md, "Real gap"), whatever the true flow there.
 
     Args:
-      flow: (S, S, 2) one window.
+      flow: (H, W, 2) one window.
       field: (g, g) random values, resized bicubically to the window (smooth blobs).
       area: the share of the window dropped, in [0, 1).
 
     Returns:
-      (S, S, 2) a copy, zero on ⌊area · S²⌋ pixels or so (ties aside).
+      (H, W, 2) a copy, zero on ⌊area · H·W⌋ pixels or so (ties aside).
 
     >>> f = np.ones((4, 4, 2), np.float32)
     >>> float((drop_flow(f, np.arange(4.0).reshape(2, 2), 0.5) == 0).all(axis=-1).mean())
@@ -291,8 +346,8 @@ def drop_flow(flow: np.ndarray, field: np.ndarray, area: float) -> np.ndarray:
     out = np.array(flow, copy=True)
     if area <= 0.0:
         return out
-    size = flow.shape[0]
-    smooth = cv2.resize(np.asarray(field, np.float32), (size, size), interpolation=cv2.INTER_CUBIC)
+    rows, cols = flow.shape[:2]
+    smooth = cv2.resize(np.asarray(field, np.float32), (cols, rows), interpolation=cv2.INTER_CUBIC)
     out[smooth >= np.quantile(smooth, 1.0 - area)] = 0.0
     return out
 
@@ -314,7 +369,7 @@ def mirror_flow(flow: np.ndarray) -> np.ndarray:
 
 
 def pair_flow(prev: np.ndarray, nxt: np.ndarray, window: FlowWindow = FlowWindow(), params: FarnebackParams = FarnebackParams()) -> np.ndarray:
-    """The network window of the flow from grey frame ``prev`` to ``nxt``: (size, size, 2) float32.
+    """The network window of the flow from grey frame ``prev`` to ``nxt``: (*window.shape, 2) float32.
 
     Farneback runs on ``window.region`` of the frames (the window plus ``window.margin`` in the window
     modes, the whole frame in ``"resize"`` mode; docs/conventions.md §3), then :func:`cut_window`.
@@ -323,12 +378,13 @@ def pair_flow(prev: np.ndarray, nxt: np.ndarray, window: FlowWindow = FlowWindow
         raise ValueError(f"pair_flow needs two grey frames of the same (H, W) shape; got {prev.shape} and {nxt.shape}")
     h, w = prev.shape
     top, bottom, left, right = window.region(h, w, params)
-    if (top, bottom, left, right) == (0, h, 0, w) or window.crop > min(h, w):  # (too small: window's error)
+    if (top, bottom, left, right) == (0, h, 0, w) or not window.fits(h, w):  # (too small: cut_window's error)
         return cut_window(farneback(prev, nxt, params), window)
     f = farneback(np.ascontiguousarray(prev[top:bottom, left:right]), np.ascontiguousarray(nxt[top:bottom, left:right]), params)
-    # The frame's centre window, in the region's coordinates (the snapping may put it off-centre).
-    row, col = (h - window.crop) // 2 - top, (w - window.crop) // 2 - left
-    return cut_window(f[row : row + window.crop, col : col + window.crop], window)
+    # The frame's window, in the region's coordinates (the snapping may put it off-centre).
+    row, col = window.corner(h, w)
+    row, col = row - top, col - left
+    return _to_input(f[row : row + window.rows, col : col + window.crop], window)
 
 
 def augment(key: jax.Array, flow: jax.Array, sigma: float = AUGMENT_SIGMA) -> jax.Array:

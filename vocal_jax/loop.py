@@ -183,15 +183,16 @@ def render_options(config: ml_collections.ConfigDict) -> RenderOptions | None:
     size = parse_size(synth.size)
     windows: dict[str, tuple[int, int, int, int]] = {}
     window = flow_window(config)
-    if window.mode in ("crop", "crop_resize") and window.crop <= min(size):
-        width, height = size
+    width, height = size
+    if window.mode in ("crop", "crop_resize") and window.fits(height, width):
         step = 1 << FarnebackParams().levels
         region = window.region(height, width)
         frame_window = centred_window(size, window.crop, region, step)
         if frame_window is not None:
             left, top, w, h = frame_window
             r = window.region(h, w)
-            if (r[0] + top, r[1] + top, r[2] + left, r[3] + left) == region and ((w - window.crop) // 2 + left, (h - window.crop) // 2 + top) == ((width - window.crop) // 2, (height - window.crop) // 2):
+            corner = window.corner(h, w)
+            if (r[0] + top, r[1] + top, r[2] + left, r[3] + left) == region and (corner[0] + top, corner[1] + left) == window.corner(height, width):
                 tests = {kitti.split_skip(n)[0] for n in config.data.test_sequences}
                 for name in (*config.data.train_sequences, *config.data.val_sequences):
                     base = kitti.split_skip(name)[0]
@@ -269,7 +270,7 @@ def _train(config: ml_collections.ConfigDict, workdir: Path, mesh: Mesh, *, rest
         speed_scale=float(config.data.speed_scale), flow_dropout=float(config.data.flow_dropout),
     )
     state = create_train_state(
-        jax.random.PRNGKey(seed), model, tx, input_size=window.size, mesh=mesh, compiler_options=kernels.init_compiler_options
+        jax.random.PRNGKey(seed), model, tx, input_size=window.shape, mesh=mesh, compiler_options=kernels.init_compiler_options
     )
     manager = make_manager(workdir, keep=config.train.keep_checkpoints)
     iterator = pipeline.train_iterator(dataset, workers=config.data.loader_workers)

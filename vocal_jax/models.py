@@ -165,13 +165,21 @@ class VocalHead(nn.Module):
         return f.astype(jnp.float32), pred.astype(jnp.float32)
 
 
-def init_heads(model: VocalHead, key: jax.Array, input_size: int, *, heads: int = NUM_HEADS) -> Variables:
+def init_heads(model: VocalHead, key: jax.Array, input_size: int | tuple[int, int], *, heads: int = NUM_HEADS) -> Variables:
     """Independently initialised variables of ``heads`` copies, stacked on a leading axis.
+
+    Args:
+      model: one head.
+      key: a PRNG key, split into one per head.
+      input_size: side of the square flow window, or its (rows, columns)
+        (:attr:`vocal_jax.flow.FlowWindow.shape`).
+      heads: how many copies.
 
     Returns:
       ``{"params": …, "batch_stats": …}``, every leaf of shape (heads, …).
     """
-    x = jnp.zeros((1, input_size, input_size, 2), jnp.float32)
+    rows, cols = (input_size, input_size) if isinstance(input_size, int) else input_size
+    x = jnp.zeros((1, rows, cols, 2), jnp.float32)
     return jax.vmap(lambda k: model.init(k, x, train=False))(jax.random.split(key, heads))
 
 

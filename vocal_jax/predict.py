@@ -109,7 +109,7 @@ def load_run(run_dir: str | Path, *, step: str | int = "best", mirror_average: b
     mesh = make_mesh()
     kernels = lowering.for_backend()
     model, _, tx = build_model(config, kernels)
-    abstract = abstract_train_state(model, tx, input_size=config.model.input_size, mesh=mesh)
+    abstract = abstract_train_state(model, tx, input_size=flow_window(config).shape, mesh=mesh)
     state, _, meta = restore(manager, chosen, abstract)
     variables = {"params": state.params, "batch_stats": state.batch_stats}
     return LoadedRun(config=config, meta=meta, variables=variables, predict=make_predict(mesh, model, kernels=kernels), mesh=mesh,

@@ -100,7 +100,7 @@ def build_model(config: ml_collections.ConfigDict, kernels: Kernels) -> tuple[Vo
     return model, schedule, make_optimizer(schedule, weight_decay=t.weight_decay, grad_clip=t.grad_clip)
 
 
-def _initialiser(model: VocalHead, tx: optax.GradientTransformation, input_size: int) -> Callable[[jax.Array], TrainState]:
+def _initialiser(model: VocalHead, tx: optax.GradientTransformation, input_size: int | tuple[int, int]) -> Callable[[jax.Array], TrainState]:
     def init(key: jax.Array) -> TrainState:
         init_key, step_key = jax.random.split(key)
         variables = init_heads(model, init_key, input_size)
@@ -115,14 +115,14 @@ def _initialiser(model: VocalHead, tx: optax.GradientTransformation, input_size:
     return init
 
 
-def abstract_train_state(model: VocalHead, tx: optax.GradientTransformation, *, input_size: int, mesh: Mesh) -> TrainState:
+def abstract_train_state(model: VocalHead, tx: optax.GradientTransformation, *, input_size: int | tuple[int, int], mesh: Mesh) -> TrainState:
     """Shapes, dtypes and (replicated) shardings of the train state, computed without allocating."""
     abstract = jax.eval_shape(_initialiser(model, tx, input_size), jax.random.PRNGKey(0))
     return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=replicated(mesh)), abstract)
 
 
 def create_train_state(
-    key: jax.Array, model: VocalHead, tx: optax.GradientTransformation, *, input_size: int, mesh: Mesh, compiler_options: dict[str, str] | None = None
+    key: jax.Array, model: VocalHead, tx: optax.GradientTransformation, *, input_size: int | tuple[int, int], mesh: Mesh, compiler_options: dict[str, str] | None = None
 ) -> TrainState:
     """Initialise the stacked model and optimizer, replicated over ``mesh``.
 

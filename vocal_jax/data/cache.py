@@ -135,7 +135,7 @@ def _compute_chunk(images: Sequence[str], window: FlowWindow, params: FarnebackP
 
     first = kitti.read_image(images[0])
     prev = as_model_sees(first)
-    flows = np.empty((len(images) - 1, window.size, window.size, 2), FLOW_DTYPE)
+    flows = np.empty((len(images) - 1, *window.shape, 2), FLOW_DTYPE)
     for k, path in enumerate(images[1:]):
         frame = kitti.read_image(path)
         if frame.shape != first.shape:
@@ -233,9 +233,13 @@ def _window_text(window: dict) -> str:
         return f"whole frame resized to {window['size']}×{window['size']}"
     # Caches before version 3 have no margin: their flow was computed on the whole frame.
     context = f"flow on the crop + {window['margin']} px" if "margin" in window else "flow on the whole frame"
+    below = window.get("below", 0)  # (an old manifest's window is the square)
+    rows = window["crop"] + below
+    crop = f"centre {window['crop']}×{window['crop']} crop" if not below else f"{window['crop']}×{rows} window ({below} rows below the centre square)"
     if window["mode"] == "crop":
-        return f"centre {window['crop']}×{window['crop']} crop, {context}"
-    return f"centre {window['crop']}×{window['crop']} crop resized to {window['size']}×{window['size']}, {context}"
+        return f"{crop}, {context}"
+    out_rows = round(window["size"] * rows / window["crop"])
+    return f"{crop} resized to {window['size']}×{out_rows}, {context}"
 
 
 def _say_why_stale(seq_cache: Path, manifest: dict) -> None:
@@ -255,9 +259,9 @@ def _say_why_stale(seq_cache: Path, manifest: dict) -> None:
 def _assemble(seq: kitti.KittiSequence, manifest: dict, seq_cache: Path, chunk: int) -> None:
     work = seq_cache / f".work-{_key(manifest)}"
     n_pairs = len(seq) - 1
-    size = manifest["window"]["size"]
+    shape = FlowWindow(**manifest["window"]).shape
     with atomic.replacing(seq_cache / "flows.npy", ".npy") as tmp:
-        out = np.lib.format.open_memmap(tmp, mode="w+", dtype=FLOW_DTYPE, shape=(n_pairs, size, size, 2))
+        out = np.lib.format.open_memmap(tmp, mode="w+", dtype=FLOW_DTYPE, shape=(n_pairs, *shape, 2))
         for c, (start, stop) in enumerate(_chunks(n_pairs, chunk)):
             out[start:stop] = np.load(work / f"chunk_{c:06d}.npy")
         out.flush()
@@ -304,7 +308,7 @@ def load_sequence(cache_dir: str | os.PathLike, name: str) -> tuple[np.ndarray, 
         labels = np.load(folder / "labels.npy")
     except (OSError, ValueError, EOFError) as e:
         raise CacheError(f"{folder}: damaged flow cache ({type(e).__name__}: {e}); {again}") from None
-    size = manifest["window"]["size"]
-    if flows.shape != (manifest["pairs"], size, size, 2) or labels.shape != (manifest["pairs"], 6):
-        raise CacheError(f"{folder}: flows {flows.shape} / labels {labels.shape} disagree with the manifest ({manifest['pairs']} pairs of {size}×{size})")
+    rows, cols = FlowWindow(**manifest["window"]).shape
+    if flows.shape != (manifest["pairs"], rows, cols, 2) or labels.shape != (manifest["pairs"], 6):
+        raise CacheError(f"{folder}: flows {flows.shape} / labels {labels.shape} disagree with the manifest ({manifest['pairs']} pairs of {cols}×{rows})")
     return flows, labels

@@ -97,8 +97,7 @@ class PairReader:
         indices = np.asarray(indices, dtype=np.int64)
         seq = np.searchsorted(self.offsets, indices, side="right") - 1
         local = indices - self.offsets[seq]
-        size = self._arrays[0][0].shape[1]
-        flow = np.empty((len(indices), size, size, 2), np.float32)
+        flow = np.empty((len(indices), *self._arrays[0][0].shape[1:]), np.float32)
         label = np.empty((len(indices), 6), np.float32)
         for row, (s, k) in enumerate(zip(seq, local)):
             flows, labels = self._arrays[s]
