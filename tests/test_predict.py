@@ -174,6 +174,20 @@ def test_a_run_folder_without_checkpoints_is_one_line(run, tmp_path, capsys):
     assert "not a vocal-jax run folder" in capsys.readouterr().err
 
 
+def test_a_run_that_lacks_a_key_of_todays_config_is_one_line(run, tmp_path, capsys):
+    """A run trained before a key existed says which, and the value that makes it load, in one
+    line (no AttributeError from deep in the model rebuild)."""
+    run_dir, foreign = run
+    old_run = tmp_path / "run"
+    shutil.copytree(run_dir, old_run)
+    recorded = json.loads((old_run / "config.json").read_text())
+    del recorded["data"]["crop_below"]
+    (old_run / "config.json").write_text(json.dumps(recorded))
+    assert _predict(old_run, "--data", str(foreign), "--out", str(tmp_path / "out")) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "does not record data.crop_below (default 0)" in err and "Traceback" not in err
+
+
 _PEAK_RSS = """
 import os, resource, sys
 from vocal_jax import cli

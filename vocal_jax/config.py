@@ -363,6 +363,35 @@ def to_json(config: ml_collections.ConfigDict) -> str:
     return json.dumps(json.loads(config.to_json()), indent=2, sort_keys=True)
 
 
+def read_run_config(path: str | os.PathLike) -> ml_collections.ConfigDict:
+    """A run's recorded config (``RUN/config.json``), refused if it lacks a key of today's.
+
+    Raises:
+      ConfigError: naming the keys a run trained by an older vocal-jax does not record, with
+        the values today's defaults give them (a key is added with the default that keeps the
+        old behaviour, so those are the values the run was trained with).
+    """
+    recorded = json.loads(Path(path).read_text())
+    defaults = json.loads(to_json(base_config()))
+
+    def missing(default: dict, run: dict, prefix: str) -> list[str]:
+        out = []
+        for key, value in default.items():
+            if key not in run:
+                out.append(f"{prefix}{key} (default {json.dumps(value)})")
+            elif isinstance(value, dict) and isinstance(run[key], dict):
+                out.extend(missing(value, run[key], f"{prefix}{key}."))
+        return out
+
+    absent = missing(defaults, recorded, "")
+    if absent:
+        raise ConfigError(
+            f"{path}: this run was trained by an older vocal-jax and does not record {', '.join(absent[:6])}; "
+            "train it again, or add those keys with those values to its config.json"
+        )
+    return ml_collections.ConfigDict(recorded)
+
+
 def parse_size(text: str) -> tuple[int, int]:
     """``"1241x376"`` → (1241, 376)."""
     try:

@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import dataclasses
 import io
-import json
 import os
 import sys
 import zipfile
@@ -38,7 +37,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from vocal_jax import DOF_NAMES, atomic, geometry, lowering, plots
-from vocal_jax.config import flow_window
+from vocal_jax.config import flow_window, read_run_config
 from vocal_jax.data import footage as footage_lib
 from vocal_jax.data import kitti
 from vocal_jax.data.pipeline import Batch
@@ -103,7 +102,7 @@ def load_run(run_dir: str | Path, *, step: str | int = "best", mirror_average: b
     config_path = run_dir / "config.json"
     if not config_path.is_file():
         raise FileNotFoundError(f"{config_path}: not a vocal-jax run folder (no config.json)")
-    config = ml_collections.ConfigDict(json.loads(config_path.read_text()))
+    config = read_run_config(config_path)
     manager = make_manager(run_dir, keep=1, read_only=True)
     chosen = choose_step(manager, step)
     mesh = make_mesh()
