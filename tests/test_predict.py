@@ -309,3 +309,47 @@ def test_eval_says_whether_it_averaged_with_the_mirror(run, tmp_path):
         assert ("mirror average" in (out / "report.md").read_text()) is bool(flags)
         poses[bool(flags)] = kitti.read_poses(out / "poses" / "02.txt")
     assert not np.allclose(poses[False], poses[True], atol=1e-9)
+
+
+def test_the_temporal_median_drops_a_few_wrong_pairs_and_keeps_steady_motion():
+    """docs/conventions.md §9: each number is the median of the K pairs centred on its pair,
+    the window cut at the ends; a ramp (steady acceleration) passes unchanged away from them."""
+    from vocal_jax.predict import temporal_median
+
+    rng = np.random.default_rng(0)
+    ramp = np.linspace(0.5, 1.5, 40)[:, None] * np.ones((1, 6))
+    np.testing.assert_allclose(temporal_median(ramp, 9)[4:-4], ramp[4:-4], atol=1e-12)
+    flipped = ramp.copy()
+    flipped[20:23, 4] = -flipped[20:23, 4]  # three pairs of failed flow turn the other way
+    got = temporal_median(flipped, 9)[:, 4]
+    step = ramp[1, 4] - ramp[0, 4]
+    assert (got > 0).all(), "no pair keeps the flipped sign"
+    # Three wrong pairs of nine shift the median by at most three places of the true values.
+    np.testing.assert_allclose(got[4:-4], ramp[4:-4, 4], atol=3 * step + 1e-12)
+    x = rng.normal(size=(7, 6))
+    got = temporal_median(x, 5)
+    np.testing.assert_array_equal(got[3], np.median(x[1:6], axis=0))
+    np.testing.assert_array_equal(got[0], np.median(x[:3], axis=0))  # the window cut at the start
+    np.testing.assert_array_equal(got[6], np.median(x[4:], axis=0))
+    np.testing.assert_array_equal(temporal_median(x, 1), x)
+
+
+def test_eval_says_whether_it_took_the_temporal_median(run, tmp_path, capsys):
+    """`--median K`: metrics.json and the report say so, and the written poses chain the median
+    of the plain run's motions; an even K is refused in one line."""
+    from vocal_jax.predict import temporal_median
+
+    run_dir, foreign = run
+    motion = {}
+    for flags in ((), ("--median", "5")):
+        out = tmp_path / ("median" if flags else "plain")
+        args = ["eval", str(run_dir), "--data", str(foreign), "--sequences", "02", "--out", str(out), "--no-progress", "--no-classical", *flags]
+        assert cli.main(args) == 0
+        saved = json.loads((out / "metrics.json").read_text())
+        assert saved["checkpoint"]["median"] == (5 if flags else 1)
+        assert ("temporal median" in (out / "report.md").read_text()) is bool(flags)
+        motion[bool(flags)] = geometry.sixdof_from_se3(geometry.relative_motions(kitti.read_poses(out / "poses" / "02.txt")))
+    np.testing.assert_allclose(motion[True], temporal_median(motion[False], 5), atol=2e-5)
+    assert not np.allclose(motion[True], motion[False], atol=1e-6)
+    assert cli.main(["eval", str(run_dir), "--median", "4"]) == 2
+    assert "an odd number of pairs" in capsys.readouterr().err

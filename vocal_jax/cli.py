@@ -184,7 +184,7 @@ def _eval(args: argparse.Namespace) -> None:
         out = args.out or args.run_dir / "eval"
         check_output_dir(out, inputs=[args.data] if args.data else [])  # never over the data it reads
         res = evaluate_run(args.run_dir, data_root=args.data, cache_dir=args.cache, sequences=args.sequences, out=out, step=args.step,
-                           classical=not args.no_classical, mirror_average=args.mirror_average, progress=not args.no_progress)
+                           classical=not args.no_classical, mirror_average=args.mirror_average, median=args.median, progress=not args.no_progress)
     overall, pairs = res["kitti"]["all"], res["pairs"]["all"]
     if overall["segments"]:
         print(f"t_rel {overall['t_rel']:.2f} %  r_rel {overall['r_rel']:.2f} deg/100 m over {overall['segments']} segments")
@@ -243,7 +243,7 @@ def _predict(args: argparse.Namespace) -> None:
             args.parser.error("--calib/--fx/--fy/--cx/--cy go with --images or --video (a KITTI sequence's camera is its calib.txt)")
         footages = [dataclasses.replace(f, camera=_footage_camera(args, f.size)) for f in footages]
     check_output_dir(args.out, inputs=[args.data] if args.data else [])  # never over a data root's poses/ or sequences/
-    run = load_run(args.run_dir, step=args.step, mirror_average=args.mirror_average)
+    run = load_run(args.run_dir, step=args.step, mirror_average=args.mirror_average, median=args.median)
     with WorkerPool(args.workers) as pool:  # one pool for every sequence of the command
         for source in footages:
             done = predict_footage(run, source, args.out, workers=pool, resize=args.resize, progress=not args.no_progress)
@@ -259,6 +259,18 @@ def _predict(args: argparse.Namespace) -> None:
 def _mirror_average_option(p: argparse.ArgumentParser) -> None:
     p.add_argument("--mirror-average", action="store_true",
                    help="average each pair's motion with its mirrored flow window's, mirrored back (twice the model's work)")
+    p.add_argument("--median", type=_odd_pairs, default=1, metavar="K",
+                   help="each pair's motion the median of the K pairs centred on it, K odd (default 1: none)")
+
+
+def _odd_pairs(text: str) -> int:
+    try:
+        k = int(text)
+    except ValueError:
+        k = 0
+    if k < 1 or k % 2 == 0:
+        raise argparse.ArgumentTypeError(f"an odd number of pairs ≥ 1 (1: none), e.g. 9; got {text!r}")
+    return k
 
 
 def _footage_camera(args: argparse.Namespace, size: tuple[int, int]) -> Camera:

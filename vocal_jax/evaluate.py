@@ -51,6 +51,7 @@ def evaluate_run(
     step: str | int = "best",
     classical: bool = True,
     mirror_average: bool = False,
+    median: int = 1,
     progress: bool = True,
 ) -> dict[str, Any]:
     """Evaluate a trained run on its test sequences (or ``sequences``); see the module docstring.
@@ -67,12 +68,14 @@ def evaluate_run(
       classical: also run the classical VO baseline.
       mirror_average: average each pair's motion with its mirrored window's (docs/conventions.md
         §9; off: the paper's prediction).
+      median: each pair's motion the median of this many pairs centred on it, an odd number
+        (docs/conventions.md §9; 1: none, the paper's prediction).
       progress: progress bars.
 
     Returns:
       The metrics written to ``OUT/metrics.json``.
     """
-    run = load_run(run_dir, step=step, mirror_average=mirror_average)
+    run = load_run(run_dir, step=step, mirror_average=mirror_average, median=median)
     c = run.config
     out = Path(out or Path(run_dir) / "eval")
     own_root = Path(c.data.root).expanduser()
@@ -124,7 +127,7 @@ def _evaluate_sequences(
     meta = run.meta
     directions = [(meta.ranking_mean[h], meta.ranking_direction[h]) for h in range(len(DOF_NAMES))]
 
-    results: dict[str, Any] = {"checkpoint": {"run": str(run_dir), "step": run.step, "mirror_average": run.mirror_average}, "kitti": {}, "pairs": {}, "ate": {}, "rpe": {}, "ranking": {}}
+    results: dict[str, Any] = {"checkpoint": {"run": str(run_dir), "step": run.step, "mirror_average": run.mirror_average, "median": run.median}, "kitti": {}, "pairs": {}, "ate": {}, "rpe": {}, "ranking": {}}
     methods: dict[str, dict[str, Any]] = {m: {"kitti": {}, "pairs": {}, "ate": {}} for m in (("classical", "constant_mean") if classical else ("constant_mean",))}
     segments: dict[str, list] = {"vocal": [], **{m: [] for m in methods}}
     pairs: dict[str, list[pair_errors.PairErrors]] = {method: [] for method in segments}
@@ -171,6 +174,8 @@ def _evaluate_sequences(
     notes = [f"Checkpoint: step {run.step} of {run_dir} ({'lowest validation loss' if step == 'best' else step}).", f"Sequences from {root}."]
     if run.mirror_average:
         notes.append("Each pair's motion is the mean of the model's on its flow window and, mirrored back, on the mirrored window (mirror average).")
+    if run.median > 1:
+        notes.append(f"Each pair's motion is the median of the {run.median} pairs centred on it (temporal median).")
     if set(c.data.val_sequences) & set(names):
         notes.append(f"The checkpoint was selected on validation sequences {', '.join(c.data.val_sequences)}, which are also test sequences here.")
     notes.append(f"Feature-ranking principal directions: fitted on {meta.ranking_pairs} training pairs when the checkpoint was saved (stored in it).")

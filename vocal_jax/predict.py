@@ -3,7 +3,9 @@
 The one prediction path of the project: flow windows → fixed-size batches on all devices →
 the six heads → metres and radians (the training split's label statistics) → relative poses
 chained from the identity; with ``--mirror-average`` the heads also read each mirrored window,
-and its motion, mirrored back, is averaged in (:func:`mirror_average`, docs/conventions.md §9).
+and its motion, mirrored back, is averaged in (:func:`mirror_average`, docs/conventions.md §9);
+with ``--median K`` each pair's motion is the median of the K pairs centred on it
+(:func:`temporal_median`, §9).
 ``vocal-jax eval`` takes its flows from the cache and scores the
 result (:mod:`vocal_jax.evaluate`); ``vocal-jax predict`` streams them from a KITTI sequence
 (no poses needed), an image folder or a video (:mod:`vocal_jax.data.footage`) and writes, per
@@ -66,6 +68,8 @@ class LoadedRun:
       mesh: the device mesh it runs on.
       mirror_average: each pair's motion is the mean of the model's on the window and, mirrored
         back, on its mirror (docs/conventions.md §9; off: the paper's prediction).
+      median: each pair's motion is the median of the ``median`` pairs centred on it
+        (:func:`temporal_median`, docs/conventions.md §9; 1: off, the paper's prediction).
     """
 
     config: ml_collections.ConfigDict
@@ -74,6 +78,7 @@ class LoadedRun:
     predict: Predict
     mesh: Any
     mirror_average: bool = False
+    median: int = 1
 
     @property
     def step(self) -> int:
@@ -92,12 +97,15 @@ class LoadedRun:
         return max(devices, (int(self.config.eval.batch_size) // devices) * devices)
 
 
-def load_run(run_dir: str | Path, *, step: str | int = "best", mirror_average: bool = False) -> LoadedRun:
+def load_run(run_dir: str | Path, *, step: str | int = "best", mirror_average: bool = False, median: int = 1) -> LoadedRun:
     """Rebuild the model of ``RUN_DIR/config.json`` and restore a checkpoint's variables.
 
     Reads the run's config here, once. Nothing is written: a run being trained can be loaded.
-    ``mirror_average``: predict with the mirror average (docs/conventions.md §9).
+    ``mirror_average``: predict with the mirror average; ``median``: the temporal median of
+    that many pairs, an odd number (1: none; docs/conventions.md §9).
     """
+    if isinstance(median, bool) or not isinstance(median, int) or median < 1 or median % 2 == 0:
+        raise ValueError(f"the temporal median takes an odd number of pairs ≥ 1 (1: none); got {median!r}")
     run_dir = Path(run_dir)
     config_path = run_dir / "config.json"
     if not config_path.is_file():
@@ -112,7 +120,7 @@ def load_run(run_dir: str | Path, *, step: str | int = "best", mirror_average: b
     state, _, meta = restore(manager, chosen, abstract)
     variables = {"params": state.params, "batch_stats": state.batch_stats}
     return LoadedRun(config=config, meta=meta, variables=variables, predict=make_predict(mesh, model, kernels=kernels), mesh=mesh,
-                     mirror_average=mirror_average)
+                     mirror_average=mirror_average, median=median)
 
 
 def flow_batches(flows: Iterable[np.ndarray], batch_size: int) -> Iterator[tuple[Batch, int]]:
@@ -158,6 +166,8 @@ def predict_trajectory(run: LoadedRun, batches: Iterable[tuple[Batch, int]], *, 
     motion = run.meta.labels.to_metric(rows["predictions"])
     if run.mirror_average:
         motion = mirror_average(motion, run.meta.labels.to_metric(rows["mirror_predictions"]))
+    if run.median > 1:
+        motion = temporal_median(motion, run.median)
     return Trajectory(motion=motion, poses=geometry.chain(geometry.se3_from_6dof(motion)), rows=rows)
 
 
@@ -175,6 +185,33 @@ def mirror_average(motion: np.ndarray, mirrored: np.ndarray) -> np.ndarray:
     [[0.2, 0.0, 1.1, 0.0, 0.03, 0.0]]
     """
     return 0.5 * (np.asarray(motion) + geometry.mirror_6dof(np.asarray(mirrored)))
+
+
+def temporal_median(motion: np.ndarray, pairs: int) -> np.ndarray:
+    """Each pair's six numbers replaced by their medians over the ``pairs`` pairs centred on it
+    (fewer at the ends, where the window is cut), docs/conventions.md §9.
+
+    A car's motion changes little from one frame to the next, while Farneback fails for a few
+    frames at a time (periodic facades, near posts): the median drops those pairs' readings.
+
+    Args:
+      motion: (n, 6) per-pair motion, metres and radians.
+      pairs: an odd window length (1: ``motion`` unchanged).
+
+    Returns:
+      (n, 6).
+
+    >>> z = np.array([1.0, 1.0, -1.0, 1.0, 1.0])[:, None] * np.ones((1, 6))
+    >>> temporal_median(z, 3)[:, 0].tolist()
+    [1.0, 1.0, 1.0, 1.0, 1.0]
+    """
+    motion = np.asarray(motion, np.float64)
+    half = pairs // 2
+    if half == 0 or len(motion) == 0:
+        return motion.copy()
+    padded = np.pad(motion, ((half, half), (0, 0)), constant_values=np.nan)
+    windows = np.lib.stride_tricks.sliding_window_view(padded, pairs, axis=0)  # (n, 6, pairs)
+    return np.nanmedian(windows, axis=-1)
 
 
 # ---------------------------------------------------------------------------------------------
