@@ -177,6 +177,15 @@ def test_a_cache_of_another_window_is_named_before_it_is_recomputed(toy_root, tm
     m = FLOW_MARGIN
     assert f"holds the flow of another window (centre 96×96 crop, flow on the crop + {m} px); computing the centre 96×96 crop resized to 32×32, flow on the crop + {m} px" in err
     assert cache.load_sequence(out, "00")[0].shape[1:] == (32, 32, 2)
+    # A manifest of an older vocal-jax, whose window lacks a setting added since, is not
+    # called another window: the note says what it is.
+    manifest_path = out / "00" / "manifest.json"
+    manifest = json.loads(manifest_path.read_text())
+    del manifest["window"]["below"]
+    manifest_path.write_text(json.dumps(manifest))
+    assert cache.prepare(toy_root, out, ["00"], window=FlowWindow("crop_resize", crop=96, size=32), progress=False) == {"00": "computed"}
+    err = capsys.readouterr().err
+    assert "holds the flow of this window, recorded by an older vocal-jax" in err and "another window" not in err
 
 
 def test_a_frame_skip_is_the_same_drive_k_times_as_fast(toy_root, tmp_path):

@@ -249,11 +249,10 @@ def _say_why_stale(seq_cache: Path, manifest: dict) -> None:
     except (OSError, json.JSONDecodeError):
         return
     if old and old != manifest["window"]:
-        print(
-            f"vocal-jax: note: {seq_cache} holds the flow of another window ({_window_text(old)}); "
-            f"computing the {_window_text(manifest['window'])} this run needs",
-            file=sys.stderr,
-        )
+        was, now = _window_text(old), _window_text(manifest["window"])
+        # The same window in words: an older manifest that lacks a setting added since.
+        why = f"another window ({was})" if was != now else "this window, recorded by an older vocal-jax without every setting of today's"
+        print(f"vocal-jax: note: {seq_cache} holds the flow of {why}; computing the {now} this run needs", file=sys.stderr)
 
 
 def _assemble(seq: kitti.KittiSequence, manifest: dict, seq_cache: Path, chunk: int) -> None:
