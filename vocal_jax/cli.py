@@ -88,6 +88,13 @@ def _step(text: str) -> str | int:
         raise argparse.ArgumentTypeError(f"expected best, latest or a step number; got {text!r}") from None
 
 
+def _odd_pairs(text: str) -> int:
+    k = int(text) if text.isdigit() else 0
+    if k % 2 == 0:
+        raise argparse.ArgumentTypeError(f"an odd number of pairs ≥ 1 (1: none), e.g. 9; got {text!r}")
+    return k
+
+
 # ---------------------------------------------------------------------------------------------
 # The commands.
 
@@ -256,21 +263,11 @@ def _predict(args: argparse.Namespace) -> None:
         print(f"submission: {write_submission(args.out, names)} ({len(names)} sequences)")
 
 
-def _mirror_average_option(p: argparse.ArgumentParser) -> None:
+def _test_time_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--mirror-average", action="store_true",
                    help="average each pair's motion with its mirrored flow window's, mirrored back (twice the model's work)")
     p.add_argument("--median", type=_odd_pairs, default=1, metavar="K",
                    help="each pair's motion the median of the K pairs centred on it, K odd (default 1: none)")
-
-
-def _odd_pairs(text: str) -> int:
-    try:
-        k = int(text)
-    except ValueError:
-        k = 0
-    if k < 1 or k % 2 == 0:
-        raise argparse.ArgumentTypeError(f"an odd number of pairs ≥ 1 (1: none), e.g. 9; got {text!r}")
-    return k
 
 
 def _footage_camera(args: argparse.Namespace, size: tuple[int, int]) -> Camera:
@@ -344,7 +341,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, help="output folder (default RUN_DIR/eval, or RESULTS/eval)")
     p.add_argument("--step", default="best", type=_step, help="checkpoint: best (default), latest, or a step number")
     p.add_argument("--no-classical", action="store_true", help="skip the classical VO baseline")
-    _mirror_average_option(p)
+    _test_time_options(p)
     p.add_argument("--results", type=Path, help="score this folder of NN.txt pose files instead of a run")
     p.add_argument("--gt-poses", type=Path, help="ground-truth pose folder (with --results)")
 
@@ -358,7 +355,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sequences", nargs="+", help="sequences of --data (e.g. 11 12 …)")
     p.add_argument("--step", default="best", type=_step, help="checkpoint: best (default), latest, or a step number")
     p.add_argument("--every", type=int, default=1, help="with --video: keep every N-th frame (default 1)")
-    _mirror_average_option(p)
+    _test_time_options(p)
     p.add_argument("--fps", type=float, default=None, help="frame rate for the TUM timestamps (default: times.txt, the video's own, else 10)")
     p.add_argument("--resize", type=_size, default=None, metavar="WxH", help="resize frames to WxH before the flow (e.g. to the training size)")
     g = p.add_argument_group("camera of --images/--video (frames of another camera than the model's are resampled to it; KITTI: calib.txt)")
