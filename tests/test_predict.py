@@ -295,20 +295,28 @@ def test_the_mirror_average_gives_the_mirrored_motion_of_a_mirrored_window(run, 
     np.testing.assert_allclose(averaged, 0.5 * (plain + geometry.mirror_6dof(plain_of_mirror)), rtol=1e-6, atol=1e-9)
 
 
-def test_eval_says_whether_it_averaged_with_the_mirror(run, tmp_path):
-    """Off by default, on with `--mirror-average`: the metrics and the report say which, and
-    the poses differ."""
+def test_eval_says_whether_it_averaged_with_the_mirror_or_took_the_temporal_median(run, tmp_path, capsys):
+    """Both off by default, on with `--mirror-average` / `--median K`: the metrics and the report
+    say which; the mirror changes the poses, the median's poses chain the median of the plain
+    run's motions; an even K is refused in one line."""
+    from vocal_jax.predict import temporal_median
+
     run_dir, foreign = run
-    poses = {}
-    for flags in ((), ("--mirror-average",)):
-        out = tmp_path / ("mirror" if flags else "plain")
+    motion, saved = {}, {}
+    for name, flags in (("plain", ()), ("mirror", ("--mirror-average",)), ("median", ("--median", "5"))):
+        out = tmp_path / name
         args = ["eval", str(run_dir), "--data", str(foreign), "--sequences", "02", "--out", str(out), "--no-progress", "--no-classical", *flags]
         assert cli.main(args) == 0
-        saved = json.loads((out / "metrics.json").read_text())
-        assert saved["checkpoint"]["mirror_average"] is bool(flags)
-        assert ("mirror average" in (out / "report.md").read_text()) is bool(flags)
-        poses[bool(flags)] = kitti.read_poses(out / "poses" / "02.txt")
-    assert not np.allclose(poses[False], poses[True], atol=1e-9)
+        saved[name] = json.loads((out / "metrics.json").read_text())["checkpoint"]
+        report = (out / "report.md").read_text()
+        assert ("mirror average" in report) is (name == "mirror") and ("temporal median" in report) is (name == "median")
+        motion[name] = geometry.sixdof_from_se3(geometry.relative_motions(kitti.read_poses(out / "poses" / "02.txt")))
+    assert [(c["mirror_average"], c["median"]) for c in saved.values()] == [(False, 1), (True, 1), (False, 5)]
+    assert not np.allclose(motion["mirror"], motion["plain"], atol=1e-6)
+    np.testing.assert_allclose(motion["median"], temporal_median(motion["plain"], 5), atol=2e-5)
+    assert not np.allclose(motion["median"], motion["plain"], atol=1e-6)
+    assert cli.main(["eval", str(run_dir), "--median", "4"]) == 2
+    assert "an odd number of pairs" in capsys.readouterr().err
 
 
 def test_the_temporal_median_drops_a_few_wrong_pairs_and_keeps_steady_motion():
@@ -332,24 +340,3 @@ def test_the_temporal_median_drops_a_few_wrong_pairs_and_keeps_steady_motion():
     np.testing.assert_array_equal(got[0], np.median(x[:3], axis=0))  # the window cut at the start
     np.testing.assert_array_equal(got[6], np.median(x[4:], axis=0))
     np.testing.assert_array_equal(temporal_median(x, 1), x)
-
-
-def test_eval_says_whether_it_took_the_temporal_median(run, tmp_path, capsys):
-    """`--median K`: metrics.json and the report say so, and the written poses chain the median
-    of the plain run's motions; an even K is refused in one line."""
-    from vocal_jax.predict import temporal_median
-
-    run_dir, foreign = run
-    motion = {}
-    for flags in ((), ("--median", "5")):
-        out = tmp_path / ("median" if flags else "plain")
-        args = ["eval", str(run_dir), "--data", str(foreign), "--sequences", "02", "--out", str(out), "--no-progress", "--no-classical", *flags]
-        assert cli.main(args) == 0
-        saved = json.loads((out / "metrics.json").read_text())
-        assert saved["checkpoint"]["median"] == (5 if flags else 1)
-        assert ("temporal median" in (out / "report.md").read_text()) is bool(flags)
-        motion[bool(flags)] = geometry.sixdof_from_se3(geometry.relative_motions(kitti.read_poses(out / "poses" / "02.txt")))
-    np.testing.assert_allclose(motion[True], temporal_median(motion[False], 5), atol=2e-5)
-    assert not np.allclose(motion[True], motion[False], atol=1e-6)
-    assert cli.main(["eval", str(run_dir), "--median", "4"]) == 2
-    assert "an odd number of pairs" in capsys.readouterr().err

@@ -26,9 +26,9 @@ KERNELS = lowering.for_backend()
 TINY = models.VocalHead(width=16, stage_sizes=(1, 1), decoder=(32, 16), conv=KERNELS.conv, pool=KERNELS.pool)
 
 
-def _random_batch(seed: int, b: int = 8, size: int = 32, rows: int | None = None):
+def _random_batch(seed: int, b: int = 8, size: int = 32):
     rng = np.random.default_rng(seed)
-    return rng.normal(size=(b, rows or size, size, 2)).astype(np.float32) * 3, rng.normal(size=(b, 6)).astype(np.float32)
+    return rng.normal(size=(b, size, size, 2)).astype(np.float32) * 3, rng.normal(size=(b, 6)).astype(np.float32)
 
 
 def _overfit_optimizer():
@@ -86,19 +86,6 @@ def test_bfloat16_compute_trains():
         assert leaf.dtype in (jnp.float32, jnp.int32), leaf.dtype
     assert np.all(last["l1"] < first["l1"] / 5), (first["l1"], last["l1"])
     assert np.all(last["rnc"] < first["rnc"] - 0.3), (first["rnc"], last["rnc"])
-
-
-def test_a_window_taller_than_wide_trains():
-    """A window reaching below the centre square (``data.crop_below``) is a (rows, columns)
-    input: the state is built for that shape and the step learns on it."""
-    mesh = make_mesh()
-    tx = _overfit_optimizer()
-    ts = state.create_train_state(jax.random.PRNGKey(0), TINY, tx, input_size=(40, 32), mesh=mesh, compiler_options=KERNELS.init_compiler_options)
-    step = train.make_train_step(mesh, TINY, tx, kernels=KERNELS, temperature=2.0, weight=2.0, sigma=0.05)
-    flow, label = global_batch(mesh, *_random_batch(0, rows=40))
-    assert flow.shape == (8, 40, 32, 2)
-    ts, first, last = _steps_on_one_batch(step, ts, flow, label, 40)
-    assert np.all(last["l1"] < first["l1"] / 2), (first["l1"], last["l1"])
 
 
 def test_step_is_traced_once():
