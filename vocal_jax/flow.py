@@ -2,7 +2,8 @@
 
 docs/conventions.md §3: OpenCV Gunnar–Farneback with the paper's values, two channels (dx, dy) in pixels of
 the source image; then the centre 224×224 window (top-left at row (H − 224) // 2, column
-(W − 224) // 2), or a resize that scales the vectors with the image. The window modes compute the
+(W − 224) // 2), optionally reaching further down (:attr:`FlowWindow.below`), or a resize that
+scales the vectors with the image. The window modes compute the
 flow on the window grown by :data:`FLOW_MARGIN` px on each side (snapped to the pyramid's grid,
 clipped to the frame: :meth:`FlowWindow.region`), not on the whole frame. The second view for the
 contrastive loss is the flow plus N(0, σ²) noise in the units the network sees, drawn on device.
@@ -278,7 +279,7 @@ def center_crop(flow: np.ndarray, size: int = CROP_SIZE) -> np.ndarray:
     h, w = flow.shape[:2]
     if h < size or w < size:
         raise ValueError(f"cannot crop {size}×{size} from a {w}×{h} flow field (frames too small for this crop)")
-    top, left = (h - size) // 2, (w - size) // 2
+    top, left = FlowWindow("crop", size, size).corner(h, w)
     return flow[top : top + size, left : left + size]
 
 

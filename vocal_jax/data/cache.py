@@ -233,13 +233,13 @@ def _window_text(window: dict) -> str:
         return f"whole frame resized to {window['size']}×{window['size']}"
     # Caches before version 3 have no margin: their flow was computed on the whole frame.
     context = f"flow on the crop + {window['margin']} px" if "margin" in window else "flow on the whole frame"
-    below = window.get("below", 0)  # (an old manifest's window is the square)
-    rows = window["crop"] + below
-    crop = f"centre {window['crop']}×{window['crop']} crop" if not below else f"{window['crop']}×{rows} window ({below} rows below the centre square)"
-    if window["mode"] == "crop":
+    # (an old manifest's window has no rows below: the square)
+    cut = FlowWindow(window["mode"], window["crop"], window["size"], below=window.get("below", 0))
+    crop = f"centre {cut.describe()} crop" if not cut.below else f"{cut.describe()} window"
+    if cut.mode == "crop":
         return f"{crop}, {context}"
-    out_rows = round(window["size"] * rows / window["crop"])
-    return f"{crop} resized to {window['size']}×{out_rows}, {context}"
+    rows, cols = cut.shape
+    return f"{crop} resized to {cols}×{rows}, {context}"
 
 
 def _say_why_stale(seq_cache: Path, manifest: dict) -> None:
