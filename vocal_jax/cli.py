@@ -32,7 +32,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 
 from vocal_jax.config import DEFAULT_CONFIG, ConfigError, apply_overrides, flow_window, load_config, parse_size, resolve_paths, user_cache, validate
-from vocal_jax.flow import CROP_SIZE, FLOW_MODES, Camera
+from vocal_jax.flow import CROP_SIZE, FLOW_MODES
 
 EXIT_USAGE = 2
 EXIT_INTERRUPTED = 130  # the shell's 128 + SIGINT
@@ -244,11 +244,11 @@ def _predict(args: argparse.Namespace) -> None:
         footages = [footage.image_footage(args.images, fps=args.fps or footage.DEFAULT_FPS)]
     else:
         footages = [footage.video_footage(args.video, every=args.every, fps=args.fps)]
-    camera_given = args.calib is not None or any(v is not None for v in (args.fx, args.fy, args.cx, args.cy))
-    if camera_given:
+    given = {k: getattr(args, k) for k in ("calib", "fx", "fy", "cx", "cy")}
+    if any(v is not None for v in given.values()):
         if args.data:
             args.parser.error("--calib/--fx/--fy/--cx/--cy go with --images or --video (a KITTI sequence's camera is its calib.txt)")
-        footages = [dataclasses.replace(f, camera=_footage_camera(args, f.size)) for f in footages]
+        footages = [dataclasses.replace(f, camera=footage.given_camera(f.size, **given)) for f in footages]
     check_output_dir(args.out, inputs=[args.data] if args.data else [])  # never over a data root's poses/ or sequences/
     run = load_run(args.run_dir, step=args.step, mirror_average=args.mirror_average, median=args.median)
     with WorkerPool(args.workers) as pool:  # one pool for every sequence of the command
@@ -268,22 +268,6 @@ def _test_time_options(p: argparse.ArgumentParser) -> None:
                    help="average each pair's motion with its mirrored flow window's, mirrored back (twice the model's work)")
     p.add_argument("--median", type=_odd_pairs, default=1, metavar="K",
                    help="each pair's motion the median of the K pairs centred on it, K odd (default 1: none)")
-
-
-def _footage_camera(args: argparse.Namespace, size: tuple[int, int]) -> Camera:
-    """The camera of an image folder or video, from --calib (a KITTI calib.txt: P0) or --fx … --cy."""
-    from vocal_jax.data import kitti
-
-    if args.calib is not None:
-        if any(v is not None for v in (args.fx, args.fy, args.cx, args.cy)):
-            args.parser.error("give the camera as --calib or as --fx/--fy/--cx/--cy, not both")
-        return Camera.from_matrix(kitti.read_calib(args.calib)["P0"][:, :3], size)
-    if args.fx is None:
-        args.parser.error("--fy/--cx/--cy need --fx (the focal length in pixels)")
-    if args.fx <= 0 or (args.fy is not None and args.fy <= 0):
-        args.parser.error("--fx and --fy are focal lengths in pixels and must be positive")
-    width, height = size
-    return Camera(args.fx, args.fy or args.fx, (width - 1) / 2 if args.cx is None else args.cx, (height - 1) / 2 if args.cy is None else args.cy, width, height)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -416,7 +400,6 @@ def _expected_errors() -> tuple[type[BaseException], ...]:
     from vocal_jax.checkpoints import CheckpointError
     from vocal_jax.flow import WindowError
     from vocal_jax.workdir import RunDirError
-
     from vocal_jax.data.footage import FootageError
 
     return (ConfigError, KittiFormatError, CacheError, RunDirError, CheckpointError, WindowError, NonFiniteError, FileNotFoundError, FootageError, OverwriteError)

@@ -167,6 +167,28 @@ def video_footage(path: str | os.PathLike, *, every: int = 1, fps: float | None 
     return Footage(name or path.stem, path, (width, height), kept, rate, None, frames)
 
 
+def given_camera(size: tuple[int, int], *, calib: str | os.PathLike | None = None, fx: float | None = None, fy: float | None = None,
+                 cx: float | None = None, cy: float | None = None) -> Camera:
+    """The camera of an image folder or video of ``size`` (width, height), as its user gives it.
+
+    Either ``calib``, a KITTI ``calib.txt`` whose ``P0`` is the camera, or ``fx`` (pixels) with
+    ``fy`` (default ``fx``) and the principal point ``cx``, ``cy`` (default the frame's centre).
+
+    >>> given_camera((1241, 376), fx=718.856).cx
+    620.0
+    """
+    if calib is not None:
+        if any(v is not None for v in (fx, fy, cx, cy)):
+            raise FootageError("give the camera as --calib or as --fx/--fy/--cx/--cy, not both")
+        return Camera.from_matrix(kitti.read_calib(calib)["P0"][:, :3], size)
+    if fx is None:
+        raise FootageError("--fy/--cx/--cy need --fx (the focal length in pixels)")
+    if fx <= 0 or (fy is not None and fy <= 0):
+        raise FootageError("--fx and --fy are focal lengths in pixels and must be positive")
+    width, height = size
+    return Camera(fx, fy or fx, (width - 1) / 2 if cx is None else cx, (height - 1) / 2 if cy is None else cy, width, height)
+
+
 def _resize(frame: Frame, size: tuple[int, int] | None) -> Frame:
     return frame if size is None or (frame.shape[1], frame.shape[0]) == size else cv2.resize(frame, size, interpolation=cv2.INTER_AREA)
 
