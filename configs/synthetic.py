@@ -18,15 +18,15 @@ Expected on a 2-core CPU: the whole first run (rendering, flow, training, eval) 
 minutes (8.4 measured on a quiet afternoon; 10.2 and 10.5 the same morning, when the drives
 before the two highway drives took 9.8; twice that on a slow day). On the validation
 drive the mean |error| of pitch is 0.13–0.15 of that of predicting the training mean, and of z
-0.38–0.46 of it over three seeds, 0.078–0.094 m a frame (``runs/synthetic/metrics.jsonl``).
-Over the four test drives t_rel is 16.0–18.5 % and r_rel 7.4–8.1 deg/100 m over three seeds
-(18.5 % / 7.4 with seed 0), most of it made in the sharpest turns. The worlds' asphalt is as
+0.41–0.44 of it over three seeds, 0.084–0.091 m a frame (``runs/synthetic/metrics.jsonl``).
+Over the four test drives t_rel is 16.8–19.0 % and r_rel 7.4–8.1 deg/100 m over three seeds
+(19.0 % / 7.4 with seed 0), most of it made in the sharpest turns. The worlds' asphalt is as
 untrackable for Farneback as real asphalt, with lane markings on it, their skies are as flat as real
 KITTI's (renderer 6's look), four manoeuvres in ten are ramps, sharp curves at speed, and two
 of the drives are highways (verges, guard rails, dark treelines). On the two real clips of
-``../shared/data/kitti-real`` the forward speed is then off by 9–16 % (highway on-ramp) and
-5–12 % (residential street), and the on-ramp's sharp turns by 0.13–0.25°, three seeds
-(benchmarks/RESULTS.md, "Real clips": "A highway family"). Each measured run (stage times, drift, machine, commit) is in
+``../shared/data/kitti-real`` the forward speed is then off by 8–13 % (highway on-ramp) and
+4.6–5.9 % (residential street), and the on-ramp's sharp turns by 0.13–0.25°, three seeds
+(benchmarks/RESULTS.md, "Real clips": "λ for the forward-speed head alone"). Each measured run (stage times, drift, machine, commit) is in
 benchmarks/RESULTS.md, "First run"; ``configs/synthetic_worlds.py`` trains on more.
 
 ``--config synthetic:runlocal``: a seconds-long smoke variant (tiny data and network).
@@ -87,6 +87,11 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
         speed_scale=1.3,
     )
     c.data.synthetic.update(enabled=True, name="synthetic-v2", frames=400, size="1241x376", seed=0, worlds=WORLDS)
+    # λ 0.5 for the forward-speed head (z), the paper's 2 for the others (docs/conventions.md §5):
+    # over three seeds the real clips' forward speed is read better (on-ramp 10.3 % against 13.1,
+    # residential street 5.1 against 7.1), every heading as before, the own test drift 17.75 %
+    # against 17.30 (benchmarks/RESULTS.md, "Real clips": "λ for the forward-speed head alone").
+    c.loss.head_weights = (2.0, 2.0, 0.5, 2.0, 2.0, 2.0)
     # Width 8 (64-d features): on a 2-core CPU a step of six width-16 heads costs ~2×, and the
     # narrow heads already meet the learning target (z, pitch |error| < 0.5 × the mean's).
     c.model.update(width=8, input_size=64, decoder=(64, 32))
@@ -106,6 +111,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     elif arg == "wide":
         c.data.synthetic.name = "synthetic-v2-wide"
         c.data.crop = WIDE_CROP
+        c.loss.head_weights = ()  # its figures above were measured with the paper's one λ
     elif arg:
         raise ValueError(f"unknown variant {arg!r} (known: runlocal, wide)")
     return c

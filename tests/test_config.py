@@ -75,6 +75,10 @@ def test_built_in_configs_and_their_runlocal_variants():
     assert kitti.data.test_sequences == ("03", "04", "05", "06", "07", "10")
     assert (kitti.data.flow_mode, kitti.data.crop, kitti.model.input_size) == ("crop", 224, 224)
     assert (kitti.loss.temperature, kitti.loss.weight, kitti.loss.augment_sigma) == (2.0, 2.0, 0.05)
+    assert config_lib.loss_weights(kitti) == 2.0  # one λ for every head, the paper's
+    config_lib.apply_overrides(kitti, ["loss.head_weights=(2, 2, 0.5, 2, 2, 2)"])
+    assert config_lib.loss_weights(kitti) == (2.0, 2.0, 0.5, 2.0, 2.0, 2.0)
+    kitti.loss.head_weights = ()
     assert (kitti.model.width, tuple(kitti.model.decoder), kitti.model.bn_momentum) == (64, (256, 128), 0.9)
     assert tuple(kitti.model.stage_sizes) == (2, 2, 2, 2)  # ResNet-18 (§4)
     synthetic = config_lib.load_config(None)  # the default
@@ -93,11 +97,13 @@ def test_built_in_configs_and_their_runlocal_variants():
         assert small.train.steps < full.train.steps and small.model.input_size < full.model.input_size
         with pytest.raises(AttributeError):
             small.new_key = 1  # locked: a typo cannot add a key
-    # The wide variant differs from the default in its flow window and its drives' name only.
+    # The wide variant differs from the default in its flow window, its drives' name and its one λ only.
     wide = config_lib.load_config("synthetic:wide")
     config_lib.validate(wide)
     assert (wide.data.crop, wide.model.input_size, wide.data.synthetic.name) == (352, 64, "synthetic-v2-wide")
+    assert config_lib.loss_weights(wide) == 2.0 and config_lib.loss_weights(synthetic) == (2.0, 2.0, 0.5, 2.0, 2.0, 2.0)
     wide.data.crop, wide.data.synthetic.name = synthetic.data.crop, synthetic.data.synthetic.name
+    wide.loss.head_weights = synthetic.loss.head_weights
     assert wide.to_dict() == synthetic.to_dict()
     with pytest.raises(config_lib.ConfigError, match=r"unknown variant 'fast' \(known: runlocal, wide\)"):
         config_lib.load_config("synthetic:fast")
@@ -156,6 +162,8 @@ def test_to_json_is_stable_and_round_trips():
         ("loss.temperature=0.0", "loss.temperature must be > 0"),
         ("loss.temperature=-1.0", "loss.temperature must be > 0"),
         ("loss.weight=-2", "loss.weight must be ≥ 0"),
+        ("loss.head_weights=(2, 2, 0.5, 2, 2)", "loss.head_weights must be empty or six numbers ≥ 0"),
+        ("loss.head_weights=(2, 2, -0.5, 2, 2, 2)", "loss.head_weights must be empty or six numbers ≥ 0"),
         ("data.val_sequences=1.5", "write --set data.val_sequences=00,02 or --set 'data.val_sequences=[\"00\", \"02\"]'"),
     ],
 )

@@ -93,11 +93,13 @@ def test_nan_stops_training_and_keeps_the_last_good_checkpoint(nan_run):
     assert [r["step"] for r in records] == [1, 2, 3, 4, 5]  # the NaN step is not logged
 
 
-def test_logged_loss_is_rnc_plus_the_configs_lambda_l1(nan_run):
+def test_logged_loss_is_rnc_plus_each_heads_lambda_l1(nan_run):
+    """Each head's logged loss takes its own λ (loss.head_weights, inherited from the default)."""
     cfg, _, _, records = nan_run
-    weight = cfg.loss.weight
+    weights = np.broadcast_to(config_lib.loss_weights(cfg), (len(DOF_NAMES),))
+    assert len(set(weights.tolist())) > 1
     for r in records:
-        for name in DOF_NAMES:
+        for name, weight in zip(DOF_NAMES, weights):
             assert r[f"loss/{name}"] == pytest.approx(r[f"rnc/{name}"] + weight * r[f"l1/{name}"], rel=1e-6, abs=1e-7)
         assert r["loss"] == pytest.approx(sum(r[f"loss/{name}"] for name in DOF_NAMES), rel=1e-6)
 

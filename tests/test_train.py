@@ -8,6 +8,7 @@ import os
 import socket
 import subprocess
 import sys
+from functools import partial
 from pathlib import Path
 
 import jax
@@ -221,3 +222,11 @@ def test_head_losses_is_rnc_plus_lambda_l1_per_head():
         assert got["loss"][h] == pytest.approx(rnc + lam * l1, rel=1e-6)
     # The columns are the heads' own DoFs: head 1 does not see head 0's labels.
     assert got["l1"][0] != pytest.approx(float(np.mean(np.abs(predictions[0] - labels[:, 1]))), rel=1e-3)
+    # One λ per head (loss.head_weights): head h's loss is its own terms with the h-th λ, and
+    # the heads of equal λ are the shared-λ loss's, under jit too.
+    lams = (0.7, 0.7, 0.2, 0.7, 3.0, 0.7)
+    per = jax.device_get(jax.jit(partial(train.head_losses, temperature=1.5, weight=lams))(features, predictions, labels))
+    np.testing.assert_allclose(per["rnc"], got["rnc"], rtol=1e-6)
+    np.testing.assert_allclose(per["loss"], got["rnc"] + np.array(lams, np.float32) * got["l1"], rtol=1e-6)
+    with pytest.raises(ValueError, match="one λ per head: 6 heads, 5 weights"):
+        train.head_losses(features, predictions, labels, temperature=1.5, weight=lams[:5])

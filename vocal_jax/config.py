@@ -30,7 +30,7 @@ from typing import Any
 
 import ml_collections
 
-from vocal_jax import paper
+from vocal_jax import DOF_NAMES, paper
 from vocal_jax.data.kitti import KittiFormatError, split_skip
 from vocal_jax.flow import FLOW_MARGIN, FLOW_MODES, MAX_SPEED_SCALE, FlowWindow
 from vocal_jax.synth.worlds import parse_worlds
@@ -78,7 +78,11 @@ def base_config() -> ml_collections.ConfigDict:
             width=paper.WIDTH, stage_sizes=paper.STAGE_SIZES, input_size=paper.CROP_SIZE, decoder=paper.DECODER, dtype="float32", bn_momentum=0.9
         )
     )
-    c.loss = ml_collections.ConfigDict(dict(temperature=paper.TEMPERATURE, weight=paper.L1_WEIGHT, augment_sigma=paper.AUGMENT_SIGMA))
+    c.loss = ml_collections.ConfigDict(
+        # head_weights: () gives every head λ = weight (the paper); six numbers (x, y, z, roll,
+        # pitch, yaw) give each head its own λ instead (docs/conventions.md §5).
+        dict(temperature=paper.TEMPERATURE, weight=paper.L1_WEIGHT, head_weights=(), augment_sigma=paper.AUGMENT_SIGMA)
+    )
     c.train = ml_collections.ConfigDict(
         dict(
             steps=30_000,
@@ -181,6 +185,8 @@ def _sequence_value(item: str, key: str, current: tuple | list, text: str, value
     value = list(value) if isinstance(value, (tuple, list)) else [value]
     if current:
         kind = type(current[0])
+        if kind is float:  # 2 means 2.0 here, as it does for a float key
+            value = [float(v) if isinstance(v, int) and not isinstance(v, bool) else v for v in value]
         if not all(isinstance(v, kind) and not (isinstance(v, bool) and kind is not bool) for v in value):
             raise ConfigError(f"--set {item!r}: {key} expects a sequence of {kind.__name__}, got {text!r}")
     return value
@@ -289,6 +295,10 @@ def validate(config: ml_collections.ConfigDict) -> None:
         v = c[section][leaf]
         if v < low or (strict and v == low):
             raise ConfigError(f"{key} must be {'>' if strict else '≥'} {low}; got {v}")
+    heads = tuple(c.loss.head_weights)
+    if heads and (len(heads) != len(DOF_NAMES) or any(isinstance(v, bool) or not isinstance(v, (int, float)) or not v >= 0 for v in heads)):
+        raise ConfigError(f"loss.head_weights must be empty or six numbers ≥ 0 (x, y, z, roll, pitch, yaw), e.g. "
+                          f"--set 'loss.head_weights=(2, 2, 0.5, 2, 2, 2)'; got {heads}")
     try:
         flow_window(c)
     except ValueError as e:
@@ -332,6 +342,13 @@ def flow_window(config: ml_collections.ConfigDict) -> FlowWindow:
     ``data.flow_margin``, ``data.crop_below``); the run's ``config.json`` records it, so prediction
     cuts the same flow."""
     return FlowWindow(config.data.flow_mode, config.data.crop, config.model.input_size, config.data.flow_margin, config.data.crop_below)
+
+
+def loss_weights(config: ml_collections.ConfigDict) -> float | tuple[float, ...]:
+    """λ of the L1 term: ``loss.weight`` for every head, or ``loss.head_weights``' six values
+    (x, y, z, roll, pitch, yaw) where given."""
+    heads = tuple(float(v) for v in config.loss.head_weights)
+    return heads or float(config.loss.weight)
 
 
 def synthetic_worlds(config: ml_collections.ConfigDict) -> dict[str, str]:

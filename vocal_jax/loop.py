@@ -22,7 +22,7 @@ import orbax.checkpoint as ocp
 from jax.sharding import Mesh
 
 from vocal_jax import DOF_NAMES, lowering
-from vocal_jax.config import ConfigError, check_devices, flow_window, parse_size, synthetic_worlds, to_json, validate
+from vocal_jax.config import ConfigError, check_devices, flow_window, loss_weights, parse_size, synthetic_worlds, to_json, validate
 from vocal_jax.data import cache, kitti, pipeline
 from vocal_jax.flow import Camera, FarnebackParams, FlowWindow
 from vocal_jax.inference import Predict, make_predict, predict_rows
@@ -62,7 +62,7 @@ def validate_model(
     val: Callable[[], Any],
     labels: pipeline.LabelScale,
     temperature: float,
-    weight: float,
+    weight: float | tuple[float, ...],
     sigma: float,
     seed: int,
 ) -> dict[str, float]:
@@ -246,7 +246,7 @@ def _train(config: ml_collections.ConfigDict, workdir: Path, mesh: Mesh, *, rest
     synthetic = render_options(config)
     steps, batch_size, log_every = config.train.steps, config.train.batch_size, config.train.log_every
     checkpoint_every, eval_every = config.train.checkpoint_every, config.train.eval_every
-    temperature, weight, sigma = config.loss.temperature, config.loss.weight, config.loss.augment_sigma
+    temperature, weight, sigma = config.loss.temperature, loss_weights(config), config.loss.augment_sigma
     eval_batch, fit_pairs, val_pairs = config.eval.batch_size, config.train.pca_fit_pairs, config.train.val_pairs
     kernels = lowering.for_backend()
     model, schedule, tx = build_model(config, kernels)

@@ -13,7 +13,7 @@ the run loop (data, checkpoints, logging, validation) is :mod:`vocal_jax.loop`.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from functools import partial
 from typing import Any
 
@@ -37,7 +37,9 @@ class RetraceError(RuntimeError):
     """The jitted step was traced a second time (a recompile that would cost minutes on GPU)."""
 
 
-def head_losses(features: jax.Array, predictions: jax.Array, labels: jax.Array, *, temperature: float, weight: float) -> dict[str, jax.Array]:
+def head_losses(
+    features: jax.Array, predictions: jax.Array, labels: jax.Array, *, temperature: float, weight: float | Sequence[float]
+) -> dict[str, jax.Array]:
     """SupRNC per head (:func:`vocal_jax.rnc_loss.sup_rnc_terms` over the head axis).
 
     Args:
@@ -45,13 +47,18 @@ def head_losses(features: jax.Array, predictions: jax.Array, labels: jax.Array, 
       predictions: (H, n) predictions of each head.
       labels: (n, H) standardised labels (column h is head h's DoF).
       temperature: RNC τ.
-      weight: λ of the L1 term.
+      weight: λ of the L1 term: one for every head, or H values, head h's λ the h-th.
 
     Returns:
       ``{"rnc": (H,), "l1": (H,), "loss": (H,)}`` with loss = rnc + weight · l1.
     """
-    terms = partial(sup_rnc_terms, temperature=temperature, weight=weight)
-    return jax.vmap(terms)(jnp.asarray(features), jnp.asarray(predictions), jnp.asarray(labels).T)
+    features, predictions, labels = jnp.asarray(features), jnp.asarray(predictions), jnp.asarray(labels).T
+    if isinstance(weight, (int, float)):
+        return jax.vmap(partial(sup_rnc_terms, temperature=temperature, weight=weight))(features, predictions, labels)
+    if len(weight) != features.shape[0]:
+        raise ValueError(f"one λ per head: {features.shape[0]} heads, {len(weight)} weights")
+    terms = lambda f, p, y, w: sup_rnc_terms(f, p, y, temperature=temperature, weight=w)  # noqa: E731
+    return jax.vmap(terms)(features, predictions, labels, jnp.asarray(weight, jnp.float32))
 
 
 def _gather_views(x: jax.Array, b: int, *, axis: int) -> jax.Array:
@@ -71,7 +78,7 @@ def train_step(
     tx: optax.GradientTransformation,
     strategy: HeadStrategy,
     temperature: float,
-    weight: float,
+    weight: float | tuple[float, ...],
 ) -> tuple[TrainState, dict[str, jax.Array]]:
     """One optimisation step on one device's shard (run inside ``shard_map``).
 
@@ -84,7 +91,7 @@ def train_step(
       tx: the optimizer.
       strategy: how the stacked heads run (:func:`vocal_jax.models.apply_heads`).
       temperature: RNC τ.
-      weight: λ.
+      weight: λ, one for every head or one per head (:func:`head_losses`).
 
     Returns:
       ``(new_state, metrics)``; a non-finite loss or gradient leaves the state unchanged and
@@ -125,7 +132,7 @@ def train_step(
 
 
 def make_train_step(
-    mesh: Mesh, model: VocalHead, tx: optax.GradientTransformation, *, kernels: Kernels, temperature: float, weight: float, sigma: float
+    mesh: Mesh, model: VocalHead, tx: optax.GradientTransformation, *, kernels: Kernels, temperature: float, weight: float | tuple[float, ...], sigma: float
 ) -> StepFn:
     """The jit-compiled global step ``(state, flow (B, S, S, 2), label (B, 6)) → (state, metrics)``.
 
