@@ -32,12 +32,13 @@ benchmarks/RESULTS.md, "First run"; ``configs/synthetic_worlds.py`` trains on mo
 ``--config synthetic:runlocal``: a seconds-long smoke variant (tiny data and network).
 
 ``--config synthetic:wide``: the same, but the flow window is the centre 352 crop instead of
-224 (still resized to 64, so the same network and step): it sees more of the scene beside the
-road. Over the same four test drives t_rel is 11.2–13.1 % and r_rel 5.1–6.5 over three seeds,
-against the default's 16.0–18.5 / 7.4–8.1, mostly from a more precise forward speed; its first
-run took 686 s against the default's 593 in the same session (both before the highway drives).
-On the real clips its forward speed is 8–13 % off on the on-ramp (the default: 9–16 %) and 14–17 %
-on the residential street (5–12 %), which is why it is not the default (benchmarks/RESULTS.md,
+224 (still resized to 64, so the same network and step) and one λ for every head: it sees more
+of the scene beside the road. Over the same four test drives t_rel is 11.2–13.1 % and r_rel
+5.1–6.5 over three seeds, against the default's 16.8–19.0 / 7.4–8.1, mostly from a more precise
+forward speed; its first run took 686 s against the default's 593 in the same session (both
+before the highway drives). On the real clips its forward speed is 8–13 % off on the on-ramp
+(the default: 8–13 %) and 14–17 % on the residential street (4.6–5.9 %), which is why it is not
+the default (benchmarks/RESULTS.md,
 "First run": "Where the drift is made, and a wider window"; "Real clips": "A highway family").
 Its drives are its own (``synthetic-v2-wide``), since the training drives are rendered as the
 window::
