@@ -53,12 +53,11 @@ def head_losses(
       ``{"rnc": (H,), "l1": (H,), "loss": (H,)}`` with loss = rnc + weight · l1.
     """
     features, predictions, labels = jnp.asarray(features), jnp.asarray(predictions), jnp.asarray(labels).T
-    if isinstance(weight, (int, float)):
-        return jax.vmap(partial(sup_rnc_terms, temperature=temperature, weight=weight))(features, predictions, labels)
-    if len(weight) != features.shape[0]:
-        raise ValueError(f"one λ per head: {features.shape[0]} heads, {len(weight)} weights")
+    weights = jnp.asarray(weight, jnp.float32)
+    if weights.ndim and weights.shape != features.shape[:1]:
+        raise ValueError(f"one λ per head: {features.shape[0]} heads, {weights.size} weights")
     terms = lambda f, p, y, w: sup_rnc_terms(f, p, y, temperature=temperature, weight=w)  # noqa: E731
-    return jax.vmap(terms)(features, predictions, labels, jnp.asarray(weight, jnp.float32))
+    return jax.vmap(terms)(features, predictions, labels, jnp.broadcast_to(weights, features.shape[:1]))
 
 
 def _gather_views(x: jax.Array, b: int, *, axis: int) -> jax.Array:
