@@ -65,7 +65,7 @@ def window_flows(seq: kitti.KittiSequence, pairs: np.ndarray, window: FlowWindow
     Farneback runs once a pair, on the run's region; the network window is that crop cut as the
     run cuts it (a C×C field's centre C×C window is itself).
     """
-    full = FlowWindow("crop", window.crop, window.crop, margin=window.margin)
+    full = FlowWindow("crop", window.crop, window.crop, margin=window.margin, equalize=window.equalize)
     frames = {i: kitti.read_image(seq.images[i]) for i in sorted({*pairs, *(pairs + 1)})}
     crop = np.stack([pair_flow(frames[i], frames[i + 1], full) for i in pairs])
     return np.stack([cut_window(c, window) for c in crop]), crop

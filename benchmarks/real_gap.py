@@ -20,9 +20,14 @@ to the true one, the true magnitude; and what drives Farneback there: the median
 magnitude (Sobel, grey levels per pixel), texture (standard deviation of the Laplacian),
 brightness, and the share of saturated pixels (≥ 250 or ≤ 5). Medians over pairs are reported.
 
+With ``--equalize CLIP`` both frames are contrast-equalised first (CLAHE, tiles of
+``vocal_jax.flow.EQUALIZE_TILE`` px, over the whole frame), as ``data.equalize`` does on the flow's
+region.
+
 Run::
 
     python benchmarks/real_gap.py --json benchmarks/results/real_gap.json
+    python benchmarks/real_gap.py --equalize 4 --json benchmarks/results/real_gap_equalized.json
 """
 
 from __future__ import annotations
@@ -42,7 +47,7 @@ import harness  # noqa: E402
 
 from vocal_jax import geometry  # noqa: E402
 from vocal_jax.data import kitti  # noqa: E402
-from vocal_jax.flow import farneback  # noqa: E402
+from vocal_jax.flow import equalize_contrast, farneback  # noqa: E402
 from vocal_jax.synth.dataset import synthesize  # noqa: E402
 from vocal_jax.synth.road import CAMERA_HEIGHT  # noqa: E402
 
@@ -88,11 +93,14 @@ def region_masks(k: np.ndarray, img: np.ndarray, depth: np.ndarray | None, grad:
     return {"road": road & np.isfinite(depth), "sky": ~np.isfinite(depth), "sides": (np.abs(u - cx) > SIDE_HALF_WIDTH) & np.isfinite(depth)}
 
 
-def pair_rows(k: np.ndarray, prev: np.ndarray, nxt: np.ndarray, motion: np.ndarray, depth: np.ndarray | None) -> dict[str, dict[str, float]]:
-    """Per region: the figures of one pair (module docstring)."""
+def pair_rows(k: np.ndarray, prev: np.ndarray, nxt: np.ndarray, motion: np.ndarray, depth: np.ndarray | None,
+              equalize: float = 0.0) -> dict[str, dict[str, float]]:
+    """Per region: the figures of one pair (module docstring); ``equalize``: the frames' CLAHE
+    clip limit before Farneback (0: none; the texture figures are the frame's own)."""
     h, w = prev.shape
     truth = geometry.rigid_flow(ground_depth(k, h, w) if depth is None else depth, motion, k)[0]
-    est = farneback(prev, nxt).astype(np.float64)
+    seen = (equalize_contrast(prev, equalize), equalize_contrast(nxt, equalize)) if equalize else (prev, nxt)
+    est = farneback(*seen).astype(np.float64)
     feats = texture(prev)
     out = {}
     for name, mask in region_masks(k, prev, depth, feats["grad"]).items():
@@ -114,14 +122,14 @@ def pair_rows(k: np.ndarray, prev: np.ndarray, nxt: np.ndarray, motion: np.ndarr
     return out
 
 
-def clip_rows(label: str, seq: kitti.KittiSequence, *, depth_dir: pathlib.Path | None, step: int) -> list[dict[str, Any]]:
+def clip_rows(label: str, seq: kitti.KittiSequence, *, depth_dir: pathlib.Path | None, step: int, equalize: float = 0.0) -> list[dict[str, Any]]:
     """Medians over the pairs of one clip (every ``step``-th pair), one row per region."""
     frames = [kitti.read_image(p) for p in seq.images]
     motions = geometry.relative_motions(seq.poses)
     per: dict[str, list[dict[str, float]]] = {}
     for i in range(0, len(frames) - 1, step):
         depth = None if depth_dir is None else np.load(depth_dir / f"{i:06d}.npy")
-        for region, fig in pair_rows(seq.intrinsics, frames[i], frames[i + 1], motions[i], depth).items():
+        for region, fig in pair_rows(seq.intrinsics, frames[i], frames[i + 1], motions[i], depth, equalize).items():
             per.setdefault(region, []).append(fig)
     rows = []
     for region, figs in per.items():
@@ -138,16 +146,17 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     with tempfile.TemporaryDirectory(prefix="vocal-real-gap-") as tmp:
         for name in args.sequences:
             real = kitti.open_sequence(args.kitti, name)
-            rows += clip_rows(f"{name} real", real, depth_dir=None, step=args.step)
+            rows += clip_rows(f"{name} real", real, depth_dir=None, step=args.step, equalize=args.equalize)
             print(f"{name} real done", flush=True)
             h, w = kitti.read_image(real.images[0]).shape
             for world in args.worlds:
                 root = pathlib.Path(tmp) / f"{name}-{world}"
                 synthesize(root, [name], frames=None, poses=real.poses, seed=args.seed, size=(w, h), depth=True, progress=False, worlds=world)
                 rendered = kitti.open_sequence(root, name)
-                rows += clip_rows(f"{name} render {world}", rendered, depth_dir=root / "sequences" / name / "depth", step=args.step)
+                rows += clip_rows(f"{name} render {world}", rendered, depth_dir=root / "sequences" / name / "depth", step=args.step, equalize=args.equalize)
                 print(f"{name} render {world} done", flush=True)
-    return {"config": {"kitti": str(args.kitti), "sequences": args.sequences, "worlds": args.worlds, "step": args.step, "seed": args.seed}, "rows": rows}
+    config = {"kitti": str(args.kitti), "sequences": args.sequences, "worlds": args.worlds, "step": args.step, "seed": args.seed, "equalize": args.equalize}
+    return {"config": config, "rows": rows}
 
 
 COLUMNS = [
@@ -169,6 +178,7 @@ def options() -> argparse.ArgumentParser:
     p.add_argument("--worlds", nargs="+", default=["street", "suburb"], help="families to render each clip's motion in")
     p.add_argument("--step", type=int, default=1, help="every STEP-th pair")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--equalize", type=float, default=0.0, help="CLAHE clip limit of both frames before Farneback (0: none; docs/conventions.md §3)")
     return p
 
 

@@ -86,6 +86,12 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
         # off with it; 1.5 overshoots (benchmarks/RESULTS.md, "Real clips": "Speed scale, flow
         # dropout, open worlds").
         speed_scale=1.3,
+        # Both frames' contrast equalised before the flow (CLAHE, clip 4; docs/conventions.md §3):
+        # Farneback then follows real asphalt and dark trees as it follows our renders. Over three
+        # seeds the own test drift falls from 17.75 % to 10.09 and the on-ramp's heading error from
+        # 0.144° to 0.086°; the residential clip is read 11 % fast (5 % off before)
+        # (benchmarks/RESULTS.md, "Real clips": "Contrast equalised before the flow").
+        equalize=4.0,
     )
     c.data.synthetic.update(enabled=True, name="synthetic-v2", frames=400, size="1241x376", seed=0, worlds=WORLDS)
     # λ 0.5 for the forward-speed head (z), the paper's 2 for the others (docs/conventions.md §5):
@@ -113,6 +119,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
         c.data.synthetic.name = "synthetic-v2-wide"
         c.data.crop = WIDE_CROP
         c.loss.head_weights = ()  # its figures above were measured with the paper's one λ
+        c.data.equalize = 0.0  # and on the frames as they are
     elif arg:
         raise ValueError(f"unknown variant {arg!r} (known: runlocal, wide)")
     return c

@@ -74,6 +74,10 @@ def test_built_in_configs_and_their_runlocal_variants():
     assert kitti.data.train_sequences == ("00", "02", "08", "09")
     assert kitti.data.test_sequences == ("03", "04", "05", "06", "07", "10")
     assert (kitti.data.flow_mode, kitti.data.crop, kitti.model.input_size) == ("crop", 224, 224)
+    assert kitti.data.equalize == 0.0 and config_lib.flow_window(kitti).equalize == 0.0  # the frames as they are
+    config_lib.apply_overrides(kitti, ["data.equalize=4"])
+    assert config_lib.flow_window(kitti).equalize == 4.0
+    kitti.data.equalize = 0.0
     assert (kitti.loss.temperature, kitti.loss.weight, kitti.loss.augment_sigma) == (2.0, 2.0, 0.05)
     assert config_lib.loss_weights(kitti) == 2.0  # one λ for every head, the paper's
     config_lib.apply_overrides(kitti, ["loss.head_weights=(2, 2, 0.5, 2, 2, 2)"])
@@ -97,13 +101,15 @@ def test_built_in_configs_and_their_runlocal_variants():
         assert small.train.steps < full.train.steps and small.model.input_size < full.model.input_size
         with pytest.raises(AttributeError):
             small.new_key = 1  # locked: a typo cannot add a key
-    # The wide variant differs from the default in its flow window, its drives' name and its one λ only.
+    # The wide variant differs from the default in its flow window, its drives' name, its one λ and
+    # its frames as they are (no equalisation) only.
     wide = config_lib.load_config("synthetic:wide")
     config_lib.validate(wide)
     assert (wide.data.crop, wide.model.input_size, wide.data.synthetic.name) == (352, 64, "synthetic-v2-wide")
     assert config_lib.loss_weights(wide) == 2.0 and config_lib.loss_weights(synthetic) == (2.0, 2.0, 0.5, 2.0, 2.0, 2.0)
+    assert (wide.data.equalize, synthetic.data.equalize) == (0.0, 4.0)
     wide.data.crop, wide.data.synthetic.name = synthetic.data.crop, synthetic.data.synthetic.name
-    wide.loss.head_weights = synthetic.loss.head_weights
+    wide.loss.head_weights, wide.data.equalize = synthetic.loss.head_weights, synthetic.data.equalize
     assert wide.to_dict() == synthetic.to_dict()
     with pytest.raises(config_lib.ConfigError, match=r"unknown variant 'fast' \(known: runlocal, wide\)"):
         config_lib.load_config("synthetic:fast")
@@ -162,6 +168,7 @@ def test_to_json_is_stable_and_round_trips():
         ("loss.temperature=0.0", "loss.temperature must be > 0"),
         ("loss.temperature=-1.0", "loss.temperature must be > 0"),
         ("loss.weight=-2", "loss.weight must be ≥ 0"),
+        ("data.equalize=-1", "data.equalize must be ≥ 0"),
         ("loss.head_weights=(2, 2, 0.5, 2, 2)", "loss.head_weights must be empty or six numbers ≥ 0"),
         ("loss.head_weights=(2, 2, -0.5, 2, 2, 2)", "loss.head_weights must be empty or six numbers ≥ 0"),
         ("data.val_sequences=1.5", "write --set data.val_sequences=00,02 or --set 'data.val_sequences=[\"00\", \"02\"]'"),

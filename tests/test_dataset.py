@@ -4,6 +4,7 @@ drive: tests/test_baselines.py."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -209,9 +210,11 @@ def test_a_windowed_sequence_is_the_full_sequences_window_with_its_calibration_a
         np.testing.assert_array_equal(y, x[top : top + h, left : left + w])
         depth = np.load(tmp_path / "full" / "sequences" / "00" / "depth" / f"{i:06d}.npy")
         np.testing.assert_array_equal(np.load(tmp_path / "win" / "sequences" / "00" / "depth" / f"{i:06d}.npy"), depth[top : top + h, left : left + w])
-    # The flow window the cache stores (pair_flow on the region) is the same from both.
-    for i in range(len(a) - 1):
-        np.testing.assert_array_equal(pair_flow(b[i], b[i + 1], flow_window), pair_flow(a[i], a[i + 1], flow_window))
+    # The flow window the cache stores (pair_flow on the region) is the same from both, with the
+    # frames' contrast equalised first too (its tiles are the region's).
+    for fw in (flow_window, dataclasses.replace(flow_window, equalize=4.0)):
+        for i in range(len(a) - 1):
+            np.testing.assert_array_equal(pair_flow(b[i], b[i + 1], fw), pair_flow(a[i], a[i + 1], fw))
 
 
 def test_a_sequence_rendered_with_another_window_is_drawn_again(tmp_path: Path) -> None:

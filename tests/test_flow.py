@@ -239,3 +239,28 @@ def test_whole_frame_flow_where_the_window_needs_it(rendered_pair):
     full = flow.farneback(a, b)
     for window in (flow.FlowWindow("resize", 96, 48), flow.FlowWindow("resize", 96, 48, margin=0), flow.FlowWindow("crop", 96, 96, margin=400)):
         np.testing.assert_array_equal(flow.pair_flow(a, b, window), flow.cut_window(full, window), err_msg=str(window))
+
+
+def test_equalised_frames_give_the_flow_of_faint_texture():
+    """docs/conventions.md §3: Farneback with the paper's values reads a faint texture's motion
+    far too short (OpenCV's solver damps where the image gradients are weak: real asphalt and
+    dark foliage); the frames' contrast equalised first (CLAHE on the region the flow runs on),
+    it reads the shift. The equalisation runs on the region, with tiles of a pixel size."""
+    rng = np.random.default_rng(0)
+    texture = cv2.GaussianBlur(rng.normal(size=(200, 340)), (0, 0), 3)
+    frame = np.clip(60 + 3 * texture / texture.std(), 0, 255)  # ±3 grey levels
+    a, b = frame[:, 10:330].round().astype(np.uint8), frame[:, 7:327].round().astype(np.uint8)  # 3 px to the right
+    plain, equalised = flow.FlowWindow("crop", 96, 96), flow.FlowWindow("crop", 96, 96, equalize=4.0)
+    assert np.median(flow.pair_flow(a, b, plain)[..., 0]) < 1.0
+    got = flow.pair_flow(a, b, equalised)
+    assert abs(np.median(got[..., 0]) - 3.0) < 0.1 and abs(np.median(got[..., 1])) < 0.1
+    # The same as equalising the region by hand, tiles of EQUALIZE_TILE px.
+    top, bottom, left, right = equalised.region(*a.shape)
+    region = [np.ascontiguousarray(f[top:bottom, left:right]) for f in (a, b)]
+    grid = (-(-(right - left) // flow.EQUALIZE_TILE), -(-(bottom - top) // flow.EQUALIZE_TILE))
+    clahe = cv2.createCLAHE(clipLimit=4.0, tileGridSize=grid)
+    by_hand = flow.farneback(clahe.apply(region[0]), clahe.apply(region[1]))
+    row, col = equalised.corner(*a.shape)
+    np.testing.assert_array_equal(got, by_hand[row - top : row - top + 96, col - left : col - left + 96])
+    with pytest.raises(ValueError, match="clip limit"):
+        flow.FlowWindow(equalize=-1.0)

@@ -1,16 +1,15 @@
 """Optical flow: Farneback between consecutive frames, the 224×224 window, the camera, the noise view.
 
-docs/conventions.md §3: OpenCV Gunnar–Farneback with the paper's values, two channels (dx, dy) in pixels of
-the source image; then the centre 224×224 window (top-left at row (H − 224) // 2, column
+docs/conventions.md §3: OpenCV Gunnar–Farneback with the paper's values, two channels (dx, dy) in
+pixels of the source image; then the centre 224×224 window (top-left at row (H − 224) // 2, column
 (W − 224) // 2), optionally reaching further down (:attr:`FlowWindow.below`), or a resize that
-scales the vectors with the image. The window modes compute the
-flow on the window grown by :data:`FLOW_MARGIN` px on each side (snapped to the pyramid's grid,
-clipped to the frame: :meth:`FlowWindow.region`), not on the whole frame. The second view for the
-contrastive loss is the flow plus N(0, σ²) noise in the units the network sees, drawn on device.
-Frames of another camera than the one a model is trained for are resampled to it first
-(:class:`Camera`, :func:`needs_resampling`, :func:`to_camera`).
+scales the vectors with the image. The window modes compute the flow on the window grown by
+:data:`FLOW_MARGIN` px on each side (snapped to the pyramid's grid, clipped to the frame:
+:meth:`FlowWindow.region`), not on the whole frame, optionally after a local contrast equalisation
+(:func:`equalize_contrast`). The second view for the contrastive loss is the flow plus N(0, σ²)
+noise in the units the network sees, drawn on device. Frames of another camera than the one a
+model is trained for are resampled to it first (:class:`Camera`, :func:`needs_resampling`, :func:`to_camera`).
 """
-
 from __future__ import annotations
 
 import dataclasses
@@ -29,6 +28,9 @@ FLOW_MODES: tuple[str, ...] = ("crop", "resize", "crop_resize")
 # Context around the window that the window modes compute Farneback on (docs/conventions.md §3;
 # measured by benchmarks/flow_margin.py).
 FLOW_MARGIN = 32
+# CLAHE's tile side (px) before Farneback (docs/conventions.md §3): a pixel size, not a grid, so
+# that a full frame's region and a rendered training window of the same pixels get the same tiles.
+EQUALIZE_TILE = 72
 
 
 @dataclasses.dataclass(frozen=True)
@@ -62,6 +64,9 @@ class FlowWindow:
       below: in the window modes, source rows the window reaches below the centre square: it is
         ``crop`` wide and ``crop + below`` tall, its top-left corner the square's (0: the
         square, the default; docs/conventions.md §3).
+      equalize: the clip limit of the local contrast equalisation both frames get, on the
+        region Farneback runs on, before the flow (:func:`equalize_contrast`; 0: none, the
+        paper's; docs/conventions.md §3).
     """
 
     mode: FlowMode = "crop"
@@ -69,6 +74,7 @@ class FlowWindow:
     size: int = CROP_SIZE
     margin: int = FLOW_MARGIN
     below: int = 0
+    equalize: float = 0.0
 
     def __post_init__(self) -> None:
         if self.mode not in FLOW_MODES:
@@ -81,6 +87,8 @@ class FlowWindow:
             raise ValueError(f"the flow margin must be a whole number of pixels ≥ 0; got {self.margin!r}")
         if not isinstance(self.below, int) or self.below < 0:
             raise ValueError(f"the rows below the window must be a whole number of pixels ≥ 0; got {self.below!r}")
+        if not isinstance(self.equalize, (int, float)) or not 0 <= self.equalize < float("inf"):
+            raise ValueError(f"the contrast equalisation's clip limit must be a finite number ≥ 0 (0: none); got {self.equalize!r}")
         if self.mode == "resize" and self.below:
             raise ValueError(f"the resize mode takes the whole frame: it has no rows below a window (got below={self.below})")
 
@@ -246,6 +254,28 @@ def to_camera(frame: np.ndarray, source: Camera, target: Camera) -> np.ndarray:
     return cv2.warpPerspective(frame, h, (target.width, target.height), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
 
 
+def equalize_contrast(frame: np.ndarray, clip: float, tile: int = EQUALIZE_TILE) -> np.ndarray:
+    """A grey frame with its contrast equalised locally (CLAHE), as Farneback then sees it: the
+    faint texture of real asphalt and dark foliage, where Farneback finds little flow, is lifted
+    (docs/conventions.md §3).
+
+    Args:
+      frame: (H, W) uint8 grey frame.
+      clip: CLAHE's clip limit (> 0; larger lifts more).
+      tile: tile side in pixels; the grid is ⌈H / tile⌉ × ⌈W / tile⌉ tiles.
+
+    Returns:
+      (H, W) uint8.
+
+    >>> import numpy as np
+    >>> dark = (np.arange(64 * 64).reshape(64, 64) % 7 + 40).astype(np.uint8)
+    >>> int(np.ptp(dark)), int(np.ptp(equalize_contrast(dark, 4.0))) > 6
+    (6, True)
+    """
+    h, w = frame.shape
+    return cv2.createCLAHE(clipLimit=float(clip), tileGridSize=(-(-w // tile), -(-h // tile))).apply(frame)
+
+
 def farneback(prev: np.ndarray, nxt: np.ndarray, params: FarnebackParams = FarnebackParams()) -> np.ndarray:
     """Dense Farneback flow from frame ``prev`` to frame ``nxt``.
 
@@ -373,15 +403,21 @@ def pair_flow(prev: np.ndarray, nxt: np.ndarray, window: FlowWindow = FlowWindow
     """The network window of the flow from grey frame ``prev`` to ``nxt``: (*window.shape, 2) float32.
 
     Farneback runs on ``window.region`` of the frames (the window plus ``window.margin`` in the window
-    modes, the whole frame in ``"resize"`` mode; docs/conventions.md §3), then :func:`cut_window`.
+    modes, the whole frame in ``"resize"`` mode; docs/conventions.md §3), each first equalised by
+    :func:`equalize_contrast` where ``window.equalize`` is set, then :func:`cut_window`.
     """
     if prev.shape != nxt.shape or prev.ndim != 2:
         raise ValueError(f"pair_flow needs two grey frames of the same (H, W) shape; got {prev.shape} and {nxt.shape}")
     h, w = prev.shape
     top, bottom, left, right = window.region(h, w, params)
-    if (top, bottom, left, right) == (0, h, 0, w) or not window.fits(h, w):  # (too small: cut_window's error)
+    whole = (top, bottom, left, right) == (0, h, 0, w) or not window.fits(h, w)  # (too small: cut_window's error)
+    if not whole:
+        prev, nxt = np.ascontiguousarray(prev[top:bottom, left:right]), np.ascontiguousarray(nxt[top:bottom, left:right])
+    if window.equalize:
+        prev, nxt = equalize_contrast(prev, window.equalize), equalize_contrast(nxt, window.equalize)
+    if whole:
         return cut_window(farneback(prev, nxt, params), window)
-    f = farneback(np.ascontiguousarray(prev[top:bottom, left:right]), np.ascontiguousarray(nxt[top:bottom, left:right]), params)
+    f = farneback(prev, nxt, params)
     # The frame's window, in the region's coordinates (the snapping may put it off-centre).
     row, col = window.corner(h, w)
     row, col = row - top, col - left

@@ -229,10 +229,11 @@ def prepare(
 
 
 def _window_text(window: dict) -> str:
+    equalised = f", contrast equalised (CLAHE clip {window['equalize']:g})" if window.get("equalize") else ""
     if window["mode"] == "resize":
-        return f"whole frame resized to {window['size']}×{window['size']}"
+        return f"whole frame resized to {window['size']}×{window['size']}{equalised}"
     # Caches before version 3 have no margin: their flow was computed on the whole frame.
-    context = f"flow on the crop + {window['margin']} px" if "margin" in window else "flow on the whole frame"
+    context = (f"flow on the crop + {window['margin']} px" if "margin" in window else "flow on the whole frame") + equalised
     # (an old manifest's window has no rows below: the square)
     cut = FlowWindow(window["mode"], window["crop"], window["size"], below=window.get("below", 0))
     crop = f"centre {cut.describe()} crop" if not cut.below else f"{cut.describe()} window"
