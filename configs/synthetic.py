@@ -16,24 +16,30 @@ Run::
 
 Expected on a 2-core CPU: the whole first run (rendering, flow, training, eval) in about ten
 minutes (8.4 measured on a quiet afternoon; 10.2 and 10.5 the same morning, when the drives
-before the two highway drives took 9.8; twice that on a slow day). On the validation
-drive the mean |error| of pitch is 0.13–0.15 of that of predicting the training mean, and of z
-0.41–0.44 of it over three seeds, 0.084–0.091 m a frame (``runs/synthetic/metrics.jsonl``).
-Over the four test drives t_rel is 16.8–19.0 % and r_rel 7.4–8.1 deg/100 m over three seeds
-(19.0 % / 7.4 with seed 0), most of it made in the sharpest turns. The worlds' asphalt is as
-untrackable for Farneback as real asphalt, with lane markings on it, their skies are as flat as real
-KITTI's (renderer 6's look), four manoeuvres in ten are ramps, sharp curves at speed, and two
-of the drives are highways (verges, guard rails, dark treelines). On the two real clips of
-``../shared/data/kitti-real`` the forward speed is then off by 8–13 % (highway on-ramp) and
-4.6–5.9 % (residential street), and the on-ramp's sharp turns by 0.13–0.25°, three seeds
-(benchmarks/RESULTS.md, "Real clips": "λ for the forward-speed head alone"). Each measured run (stage times, drift, machine, commit) is in
-benchmarks/RESULTS.md, "First run"; ``configs/synthetic_worlds.py`` trains on more.
+before the two highway drives took 9.8; twice that on a slow day). Both frames of a pair are
+contrast-equalised before the flow (``data.equalize``, docs/conventions.md §3), so Farneback
+follows faint asphalt and dark trees, real or rendered. On the validation drive the mean |error|
+of pitch is 0.04–0.06 of that of predicting the training mean, and of z 0.13–0.27 of it over
+three seeds, 0.028–0.056 m a frame (``runs/synthetic/metrics.jsonl``). Over the four test drives
+t_rel is 9.0–10.0 % and r_rel 5.9–7.0 deg/100 m over three seeds (9.55 % / 5.92 with seed 0),
+under 5 % on three of the four drives and 22–26 % on the suburb drive, most of it made in the
+sharpest turns. The worlds' asphalt is as faint as real asphalt, with lane markings on it, their
+skies are as flat as real KITTI's (renderer 6's look), four manoeuvres in ten are ramps, sharp
+curves at speed, and two of the drives are highways (verges, guard rails, dark treelines). On the
+two real clips of ``../shared/data/kitti-real`` the forward speed is then off by 4.9–7.2 %
+(highway on-ramp) and 7.1–11.3 % (residential street, read fast), the heading by 0.08–0.13° and
+0.019–0.022° (the classical baseline's: 0.017° and 0.010°), three seeds (benchmarks/RESULTS.md,
+"Real clips": "Contrast equalised before the flow"). Each measured run (stage times, drift,
+machine, commit) is in benchmarks/RESULTS.md, "First run"; ``configs/synthetic_worlds.py`` trains
+on more.
 
 ``--config synthetic:runlocal``: a seconds-long smoke variant (tiny data and network).
 
 ``--config synthetic:wide``: the same, but the flow window is the centre 352 crop instead of
-224 (still resized to 64, so the same network and step) and one λ for every head: it sees more
-of the scene beside the road. Over the same four test drives t_rel is 11.2–13.1 % and r_rel
+224 (still resized to 64, so the same network and step), with the settings its figures were
+measured with before the equalisation (one λ for every head, the frames as they are, the speed
+scale 1.3): it sees more of the scene beside the road. Those figures compare it with the default
+of that time: over the same four test drives t_rel is 11.2–13.1 % and r_rel
 5.1–6.5 over three seeds, against the default's 16.8–19.0 / 7.4–8.1, mostly from a more precise
 forward speed; its first run took 686 s against the default's 593 in the same session (both
 before the highway drives). On the real clips its forward speed is 8–13 % off on the on-ramp
@@ -81,16 +87,13 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
         # Half the pairs mirrored (docs/conventions.md §9): oncoming traffic drives only on the
         # left, the mirror shows it on both sides (measured: benchmarks/RESULTS.md, "Synthetic worlds").
         mirror=0.5,
-        # Every pair's flow and motion × one factor in [1/1.3, 1.3] (§9): the real residential clip
-        # (12 m/s, the top of these drives' speeds) was read 13–17 % slow with every seed, 7–14 %
-        # off with it; 1.5 overshoots (benchmarks/RESULTS.md, "Real clips": "Speed scale, flow
-        # dropout, open worlds").
-        speed_scale=1.3,
         # Both frames' contrast equalised before the flow (CLAHE, clip 4; docs/conventions.md §3):
         # Farneback then follows real asphalt and dark trees as it follows our renders. Over three
-        # seeds the own test drift falls from 17.75 % to 10.09 and the on-ramp's heading error from
-        # 0.144° to 0.086°; the residential clip is read 11 % fast (5 % off before)
-        # (benchmarks/RESULTS.md, "Real clips": "Contrast equalised before the flow").
+        # seeds the own test drift falls from 17.75 % to 10.09, the on-ramp's heading error from
+        # 0.144° to 0.086°; then without the speed scale (§9, 1.3 before, which was there to stop the
+        # residential clip being read slow on the old flow) the on-ramp's speed is read 5.9 % off
+        # instead of 10.0, the residential clip's 8.9 % instead of 11.2 (it is read fast), the own
+        # drift 9.51 % (benchmarks/RESULTS.md, "Real clips": "Contrast equalised before the flow").
         equalize=4.0,
     )
     c.data.synthetic.update(enabled=True, name="synthetic-v2", frames=400, size="1241x376", seed=0, worlds=WORLDS)
@@ -119,7 +122,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
         c.data.synthetic.name = "synthetic-v2-wide"
         c.data.crop = WIDE_CROP
         c.loss.head_weights = ()  # its figures above were measured with the paper's one λ
-        c.data.equalize = 0.0  # and on the frames as they are
+        c.data.update(equalize=0.0, speed_scale=1.3)  # and on the frames as they are, with the speed scale
     elif arg:
         raise ValueError(f"unknown variant {arg!r} (known: runlocal, wide)")
     return c

@@ -42,10 +42,6 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
         train_sequences=("00", "01", "02", "03", "04", "05"),
         val_sequences=("06",),
         test_sequences=("07", "08", "09", "10", "11", "12"),
-        # Without the default's speed scale: here it made the real residential clip read 13 % fast
-        # (5.0 → 12.6 % error) and the synthetic drift worse (benchmarks/RESULTS.md, "Real
-        # clips": "Speed scale, flow dropout, open worlds").
-        speed_scale=1.0,
     )
     c.data.synthetic.update(name="synthetic-worlds-v1", frames=800, worlds=TRAIN + HELD_OUT, drives="kitti")
     c.train.update(steps=3000, warmup_steps=100, checkpoint_every=500, eval_every=250, val_pairs=768, pca_fit_pairs=1024)
