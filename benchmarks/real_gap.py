@@ -10,6 +10,9 @@ frame) is compared with the true flow region by region:
 - **road**: the region in front of the car, rows cy+50 … cy+150 and columns cx ± 120. On real
   frames its true flow is the ground plane's, 1.65 m under the camera (KITTI's mounting), moved
   by the ground-truth motion; on renders it is the depth map's (cars in the region included).
+  With ``--tilt`` the real clips' plane is seen by a camera looking down by the angle the
+  ground truth's translation makes with the optical axis (median over pairs: 0.86° on 01, 1.22°
+  on 06), the car driving along the road; without it, by a camera looking along the plane.
 - **sky**: on real frames, pixels above the horizon (row < cy − 30) brighter than 170 of 255 with
   no edge nearby, whose true flow is the rotation's alone (points at infinity); on renders, the
   pixels with infinite depth.
@@ -28,6 +31,7 @@ Run::
 
     python benchmarks/real_gap.py --json benchmarks/results/real_gap.json
     python benchmarks/real_gap.py --equalize 4 --json benchmarks/results/real_gap_equalized.json
+    python benchmarks/real_gap.py --equalize 4 --tilt --worlds --json benchmarks/results/real_gap_tilted.json
 """
 
 from __future__ import annotations
@@ -65,12 +69,22 @@ def _pixels(h: int, w: int) -> tuple[np.ndarray, np.ndarray]:
     return np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
 
 
-def ground_depth(k: np.ndarray, h: int, w: int, height: float = CAMERA_HEIGHT) -> np.ndarray:
-    """(H, W) z-depth of the ground plane ``height`` below the camera (inf above the horizon)."""
+def ground_depth(k: np.ndarray, h: int, w: int, height: float = CAMERA_HEIGHT, tilt: float = 0.0) -> np.ndarray:
+    """(H, W) z-depth of the ground plane ``height`` below a camera looking down by ``tilt``
+    (rad; inf above the horizon). A ray's point at depth Z lies Z·(dy·cos tilt + sin tilt) below
+    the camera, dy = (v − cy) / fy."""
     _, v = _pixels(h, w)
-    dy = (v - k[1, 2]) / k[1, 1]
+    down = (v - k[1, 2]) / k[1, 1] * np.cos(tilt) + np.sin(tilt)
     with np.errstate(divide="ignore"):
-        return np.where(dy > 1e-6, height / np.maximum(dy, 1e-12), np.inf)
+        return np.where(down > 1e-6, height / np.maximum(down, 1e-12), np.inf)
+
+
+def travel_tilt(poses: np.ndarray) -> float:
+    """How far (rad) the camera looks below its direction of travel: the median over moving pairs
+    of the angle the relative translation points above the optical axis (y is down)."""
+    t = geometry.relative_motions(poses)[:, :3, 3]
+    moving = np.linalg.norm(t, axis=1) > 0.1
+    return float(np.median(np.arctan2(-t[moving, 1], t[moving, 2]))) if moving.any() else 0.0
 
 
 def texture(img: np.ndarray) -> dict[str, np.ndarray]:
@@ -94,11 +108,12 @@ def region_masks(k: np.ndarray, img: np.ndarray, depth: np.ndarray | None, grad:
 
 
 def pair_rows(k: np.ndarray, prev: np.ndarray, nxt: np.ndarray, motion: np.ndarray, depth: np.ndarray | None,
-              equalize: float = 0.0) -> dict[str, dict[str, float]]:
+              equalize: float = 0.0, tilt: float = 0.0) -> dict[str, dict[str, float]]:
     """Per region: the figures of one pair (module docstring); ``equalize``: the frames' CLAHE
-    clip limit before Farneback (0: none; the texture figures are the frame's own)."""
+    clip limit before Farneback (0: none; the texture figures are the frame's own); ``tilt``: the
+    real camera's look below the road (rad; :func:`ground_depth`)."""
     h, w = prev.shape
-    truth = geometry.rigid_flow(ground_depth(k, h, w) if depth is None else depth, motion, k)[0]
+    truth = geometry.rigid_flow(ground_depth(k, h, w, tilt=tilt) if depth is None else depth, motion, k)[0]
     seen = (equalize_contrast(prev, equalize), equalize_contrast(nxt, equalize)) if equalize else (prev, nxt)
     est = farneback(*seen).astype(np.float64)
     feats = texture(prev)
@@ -122,18 +137,21 @@ def pair_rows(k: np.ndarray, prev: np.ndarray, nxt: np.ndarray, motion: np.ndarr
     return out
 
 
-def clip_rows(label: str, seq: kitti.KittiSequence, *, depth_dir: pathlib.Path | None, step: int, equalize: float = 0.0) -> list[dict[str, Any]]:
-    """Medians over the pairs of one clip (every ``step``-th pair), one row per region."""
+def clip_rows(label: str, seq: kitti.KittiSequence, *, depth_dir: pathlib.Path | None, step: int, equalize: float = 0.0,
+              tilt: bool = False) -> list[dict[str, Any]]:
+    """Medians over the pairs of one clip (every ``step``-th pair), one row per region; ``tilt``: a
+    real clip's plane under its camera's :func:`travel_tilt`."""
     frames = [kitti.read_image(p) for p in seq.images]
     motions = geometry.relative_motions(seq.poses)
+    angle = travel_tilt(seq.poses) if tilt and depth_dir is None else 0.0
     per: dict[str, list[dict[str, float]]] = {}
     for i in range(0, len(frames) - 1, step):
         depth = None if depth_dir is None else np.load(depth_dir / f"{i:06d}.npy")
-        for region, fig in pair_rows(seq.intrinsics, frames[i], frames[i + 1], motions[i], depth, equalize).items():
+        for region, fig in pair_rows(seq.intrinsics, frames[i], frames[i + 1], motions[i], depth, equalize, angle).items():
             per.setdefault(region, []).append(fig)
     rows = []
     for region, figs in per.items():
-        row: dict[str, Any] = {"clip": label, "region": region, "pairs": len(figs)}
+        row: dict[str, Any] = {"clip": label, "region": region, "pairs": len(figs), "tilt_deg": float(np.degrees(angle))}
         for key in figs[0]:
             row[key] = float(np.nanmedian([f[key] for f in figs]))
         rows.append(row)
@@ -146,7 +164,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     with tempfile.TemporaryDirectory(prefix="vocal-real-gap-") as tmp:
         for name in args.sequences:
             real = kitti.open_sequence(args.kitti, name)
-            rows += clip_rows(f"{name} real", real, depth_dir=None, step=args.step, equalize=args.equalize)
+            rows += clip_rows(f"{name} real", real, depth_dir=None, step=args.step, equalize=args.equalize, tilt=args.tilt)
             print(f"{name} real done", flush=True)
             h, w = kitti.read_image(real.images[0]).shape
             for world in args.worlds:
@@ -155,12 +173,13 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                 rendered = kitti.open_sequence(root, name)
                 rows += clip_rows(f"{name} render {world}", rendered, depth_dir=root / "sequences" / name / "depth", step=args.step, equalize=args.equalize)
                 print(f"{name} render {world} done", flush=True)
-    config = {"kitti": str(args.kitti), "sequences": args.sequences, "worlds": args.worlds, "step": args.step, "seed": args.seed, "equalize": args.equalize}
+    config = {"kitti": str(args.kitti), "sequences": args.sequences, "worlds": args.worlds, "step": args.step, "seed": args.seed, "equalize": args.equalize,
+              "tilt": args.tilt}
     return {"config": config, "rows": rows}
 
 
 COLUMNS = [
-    ("clip", "clip", "s"), ("region", "region", "s"), ("pairs", "pairs", "d"), ("epe_px", "EPE px", ".2f"), ("ratio", "|F|/|true|", ".2f"),
+    ("clip", "clip", "s"), ("region", "region", "s"), ("pairs", "pairs", "d"), ("tilt_deg", "tilt deg", ".2f"), ("epe_px", "EPE px", ".2f"), ("ratio", "|F|/|true|", ".2f"),
     ("true_px", "true px", ".1f"), ("grad", "gradient", ".1f"), ("texture", "texture", ".1f"), ("brightness", "brightness", ".0f"),
     ("saturated_pct", "saturated %", ".1f"),
 ]
@@ -175,10 +194,11 @@ def options() -> argparse.ArgumentParser:
     p = harness.parser(__doc__)
     p.add_argument("--kitti", type=pathlib.Path, default=KITTI_REAL, help="KITTI-layout root of the real clips")
     p.add_argument("--sequences", nargs="+", default=["01", "06"])
-    p.add_argument("--worlds", nargs="+", default=["street", "suburb"], help="families to render each clip's motion in")
+    p.add_argument("--worlds", nargs="*", default=["street", "suburb"], help="families to render each clip's motion in (none: the real clips alone)")
     p.add_argument("--step", type=int, default=1, help="every STEP-th pair")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--equalize", type=float, default=0.0, help="CLAHE clip limit of both frames before Farneback (0: none; docs/conventions.md §3)")
+    p.add_argument("--tilt", action="store_true", help="the real road's true flow under a camera looking below the direction of travel, as the ground truth says")
     return p
 
 
