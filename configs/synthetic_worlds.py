@@ -15,13 +15,13 @@ Run::
     # the variety study: 1, 2, 3 or 6 distinct training worlds at the pairs of one drive
     vocal-jax sweep --config synthetic_worlds --variety 1 2 3 6 --out runs/variety_sweep
 
-Expected on a 2-core CPU, in about 30 minutes from an empty cache (train 26, eval 4): t_rel
-16–18 % and r_rel 7–8.5 deg/100 m over the six test drives in the two runs measured (the
-classical baseline with the true scale: 8 % / 5), in-family and out-of-family alike; on the real
-residential clip of ``../shared/data/kitti-real`` a forward-speed error of 3–5 %, on the real
-on-ramp about 50 % (its ``kitti`` drives take no ramps). Renderer 6's untrackable asphalt costs
-drift here: at renderer 3 the same config reached 5.0 %. Each measured run, with its times, machine and commit, is in benchmarks/RESULTS.md
-("Synthetic worlds", "Real clips").
+Expected on a 2-core CPU, in about 28 minutes from an empty cache (train 25, eval 3): t_rel
+7.1 % and r_rel 3.6 deg/100 m over the six test drives in the run measured, in-family 7.7 % and
+out-of-family 6.4 % (the classical baseline with the true scale: 8.1 % / 4.8); on the real
+residential clip of ``../shared/data/kitti-real`` a forward-speed error of about 4 % (path ratio
+1.03), on the real on-ramp about 25 %, read slow (its ``kitti`` drives take no ramps, so the
+on-ramp's sharp turns are beyond anything it trained on). Each measured run, with its times,
+machine and commit, is in benchmarks/RESULTS.md ("Synthetic worlds", "Real clips").
 
 ``--config synthetic_worlds:runlocal``: a seconds-long smoke variant.
 """
