@@ -15,13 +15,14 @@ Run::
     vocal-jax eval runs/synthetic
 
 Expected on a 2-core CPU: the whole first run (rendering, flow, training, eval) in about ten
-minutes (8.4 measured on a quiet afternoon; 10.2 and 10.5 the same morning, when the drives
-before the two highway drives took 9.8; twice that on a slow day). Both frames of a pair are
+minutes (10.0 measured at e291d03 on a quiet night; 8.4–10.5 on other days and CPUs of the
+same name; twice that on a slow day). Both frames of a pair are
 contrast-equalised before the flow (``data.equalize``, docs/conventions.md §3), so Farneback
 follows faint asphalt and dark trees, real or rendered. On the validation drive the mean |error|
 of pitch is 0.04–0.06 of that of predicting the training mean, and of z 0.13–0.27 of it over
 three seeds, 0.028–0.056 m a frame (``runs/synthetic/metrics.jsonl``). Over the four test drives
-t_rel is 9.0–10.0 % and r_rel 5.9–7.0 deg/100 m over three seeds (9.55 % / 5.92 with seed 0),
+t_rel is 9.0–10.0 % and r_rel 5.9–7.0 deg/100 m over three seeds (9.55 % / 5.92 with seed 0;
+11.33 % / 6.82 with seed 0 on another CPU of the same name, whose rounding draws other weights),
 under 5 % on three of the four drives and 22–26 % on the suburb drive, most of it made in the
 sharpest turns. The worlds' asphalt is as faint as real asphalt, with lane markings on it, their
 skies are as flat as real KITTI's (renderer 6's look), four manoeuvres in ten are ramps, sharp
