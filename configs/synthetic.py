@@ -23,8 +23,9 @@ of pitch is 0.04–0.06 of that of predicting the training mean, and of z 0.13�
 three seeds, 0.028–0.056 m a frame (``runs/synthetic/metrics.jsonl``). Over the four test drives
 t_rel is 9.0–10.0 % and r_rel 5.9–7.0 deg/100 m over three seeds (9.55 % / 5.92 with seed 0;
 11.33 % / 6.82 with seed 0 on another CPU of the same name, whose rounding draws other weights),
-under 5 % on three of the four drives and 22–26 % on the suburb drive, most of it made in the
-sharpest turns. The worlds' asphalt is as faint as real asphalt, with lane markings on it, their
+under 5 % on three of the four drives and 22–27 % on the suburb drive, most of it made in two
+sharp turns where Farneback's flow itself points the wrong way (a facade's repeating windows;
+benchmarks/RESULTS.md, "First run": "With the contrast equalisation"). The worlds' asphalt is as faint as real asphalt, with lane markings on it, their
 skies are as flat as real KITTI's (renderer 6's look), four manoeuvres in ten are ramps, sharp
 curves at speed, and two of the drives are highways (verges, guard rails, dark treelines). On the
 two real clips of ``../shared/data/kitti-real`` the forward speed is then off by 4.9–7.2 %
