@@ -38,16 +38,15 @@ on more.
 ``--config synthetic:runlocal``: a seconds-long smoke variant (tiny data and network).
 
 ``--config synthetic:wide``: the same, but the flow window is the centre 352 crop instead of
-224 (still resized to 64, so the same network and step), with the settings its figures were
-measured with before the equalisation (one λ for every head, the frames as they are, the speed
-scale 1.3): it sees more of the scene beside the road. Those figures compare it with the default
-of that time: over the same four test drives t_rel is 11.2–13.1 % and r_rel
-5.1–6.5 over three seeds, against the default's 16.8–19.0 / 7.4–8.1, mostly from a more precise
-forward speed; its first run took 686 s against the default's 593 in the same session (both
-before the highway drives). On the real clips its forward speed is 8–13 % off on the on-ramp
-(the default: 8–13 %) and 14–17 % on the residential street (4.6–5.9 %), which is why it is not
-the default (benchmarks/RESULTS.md,
-"First run": "Where the drift is made, and a wider window"; "Real clips": "A highway family").
+224 (still resized to 64, so the same network and step): it sees more of the scene beside the
+road, and the suburb drive, whose fast turns show the 224 window a repeating facade or a flat
+sky, drifts about half as much. Three seeds
+each on one machine (2-core AMD EPYC, e291d03 plus this variant): over the four test drives
+t_rel 4.9–8.2 % (mean 6.21) and r_rel 4.1–4.6, against the default's 8.6–11.3 % (9.80) and
+6.0–6.8; on the real on-ramp the forward speed is 3.9–5.3 % off (the default: 5.4–6.6 %), path
+ratio 0.98–1.05; on the real residential street 8.2–12.8 % (6.4–13.4 %), read fast, which is why
+it is not the default (benchmarks/RESULTS.md, "Real clips": "The wide window, equalised"). Its
+three-seed sweep from an empty cache took 1,102 s.
 Its drives are its own (``synthetic-v2-wide``), since the training drives are rendered as the
 window::
 
@@ -123,8 +122,6 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     elif arg == "wide":
         c.data.synthetic.name = "synthetic-v2-wide"
         c.data.crop = WIDE_CROP
-        c.loss.head_weights = ()  # its figures above were measured with the paper's one λ
-        c.data.update(equalize=0.0, speed_scale=1.3)  # and on the frames as they are, with the speed scale
     elif arg:
         raise ValueError(f"unknown variant {arg!r} (known: runlocal, wide)")
     return c

@@ -101,15 +101,13 @@ def test_built_in_configs_and_their_runlocal_variants():
         assert small.train.steps < full.train.steps and small.model.input_size < full.model.input_size
         with pytest.raises(AttributeError):
             small.new_key = 1  # locked: a typo cannot add a key
-    # The wide variant differs from the default in its flow window, its drives' name, its one λ,
-    # its frames as they are (no equalisation) and its speed scale only: those it was measured with.
+    # The wide variant differs from the default in its flow window and its drives' name only (the
+    # training drives are rendered as the window): the rest is what its figures were measured with.
     wide = config_lib.load_config("synthetic:wide")
     config_lib.validate(wide)
     assert (wide.data.crop, wide.model.input_size, wide.data.synthetic.name) == (352, 64, "synthetic-v2-wide")
-    assert config_lib.loss_weights(wide) == 2.0 and config_lib.loss_weights(synthetic) == (2.0, 2.0, 0.5, 2.0, 2.0, 2.0)
-    assert (wide.data.equalize, synthetic.data.equalize, wide.data.speed_scale, synthetic.data.speed_scale) == (0.0, 4.0, 1.3, 1.0)
+    assert config_lib.flow_window(wide).equalize == config_lib.flow_window(synthetic).equalize == 4.0
     wide.data.crop, wide.data.synthetic.name = synthetic.data.crop, synthetic.data.synthetic.name
-    wide.loss.head_weights, wide.data.equalize, wide.data.speed_scale = synthetic.loss.head_weights, synthetic.data.equalize, synthetic.data.speed_scale
     assert wide.to_dict() == synthetic.to_dict()
     with pytest.raises(config_lib.ConfigError, match=r"unknown variant 'fast' \(known: runlocal, wide\)"):
         config_lib.load_config("synthetic:fast")
