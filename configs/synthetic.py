@@ -40,14 +40,13 @@ on more.
 ``--config synthetic:wide``: the same, but the flow window is the centre 352 crop instead of
 224 (still resized to 64, so the same network and step): it sees more of the scene beside the
 road, and the suburb drive, whose fast turns show the 224 window a repeating facade or a flat
-sky, drifts about half as much. Three seeds
-each on one machine (2-core AMD EPYC, e291d03 plus this variant): over the four test drives
+sky, drifts about half as much. Three seeds each on one machine (2-core AMD EPYC, e291d03 plus
+this variant): over the four test drives
 t_rel 4.9–8.2 % (mean 6.21) and r_rel 4.1–4.6, against the default's 8.6–11.3 % (9.80) and
 6.0–6.8; on the real on-ramp the forward speed is 3.9–5.3 % off (the default: 5.4–6.6 %), path
 ratio 0.98–1.05; on the real residential street 8.2–12.8 % (6.4–13.4 %), read fast, which is why
 it is not the default (benchmarks/RESULTS.md, "Real clips": "The wide window, equalised"). Its
-three-seed sweep from an empty cache took 1,102 s.
-Its drives are its own (``synthetic-v2-wide``), since the training drives are rendered as the
+three-seed sweep from an empty cache took 1,102 s. Its drives are its own (``synthetic-v2-wide``), since the training drives are rendered as the
 window::
 
     vocal-jax train --config synthetic:wide --out runs/wide && vocal-jax eval runs/wide
