@@ -15,38 +15,38 @@ Run::
     vocal-jax eval runs/synthetic
 
 Expected on a 2-core CPU: the whole first run (rendering, flow, training, eval) in about ten
-minutes (10.0 measured at e291d03 on a quiet night; 8.4–10.5 on other days and CPUs of the
-same name; twice that on a slow day). Both frames of a pair are
-contrast-equalised before the flow (``data.equalize``, docs/conventions.md §3), so Farneback
-follows faint asphalt and dark trees, real or rendered. On the validation drive the mean |error|
-of pitch is 0.04–0.06 of that of predicting the training mean, and of z 0.13–0.27 of it over
-three seeds, 0.028–0.056 m a frame (``runs/synthetic/metrics.jsonl``). Over the four test drives
-t_rel is 9.0–10.0 % and r_rel 5.9–7.0 deg/100 m over three seeds (9.55 % / 5.92 with seed 0;
-11.33 % / 6.82 with seed 0 on another CPU of the same name, whose rounding draws other weights),
-under 5 % on three of the four drives and 22–27 % on the suburb drive, most of it made in two
-sharp turns where Farneback's flow itself points the wrong way (a facade's repeating windows;
-benchmarks/RESULTS.md, "First run": "With the contrast equalisation"). The worlds' asphalt is as faint as real asphalt, with lane markings on it, their
-skies are as flat as real KITTI's (renderer 6's look), four manoeuvres in ten are ramps, sharp
-curves at speed, and two of the drives are highways (verges, guard rails, dark treelines). On the
-two real clips of ``../shared/data/kitti-real`` the forward speed is then off by 4.9–7.2 %
-(highway on-ramp) and 7.1–11.3 % (residential street, read fast), the heading by 0.08–0.13° and
-0.019–0.022° (the classical baseline's: 0.017° and 0.010°), three seeds (benchmarks/RESULTS.md,
-"Real clips": "Contrast equalised before the flow"). Each measured run (stage times, drift,
-machine, commit) is in benchmarks/RESULTS.md, "First run"; ``configs/synthetic_worlds.py`` trains
-on more.
+minutes (10.0 measured at e291d03 on a quiet night; 8.4–10.5 on other days and CPUs of the same
+name; twice that on a slow day). Both frames of a pair are contrast-equalised before the flow
+(``data.equalize``, docs/conventions.md §3), so Farneback follows faint asphalt and dark trees,
+real or rendered. On the validation drive the mean |error| of pitch is 0.04–0.06 of that of
+predicting the training mean, and of z 0.13–0.27 of it over three seeds, 0.028–0.056 m a frame
+(``runs/synthetic/metrics.jsonl``). Over the four test drives t_rel is 9.0–10.0 % and r_rel
+5.9–7.0 deg/100 m over three seeds (9.55 % / 5.92 with seed 0; 11.33 % / 6.82 with seed 0 on
+another CPU of the same name, whose rounding draws other weights), under 5 % on three of the
+four drives and 22–27 % on the suburb drive, most of it made in two sharp turns where
+Farneback's flow itself points the wrong way (a facade's repeating windows;
+benchmarks/RESULTS.md, "First run": "With the contrast equalisation"). The worlds' asphalt is as
+faint as real asphalt, with lane markings on it, their skies are as flat as real KITTI's
+(renderer 6's look), four manoeuvres in ten are ramps, sharp curves at speed, and two of the
+drives are highways (verges, guard rails, dark treelines). On the two real clips of
+``../shared/data/kitti-real`` the forward speed is then off by 4.9–7.2 % (highway on-ramp) and
+7.1–11.3 % (residential street, read fast), the heading by 0.08–0.13° and 0.019–0.022° (the
+classical baseline's: 0.017° and 0.010°), three seeds (benchmarks/RESULTS.md, "Real clips":
+"Contrast equalised before the flow"). Each measured run (stage times, drift, machine, commit)
+is in benchmarks/RESULTS.md, "First run"; ``configs/synthetic_worlds.py`` trains on more.
 
 ``--config synthetic:runlocal``: a seconds-long smoke variant (tiny data and network).
 
-``--config synthetic:wide``: the same, but the flow window is the centre 352 crop instead of
-224 (still resized to 64, so the same network and step): it sees more of the scene beside the
-road, and the suburb drive, whose fast turns show the 224 window a repeating facade or a flat
-sky, drifts about half as much. Three seeds each on one machine (2-core AMD EPYC, e291d03 plus
-this variant): over the four test drives
-t_rel 4.9–8.2 % (mean 6.21) and r_rel 4.1–4.6, against the default's 8.6–11.3 % (9.80) and
-6.0–6.8; on the real on-ramp the forward speed is 3.9–5.3 % off (the default: 5.4–6.6 %), path
-ratio 0.98–1.05; on the real residential street 8.2–12.8 % (6.4–13.4 %), read fast, which is why
-it is not the default (benchmarks/RESULTS.md, "Real clips": "The wide window, equalised"). Its
-three-seed sweep from an empty cache took 1,102 s. Its drives are its own (``synthetic-v2-wide``), since the training drives are rendered as the
+``--config synthetic:wide``: the same, but the flow window is the centre 352 crop instead of 224
+(still resized to 64, so the same network and step): it sees more of the scene beside the road,
+and the suburb drive, whose fast turns show the 224 window a repeating facade or a flat sky,
+drifts about half as much. Three seeds each on one machine (2-core AMD EPYC, e291d03 plus this
+variant): over the four test drives t_rel 4.9–8.2 % (mean 6.21) and r_rel 4.1–4.6, against the
+default's 8.6–11.3 % (9.80) and 6.0–6.8; on the real on-ramp the forward speed is 3.9–5.3 % off
+(the default: 5.4–6.6 %), path ratio 0.98–1.05; on the real residential street 8.2–12.8 %
+(6.4–13.4 %), read fast, which is why it is not the default (benchmarks/RESULTS.md, "Real
+clips": "The wide window, equalised"). Its three-seed sweep from an empty cache took 1,102 s.
+Its drives are its own (``synthetic-v2-wide``), since the training drives are rendered as the
 window::
 
     vocal-jax train --config synthetic:wide --out runs/wide && vocal-jax eval runs/wide

@@ -10,6 +10,7 @@ scales the vectors with the image. The window modes compute the flow on the wind
 noise in the units the network sees, drawn on device. Frames of another camera than the one a
 model is trained for are resampled to it first (:class:`Camera`, :func:`needs_resampling`, :func:`to_camera`).
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -255,9 +256,8 @@ def to_camera(frame: np.ndarray, source: Camera, target: Camera) -> np.ndarray:
 
 
 def equalize_contrast(frame: np.ndarray, clip: float, tile: int = EQUALIZE_TILE) -> np.ndarray:
-    """A grey frame with its contrast equalised locally (CLAHE), as Farneback then sees it: the
-    faint texture of real asphalt and dark foliage, where Farneback finds little flow, is lifted
-    (docs/conventions.md §3).
+    """A grey frame with its contrast equalised locally (CLAHE), as Farneback then sees it: faint
+    texture (real asphalt, dark foliage), where Farneback finds little flow, is lifted (§3).
 
     Args:
       frame: (H, W) uint8 grey frame.
@@ -415,9 +415,9 @@ def pair_flow(prev: np.ndarray, nxt: np.ndarray, window: FlowWindow = FlowWindow
         prev, nxt = np.ascontiguousarray(prev[top:bottom, left:right]), np.ascontiguousarray(nxt[top:bottom, left:right])
     if window.equalize:
         prev, nxt = equalize_contrast(prev, window.equalize), equalize_contrast(nxt, window.equalize)
-    if whole:
-        return cut_window(farneback(prev, nxt, params), window)
     f = farneback(prev, nxt, params)
+    if whole:
+        return cut_window(f, window)
     # The frame's window, in the region's coordinates (the snapping may put it off-centre).
     row, col = window.corner(h, w)
     row, col = row - top, col - left
