@@ -121,6 +121,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     elif arg == "wide":
         c.data.synthetic.name = "synthetic-v2-wide"
         c.data.crop = WIDE_CROP
+        c.data.flow_scale = 2
     elif arg:
         raise ValueError(f"unknown variant {arg!r} (known: runlocal, wide)")
     return c

@@ -72,7 +72,7 @@ def test_another_margin_or_an_older_cache_is_recomputed(toy_root, tmp_path, caps
     assert json.loads((out / "00" / "manifest.json").read_text())["window"]["margin"] == 4
     assert cache.prepare(toy_root, out, ["00"], window=SMALL, progress=False) == {"00": "computed"}
     assert "flow on the crop + 4 px); computing" in capsys.readouterr().err
-    assert json.loads((out / "00" / "manifest.json").read_text())["window"] == {"mode": "crop_resize", "crop": 96, "size": 32, "margin": FLOW_MARGIN, "below": 0, "equalize": 0.0}
+    assert json.loads((out / "00" / "manifest.json").read_text())["window"] == {"mode": "crop_resize", "crop": 96, "size": 32, "margin": FLOW_MARGIN, "below": 0, "equalize": 0.0, "scale": 1}
     assert cache.prepare(toy_root, out, ["00"], window=SMALL, progress=False) == {"00": "cached"}
     # A version-2 manifest (full-frame flow, no margin) is not read as this one.
     path = out / "00" / "manifest.json"
@@ -192,6 +192,10 @@ def test_a_cache_of_another_window_is_named_before_it_is_recomputed(toy_root, tm
     assert cache.prepare(toy_root, out, ["00"], window=equalised, progress=False) == {"00": "computed"}
     assert f"computing the centre 96×96 crop resized to 32×32, flow on the crop + {m} px, contrast equalised (CLAHE clip 4)" in capsys.readouterr().err
     assert not np.array_equal(cache.load_sequence(out, "00")[0], plain)
+    # So is Farneback at another resolution.
+    half = FlowWindow("crop_resize", crop=96, size=32, equalize=4.0, scale=2)
+    assert cache.prepare(toy_root, out, ["00"], window=half, progress=False) == {"00": "computed"}
+    assert "contrast equalised (CLAHE clip 4), Farneback at 1/2 resolution this run needs" in capsys.readouterr().err
 
 
 def test_a_frame_skip_is_the_same_drive_k_times_as_fast(toy_root, tmp_path):

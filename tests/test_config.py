@@ -101,13 +101,15 @@ def test_built_in_configs_and_their_runlocal_variants():
         assert small.train.steps < full.train.steps and small.model.input_size < full.model.input_size
         with pytest.raises(AttributeError):
             small.new_key = 1  # locked: a typo cannot add a key
-    # The wide variant differs from the default in its flow window and its drives' name only (the
-    # training drives are rendered as the window): the rest is what its figures were measured with.
+    # The wide variant differs from the default in its flow window (and Farneback's resolution on
+    # it) and its drives' name only (the training drives are rendered as the window): the rest is
+    # what its figures were measured with.
     wide = config_lib.load_config("synthetic:wide")
     config_lib.validate(wide)
     assert (wide.data.crop, wide.model.input_size, wide.data.synthetic.name) == (352, 64, "synthetic-v2-wide")
     assert config_lib.flow_window(wide).equalize == config_lib.flow_window(synthetic).equalize == 4.0
-    wide.data.crop, wide.data.synthetic.name = synthetic.data.crop, synthetic.data.synthetic.name
+    assert (config_lib.flow_window(wide).scale, config_lib.flow_window(synthetic).scale) == (2, 1)
+    wide.data.crop, wide.data.synthetic.name, wide.data.flow_scale = synthetic.data.crop, synthetic.data.synthetic.name, synthetic.data.flow_scale
     assert wide.to_dict() == synthetic.to_dict()
     with pytest.raises(config_lib.ConfigError, match=r"unknown variant 'fast' \(known: runlocal, wide\)"):
         config_lib.load_config("synthetic:fast")
@@ -167,6 +169,7 @@ def test_to_json_is_stable_and_round_trips():
         ("loss.temperature=-1.0", "loss.temperature must be > 0"),
         ("loss.weight=-2", "loss.weight must be ≥ 0"),
         ("data.equalize=-1", "data.equalize must be ≥ 0"),
+        ("data.flow_scale=0", "data.flow_scale must be ≥ 1"),
         ("loss.head_weights=(2, 2, 0.5, 2, 2)", "loss.head_weights must be empty or six numbers ≥ 0"),
         ("loss.head_weights=(2, 2, -0.5, 2, 2, 2)", "loss.head_weights must be empty or six numbers ≥ 0"),
         ("data.val_sequences=1.5", "write --set data.val_sequences=00,02 or --set 'data.val_sequences=[\"00\", \"02\"]'"),

@@ -211,8 +211,10 @@ def test_a_windowed_sequence_is_the_full_sequences_window_with_its_calibration_a
         depth = np.load(tmp_path / "full" / "sequences" / "00" / "depth" / f"{i:06d}.npy")
         np.testing.assert_array_equal(np.load(tmp_path / "win" / "sequences" / "00" / "depth" / f"{i:06d}.npy"), depth[top : top + h, left : left + w])
     # The flow window the cache stores (pair_flow on the region) is the same from both, with the
-    # frames' contrast equalised first too (its tiles are the region's).
-    for fw in (flow_window, dataclasses.replace(flow_window, equalize=4.0)):
+    # frames' contrast equalised first too (its tiles are the region's), and with Farneback at half
+    # resolution (its blocks are the region's).
+    half = dataclasses.replace(flow_window, mode="crop_resize", size=32, equalize=4.0, scale=2)
+    for fw in (flow_window, dataclasses.replace(flow_window, equalize=4.0), half):
         for i in range(len(a) - 1):
             np.testing.assert_array_equal(pair_flow(b[i], b[i + 1], fw), pair_flow(a[i], a[i + 1], fw))
 

@@ -264,3 +264,37 @@ def test_equalised_frames_give_the_flow_of_faint_texture():
     np.testing.assert_array_equal(got, by_hand[row - top : row - top + 96, col - left : col - left + 96])
     with pytest.raises(ValueError, match="clip limit"):
         flow.FlowWindow(equalize=-1.0)
+
+
+def test_farneback_at_half_resolution_reads_the_shift_in_source_pixels():
+    """docs/conventions.md §3 (``FlowWindow.scale``): the frames shrunk by block means, Farneback on
+    them, the field scaled and resized back: the same shift in pixels of the frames, at about a
+    quarter of the work; odd frame sizes are padded to whole blocks and cut back."""
+    rng = np.random.default_rng(0)
+    texture = cv2.GaussianBlur(rng.normal(size=(220, 360)), (0, 0), 2.5)
+    frame = np.clip(128 + 40 * texture / texture.std(), 0, 255).round().astype(np.uint8)
+    a, b = frame[10:211, 20:341], frame[8:209, 14:335]  # 201 × 321: 6 px right, 2 px down
+    np.testing.assert_array_equal(flow.farneback_scaled(a, b, 1), flow.farneback(a, b))
+    got = flow.farneback_scaled(a, b, 2)
+    assert got.shape == (201, 321, 2) and got.dtype == np.float32
+    inner = got[30:-30, 30:-30]
+    assert abs(np.median(inner[..., 0]) - 6.0) < 0.15 and abs(np.median(inner[..., 1]) - 2.0) < 0.15
+    # Through the window: the region is shrunk, not the window alone.
+    window = flow.FlowWindow("crop_resize", 96, 32, scale=2)
+    top, bottom, left, right = window.region(*a.shape)
+    region = flow.farneback_scaled(np.ascontiguousarray(a[top:bottom, left:right]), np.ascontiguousarray(b[top:bottom, left:right]), 2)
+    row, col = window.corner(*a.shape)
+    expected = flow.resize_flow(np.ascontiguousarray(region[row - top : row - top + 96, col - left : col - left + 96]), 32, 32)
+    np.testing.assert_array_equal(flow.pair_flow(a, b, window), expected)
+    np.testing.assert_allclose(np.median(flow.pair_flow(a, b, window), axis=(0, 1)), [2.0, 2.0 / 3.0], atol=0.06)  # 96 → 32
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    (dict(mode="crop", crop=96, size=96, scale=2), "the crop mode feeds the network full-resolution flow"),
+    (dict(scale=0), "whole number ≥ 1"),
+    (dict(scale=1.5), "whole number ≥ 1"),
+    (dict(scale=True), "whole number ≥ 1"),
+])
+def test_a_flow_scale_that_is_not_a_whole_shrink_of_a_resized_window_is_refused(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        flow.FlowWindow(**{"mode": "crop_resize", "crop": 96, "size": 32, **kwargs})

@@ -64,6 +64,7 @@ def base_config() -> ml_collections.ConfigDict:
             flow_margin=FLOW_MARGIN,  # px of context around the window that Farneback sees (docs/conventions.md §3)
             crop_below=0,  # source rows the window reaches below the centre square (docs/conventions.md §3)
             equalize=0.0,  # CLAHE clip limit of the frames before Farneback (docs/conventions.md §3); 0: none, the paper's
+            flow_scale=1,  # Farneback at 1/flow_scale of the frames' resolution (crop_resize, resize; §3); 1: full, the paper's
             prepare_workers=max(1, min(8, os.cpu_count() or 1)),
             loader_workers=4,  # grain worker processes (0: in the training process)
             mirror=0.0,  # probability of a left–right mirrored training pair (docs/conventions.md §9)
@@ -290,7 +291,7 @@ def validate(config: ml_collections.ConfigDict) -> None:
         ("loss.temperature", 0.0, True), ("loss.weight", 0.0, False), ("loss.augment_sigma", 0.0, False),
         ("train.weight_decay", 0.0, False), ("train.grad_clip", 0.0, False), ("train.warmup_steps", 0, False),
         ("train.keep_checkpoints", 1, False), ("train.val_pairs", 1, False), ("train.pca_fit_pairs", 2, False),
-        ("data.crop", 1, False), ("data.flow_margin", 0, False), ("data.equalize", 0.0, False), ("data.crop_below", 0, False), ("data.prepare_workers", 1, False), ("data.loader_workers", 0, False),
+        ("data.crop", 1, False), ("data.flow_margin", 0, False), ("data.equalize", 0.0, False), ("data.crop_below", 0, False), ("data.flow_scale", 1, False), ("data.prepare_workers", 1, False), ("data.loader_workers", 0, False),
     ):
         section, leaf = key.split(".")
         v = c[section][leaf]
@@ -303,7 +304,7 @@ def validate(config: ml_collections.ConfigDict) -> None:
     try:
         flow_window(c)
     except ValueError as e:
-        raise ConfigError(f"data.flow_mode / data.crop / data.crop_below / data.equalize / model.input_size: {e}") from None
+        raise ConfigError(f"data.flow_mode / data.crop / data.crop_below / data.equalize / data.flow_scale / model.input_size: {e}") from None
     if not 0.0 <= c.model.bn_momentum < 1.0:
         raise ConfigError(f"model.bn_momentum must be in [0, 1); got {c.model.bn_momentum}")
     if not c.model.stage_sizes or any(isinstance(v, bool) or not isinstance(v, int) or v <= 0 for v in c.model.stage_sizes):
@@ -340,10 +341,10 @@ def check_devices(config: ml_collections.ConfigDict, *, device_count: int) -> No
 
 def flow_window(config: ml_collections.ConfigDict) -> FlowWindow:
     """The flow window a config trains on (``data.flow_mode``, ``data.crop``, ``model.input_size``,
-    ``data.flow_margin``, ``data.crop_below``, ``data.equalize``); the run's ``config.json`` records
-    it, so prediction computes and cuts the same flow."""
+    ``data.flow_margin``, ``data.crop_below``, ``data.equalize``, ``data.flow_scale``); the run's
+    ``config.json`` records it, so prediction computes and cuts the same flow."""
     d = config.data
-    return FlowWindow(d.flow_mode, d.crop, config.model.input_size, d.flow_margin, d.crop_below, float(d.equalize))
+    return FlowWindow(d.flow_mode, d.crop, config.model.input_size, d.flow_margin, d.crop_below, float(d.equalize), d.flow_scale)
 
 
 def loss_weights(config: ml_collections.ConfigDict) -> float | tuple[float, ...]:

@@ -68,6 +68,10 @@ class FlowWindow:
       equalize: the clip limit of the local contrast equalisation both frames get, on the
         region Farneback runs on, before the flow (:func:`equalize_contrast`; 0: none, the
         paper's; docs/conventions.md §3).
+      scale: Farneback runs on the (equalised) region shrunk by this whole factor, pixel blocks
+        averaged, and its field is brought back to source pixels (:func:`farneback_scaled`;
+        1: full resolution, the paper's). Only where the window is resized anyway
+        (``"crop_resize"``, ``"resize"``; docs/conventions.md §3).
     """
 
     mode: FlowMode = "crop"
@@ -76,6 +80,7 @@ class FlowWindow:
     margin: int = FLOW_MARGIN
     below: int = 0
     equalize: float = 0.0
+    scale: int = 1
 
     def __post_init__(self) -> None:
         if self.mode not in FLOW_MODES:
@@ -90,6 +95,10 @@ class FlowWindow:
             raise ValueError(f"the rows below the window must be a whole number of pixels ≥ 0; got {self.below!r}")
         if not isinstance(self.equalize, (int, float)) or not 0 <= self.equalize < float("inf"):
             raise ValueError(f"the contrast equalisation's clip limit must be a finite number ≥ 0 (0: none); got {self.equalize!r}")
+        if isinstance(self.scale, bool) or not isinstance(self.scale, int) or self.scale < 1:
+            raise ValueError(f"the flow's scale must be a whole number ≥ 1 (1: Farneback at full resolution); got {self.scale!r}")
+        if self.mode == "crop" and self.scale != 1:
+            raise ValueError(f"the crop mode feeds the network full-resolution flow: its scale must be 1 (got {self.scale}); use crop_resize")
         if self.mode == "resize" and self.below:
             raise ValueError(f"the resize mode takes the whole frame: it has no rows below a window (got below={self.below})")
 
@@ -300,6 +309,44 @@ def farneback(prev: np.ndarray, nxt: np.ndarray, params: FarnebackParams = Farne
     )
 
 
+def farneback_scaled(prev: np.ndarray, nxt: np.ndarray, scale: int, params: FarnebackParams = FarnebackParams()) -> np.ndarray:
+    """Farneback at 1/``scale`` of the frames' resolution, its field in their pixels (§3).
+
+    Both frames are shrunk by averaging ``scale``×``scale`` blocks (their far edges first
+    padded by repetition to a whole block), :func:`farneback` runs on them, and the field is
+    multiplied by ``scale`` and resized back bilinearly (pixel centres aligned), cut to the
+    frames' size. ``scale`` 1 is :func:`farneback` itself. Each halving costs about a quarter:
+    a flow that is resized to a small network input anyway loses little (benchmarks/RESULTS.md).
+
+    Args:
+      prev: (H, W) uint8 grey frame i.
+      nxt: (H, W) uint8 grey frame i+1.
+      scale: whole shrink factor ≥ 1.
+      params: the Farneback settings, applied at the shrunk resolution.
+
+    Returns:
+      (H, W, 2) float32 flow (dx, dy) in pixels of the frames.
+
+    >>> import numpy as np
+    >>> a = np.random.default_rng(0).integers(0, 255, (64, 64), dtype=np.uint8)
+    >>> farneback_scaled(a, a, 2).shape
+    (64, 64, 2)
+    """
+    if scale == 1:
+        return farneback(prev, nxt, params)
+    h, w = prev.shape
+    ph, pw = -h % scale, -w % scale
+
+    def shrink(frame: np.ndarray) -> np.ndarray:
+        if ph or pw:
+            frame = cv2.copyMakeBorder(frame, 0, ph, 0, pw, cv2.BORDER_REPLICATE)
+        # INTER_AREA at a whole factor is the block mean.
+        return cv2.resize(frame, ((w + pw) // scale, (h + ph) // scale), interpolation=cv2.INTER_AREA)
+
+    small = farneback(shrink(prev), shrink(nxt), params) * np.float32(scale)
+    return cv2.resize(small, (w + pw, h + ph), interpolation=cv2.INTER_LINEAR)[:h, :w]
+
+
 def center_crop(flow: np.ndarray, size: int = CROP_SIZE) -> np.ndarray:
     """The centre ``size``×``size`` window of an (H, W, C) field (docs/conventions.md §3's anchor).
 
@@ -404,7 +451,8 @@ def pair_flow(prev: np.ndarray, nxt: np.ndarray, window: FlowWindow = FlowWindow
 
     Farneback runs on ``window.region`` of the frames (the window plus ``window.margin`` in the window
     modes, the whole frame in ``"resize"`` mode; docs/conventions.md §3), each first equalised by
-    :func:`equalize_contrast` where ``window.equalize`` is set, then :func:`cut_window`.
+    :func:`equalize_contrast` where ``window.equalize`` is set, at 1/``window.scale`` of their
+    resolution (:func:`farneback_scaled`), then :func:`cut_window`.
     """
     if prev.shape != nxt.shape or prev.ndim != 2:
         raise ValueError(f"pair_flow needs two grey frames of the same (H, W) shape; got {prev.shape} and {nxt.shape}")
@@ -415,7 +463,7 @@ def pair_flow(prev: np.ndarray, nxt: np.ndarray, window: FlowWindow = FlowWindow
         prev, nxt = np.ascontiguousarray(prev[top:bottom, left:right]), np.ascontiguousarray(nxt[top:bottom, left:right])
     if window.equalize:
         prev, nxt = equalize_contrast(prev, window.equalize), equalize_contrast(nxt, window.equalize)
-    f = farneback(prev, nxt, params)
+    f = farneback_scaled(prev, nxt, window.scale, params)
     if whole:
         return cut_window(f, window)
     # The frame's window, in the region's coordinates (the snapping may put it off-centre).

@@ -230,6 +230,7 @@ def prepare(
 
 def _window_text(window: dict) -> str:
     equalised = f", contrast equalised (CLAHE clip {window['equalize']:g})" if window.get("equalize") else ""
+    equalised += f", Farneback at 1/{window['scale']} resolution" if window.get("scale", 1) != 1 else ""
     if window["mode"] == "resize":
         return f"whole frame resized to {window['size']}×{window['size']}{equalised}"
     # Caches before version 3 have no margin: their flow was computed on the whole frame.
