@@ -3,11 +3,12 @@
 On first use it renders the thirteen drives below into the user cache folder
 (``~/.cache/vocal-jax/<data.synthetic.name>/``; the training and validation drives only as the
 window the flow reads, docs/conventions.md §1), computes their Farneback flow on that window
-plus a margin (§3, centre crop then resized to ``model.input_size``) and trains six narrow
-ResNet-18 heads. It trains on eight drives of four world families (street, downtown, suburb,
-highway: §10) and tests on two of them (05 street, 06 suburb) and on two families it never saw
-(07 parking, 08 countryside); the report's "Drift by world family" compares them. Everything
-downstream (labels, loss, checkpoints, evaluation) is the code path that real KITTI takes.
+plus a margin (§3: the centre 352 crop, nearly the frames' full height, at half resolution,
+then resized to ``model.input_size``) and trains six narrow ResNet-18 heads. It trains on eight
+drives of four world families (street, downtown, suburb, highway: §10) and tests on two of them
+(05 street, 06 suburb) and on two families it never saw (07 parking, 08 countryside); the
+report's "Drift by world family" compares them. Everything downstream (labels, loss,
+checkpoints, evaluation) is the code path that real KITTI takes.
 
 Run::
 
@@ -15,41 +16,39 @@ Run::
     vocal-jax eval runs/synthetic
 
 Expected on a 2-core CPU: the whole first run (rendering, flow, training, eval) in about ten
-minutes (10.0 measured at e291d03 on a quiet night; 8.4–10.5 on other days and CPUs of the same
-name; twice that on a slow day). Both frames of a pair are contrast-equalised before the flow
+minutes (9.7 and 10.5 measured within the hour on one 2-core AMD EPYC, the same config as
+``synthetic:wide`` at 3b136fc; the full-resolution flow's 10.8 in the same run as the 9.7:
+benchmarks/RESULTS.md, "First run": "The wide window at half resolution"). Both frames of a pair are contrast-equalised before the flow
 (``data.equalize``, docs/conventions.md §3), so Farneback follows faint asphalt and dark trees,
-real or rendered. On the validation drive the mean |error| of pitch is 0.04–0.06 of that of
-predicting the training mean, and of z 0.13–0.27 of it over three seeds, 0.028–0.056 m a frame
-(``runs/synthetic/metrics.jsonl``). Over the four test drives t_rel is 9.0–10.0 % and r_rel
-5.9–7.0 deg/100 m over three seeds (9.55 % / 5.92 with seed 0; 11.33 % / 6.82 with seed 0 on
-another CPU of the same name, whose rounding draws other weights), under 5 % on three of the
-four drives and 22–27 % on the suburb drive, most of it made in two sharp turns where
-Farneback's flow itself points the wrong way (a facade's repeating windows;
-benchmarks/RESULTS.md, "First run": "With the contrast equalisation"). The worlds' asphalt is as
-faint as real asphalt, with lane markings on it, their skies are as flat as real KITTI's
-(renderer 6's look), four manoeuvres in ten are ramps, sharp curves at speed, and two of the
-drives are highways (verges, guard rails, dark treelines). On the two real clips of
-``../shared/data/kitti-real`` the forward speed is then off by 4.9–7.2 % (highway on-ramp) and
-7.1–11.3 % (residential street, read fast), the heading by 0.08–0.13° and 0.019–0.022° (the
-classical baseline's: 0.017° and 0.010°), three seeds (benchmarks/RESULTS.md, "Real clips":
-"Contrast equalised before the flow"). Each measured run (stage times, drift, machine, commit)
-is in benchmarks/RESULTS.md, "First run"; ``configs/synthetic_worlds.py`` trains on more.
+real or rendered, and Farneback runs at half the frames' resolution (``data.flow_scale``): the
+window is resized from 352 to 64 px anyway, and the flow costs a quarter. Over the four test
+drives t_rel is 5.7–7.6 % and r_rel 3.8–4.7 deg/100 m over three seeds (means 6.40 % / 4.30;
+7.55 % / 4.41 with seed 0), under 5.5 % on three of the four drives and 11–17 % on the suburb
+drive, most of it made in two sharp turns where Farneback's flow itself points the wrong way (a
+facade's repeating windows, a flat sky; benchmarks/RESULTS.md, "First run": "With the contrast
+equalisation"). The worlds' asphalt is as faint as real asphalt, with lane markings on it,
+their skies are as flat as real KITTI's (renderer 6's look), four manoeuvres in ten are ramps,
+sharp curves at speed, and two of the drives are highways (verges, guard rails, dark
+treelines). On the two real clips of ``../shared/data/kitti-real`` the forward speed is then off
+by 4.4–5.4 % (highway on-ramp, path ratio 0.97–1.02) and 8.8–15.5 % (residential street, read
+fast), the heading by 0.05–0.14° and 0.020–0.028° (the classical baseline's: 0.017° and
+0.010°), three seeds (benchmarks/RESULTS.md, "Real clips": "Farneback at half resolution in the
+wide window"). Each measured run (stage times, drift, machine, commit) is in
+benchmarks/RESULTS.md, "First run"; ``configs/synthetic_worlds.py`` trains on more.
 
 ``--config synthetic:runlocal``: a seconds-long smoke variant (tiny data and network).
 
-``--config synthetic:wide``: the same, but the flow window is the centre 352 crop instead of 224
-(still resized to 64, so the same network and step): it sees more of the scene beside the road,
-and the suburb drive, whose fast turns show the 224 window a repeating facade or a flat sky,
-drifts about half as much. Three seeds each on one machine (2-core AMD EPYC, e291d03 plus this
-variant): over the four test drives t_rel 4.9–8.2 % (mean 6.21) and r_rel 4.1–4.6, against the
-default's 8.6–11.3 % (9.80) and 6.0–6.8; on the real on-ramp the forward speed is 3.9–5.3 % off
-(the default: 5.4–6.6 %), path ratio 0.98–1.05; on the real residential street 8.2–12.8 %
-(6.4–13.4 %), read fast, which is why it is not the default (benchmarks/RESULTS.md, "Real
-clips": "The wide window, equalised"). Its three-seed sweep from an empty cache took 1,102 s.
-Its drives are its own (``synthetic-v2-wide``), since the training drives are rendered as the
-window::
+``--config synthetic:narrow``: the default until 2026-12-25, the same but for the window: the
+centre 224 crop at full resolution (the paper's window, still resized to 64, so the same network
+and step). Three seeds on one machine (2-core AMD EPYC; benchmarks/RESULTS.md, "Real clips": "The
+wide window, equalised"): over the four test drives t_rel 8.6–11.3 % (mean 9.80) and r_rel
+6.0–6.8, the suburb drive 22–27 %, since its fast turns show the 224 window nothing but a
+repeating facade or a flat sky; on the real on-ramp the forward speed is 5.4–6.6 % off (path
+ratio 0.94–0.99), on the real residential street 6.4–13.4 % (mean 9.3 %, against the default's
+11.3), read fast. Its drives are its own (``synthetic-v2-narrow``), since the training drives are
+rendered as the window::
 
-    vocal-jax train --config synthetic:wide --out runs/wide && vocal-jax eval runs/wide
+    vocal-jax train --config synthetic:narrow --out runs/narrow && vocal-jax eval runs/narrow
 """
 
 import ml_collections
@@ -67,8 +66,14 @@ WORLDS = (
 )
 
 
-# The ``wide`` variant's flow window: nearly the frames' full height (376), still resized to 64.
-WIDE_CROP = 352
+# The flow window: nearly the frames' full height (376), resized to 64 (docs/conventions.md §3).
+# Against the centre 224 crop (the ``narrow`` variant, the paper's window) it shows the suburb
+# drive's fast turns something beside the repeating facade or flat sky that fills the 224 window:
+# over three seeds the own drift falls from 9.80 % to 6.21, the real on-ramp's speed error from
+# 6.1 % to 4.7, and the real residential street is read 10.7 % fast instead of 9.3
+# (benchmarks/RESULTS.md, "Real clips": "The wide window, equalised").
+CROP = 352
+NARROW_CROP = 224
 
 
 def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
@@ -81,7 +86,13 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
         test_sequences=("05", "06", "07", "08"),
         # Its own held-out sequence, so checkpoint selection never sees the test drives.
         val_sequences=("04",),
-        flow_mode="crop_resize",  # the centre 224 crop (docs/conventions.md §3), then resized to 64
+        flow_mode="crop_resize",  # the centre crop (docs/conventions.md §3), then resized to 64
+        crop=CROP,
+        # Farneback at half resolution (§3): the flow stage a quarter of the cost, and over three
+        # seeds every figure within the seeds' spread of the full resolution's: own drift 6.40 %
+        # against 6.21, the on-ramp 4.9 % against 4.7, the residential street 11.3 % against 10.7
+        # (benchmarks/RESULTS.md, "Real clips": "Farneback at half resolution in the wide window").
+        flow_scale=2,
         prepare_workers=2,
         loader_workers=0,
         # Half the pairs mirrored (docs/conventions.md §9): oncoming traffic drives only on the
@@ -118,10 +129,9 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
         c.model.update(width=8, input_size=32, decoder=(16, 8))
         c.train.update(steps=6, batch_size=8, warmup_steps=1, checkpoint_every=3, log_every=1, eval_every=3, val_pairs=32, pca_fit_pairs=32)
         c.eval.batch_size = 8
-    elif arg == "wide":
-        c.data.synthetic.name = "synthetic-v2-wide"
-        c.data.crop = WIDE_CROP
-        c.data.flow_scale = 2
+    elif arg == "narrow":
+        c.data.synthetic.name = "synthetic-v2-narrow"
+        c.data.update(crop=NARROW_CROP, flow_scale=1)
     elif arg:
-        raise ValueError(f"unknown variant {arg!r} (known: runlocal, wide)")
+        raise ValueError(f"unknown variant {arg!r} (known: runlocal, narrow)")
     return c

@@ -39,6 +39,10 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     if arg == "runlocal":
         return c
     c.data.update(
+        # The window it was measured with: the centre 224 crop at full resolution (the default's
+        # ``narrow`` variant; the default itself now cuts a 352 window at half resolution).
+        crop=synthetic.NARROW_CROP,
+        flow_scale=1,
         train_sequences=("00", "01", "02", "03", "04", "05"),
         val_sequences=("06",),
         test_sequences=("07", "08", "09", "10", "11", "12"),

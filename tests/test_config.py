@@ -25,7 +25,8 @@ from vocal_jax import config as config_lib
         (["train.batch_size=7"], r"train.batch_size = 7 is not divisible by the 2 devices"),
         (["data.synthetic.enabled=False", "data.root=/no/such/folder"], r"data.root '/no/such/folder': folder not found"),
         (["data.synthetic.enabled=False", "data.root="], r"data.root is empty"),
-        (["data.flow_mode=crop", "model.input_size=64"], r"model.input_size \(64\) must equal data.crop \(224\)"),
+        (["data.flow_mode=crop", "data.flow_scale=1", "model.input_size=64"], r"model.input_size \(64\) must equal data.crop \(352\)"),
+        (["data.flow_mode=crop", "model.input_size=352"], r"data.flow_scale / model.input_size: the crop mode feeds the network full-resolution flow"),
         (["data.train_fraction=1.5"], r"train_fraction must be in \(0, 1\]"),
         (["data.synthetic.size=big"], r"WIDTHxHEIGHT"),
     ],
@@ -101,17 +102,20 @@ def test_built_in_configs_and_their_runlocal_variants():
         assert small.train.steps < full.train.steps and small.model.input_size < full.model.input_size
         with pytest.raises(AttributeError):
             small.new_key = 1  # locked: a typo cannot add a key
-    # The wide variant differs from the default in its flow window (and Farneback's resolution on
-    # it) and its drives' name only (the training drives are rendered as the window): the rest is
-    # what its figures were measured with.
-    wide = config_lib.load_config("synthetic:wide")
-    config_lib.validate(wide)
-    assert (wide.data.crop, wide.model.input_size, wide.data.synthetic.name) == (352, 64, "synthetic-v2-wide")
-    assert config_lib.flow_window(wide).equalize == config_lib.flow_window(synthetic).equalize == 4.0
-    assert (config_lib.flow_window(wide).scale, config_lib.flow_window(synthetic).scale) == (2, 1)
-    wide.data.crop, wide.data.synthetic.name, wide.data.flow_scale = synthetic.data.crop, synthetic.data.synthetic.name, synthetic.data.flow_scale
-    assert wide.to_dict() == synthetic.to_dict()
-    with pytest.raises(config_lib.ConfigError, match=r"unknown variant 'fast' \(known: runlocal, wide\)"):
+    # The default cuts the centre 352 window at half resolution; the narrow variant differs from it
+    # in its window (the centre 224 crop at full resolution) and its drives' name only (the
+    # training drives are rendered as the window): the rest is what its figures were measured with.
+    assert (synthetic.data.crop, synthetic.model.input_size, config_lib.flow_window(synthetic).scale) == (352, 64, 2)
+    narrow = config_lib.load_config("synthetic:narrow")
+    config_lib.validate(narrow)
+    assert (narrow.data.crop, narrow.model.input_size, narrow.data.synthetic.name) == (224, 64, "synthetic-v2-narrow")
+    assert config_lib.flow_window(narrow).equalize == config_lib.flow_window(synthetic).equalize == 4.0
+    assert config_lib.flow_window(narrow).scale == 1
+    narrow.data.crop, narrow.data.synthetic.name, narrow.data.flow_scale = synthetic.data.crop, synthetic.data.synthetic.name, synthetic.data.flow_scale
+    assert narrow.to_dict() == synthetic.to_dict()
+    worlds = config_lib.load_config("synthetic_worlds")  # measured with the 224 window at full resolution
+    assert (worlds.data.crop, config_lib.flow_window(worlds).scale) == (224, 1)
+    with pytest.raises(config_lib.ConfigError, match=r"unknown variant 'fast' \(known: runlocal, narrow\)"):
         config_lib.load_config("synthetic:fast")
     with pytest.raises(config_lib.ConfigError, match="no built-in config named 'nope'"):
         config_lib.load_config("nope")
