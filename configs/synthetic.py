@@ -16,9 +16,10 @@ Run::
     vocal-jax eval runs/synthetic
 
 Expected on a 2-core CPU: the whole first run (rendering, flow, training, eval) in about ten
-minutes (9.7 and 10.5 measured within the hour on one 2-core AMD EPYC, the same config as
-``synthetic:wide`` at 3b136fc; the full-resolution flow's 10.8 in the same run as the 9.7:
-benchmarks/RESULTS.md, "First run": "The wide window at half resolution"). Both frames of a pair are contrast-equalised before the flow
+minutes (9.7–10.5 measured on one 2-core AMD EPYC in a morning whose machine speed moved by a
+fifth; in one run 602 s against 638 for the 224 window of ``synthetic:narrow``, and 584 against
+650 for this window at full resolution: benchmarks/RESULTS.md, "First run": "The wide window at
+half resolution"). Both frames of a pair are contrast-equalised before the flow
 (``data.equalize``, docs/conventions.md §3), so Farneback follows faint asphalt and dark trees,
 real or rendered, and Farneback runs at half the frames' resolution (``data.flow_scale``): the
 window is resized from 352 to 64 px anyway, and the flow costs a quarter. Over the four test
