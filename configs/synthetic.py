@@ -25,9 +25,9 @@ real or rendered, and Farneback runs at half the frames' resolution (``data.flow
 window is resized from 352 to 64 px anyway, and the flow costs a quarter. Over the four test
 drives t_rel is 5.7–7.6 % and r_rel 3.8–4.7 deg/100 m over three seeds (means 6.40 % / 4.30;
 7.55 % / 4.41 with seed 0), under 5.5 % on three of the four drives and 11–17 % on the suburb
-drive, most of it made in two sharp turns where Farneback's flow itself points the wrong way (a
-facade's repeating windows, a flat sky; benchmarks/RESULTS.md, "First run": "With the contrast
-equalisation"). The worlds' asphalt is as faint as real asphalt, with lane markings on it,
+drive, whose two sharp turns show Farneback a facade's repeating windows and a flat sky (in the
+224 window its flow there points the wrong way and the drive drifts 22–27 %: benchmarks/RESULTS.md,
+"First run": "With the contrast equalisation"). The worlds' asphalt is as faint as real asphalt, with lane markings on it,
 their skies are as flat as real KITTI's (renderer 6's look), four manoeuvres in ten are ramps,
 sharp curves at speed, and two of the drives are highways (verges, guard rails, dark
 treelines). On the two real clips of ``../shared/data/kitti-real`` the forward speed is then off
