@@ -13,7 +13,10 @@ nothing rendered, cached or compiled before is reused), as two subprocesses, and
 each read from the files the stage writes, so the command runs exactly as a user runs it.
 ``--reference PYTHON`` also runs the same job with another checkout's interpreter (e.g. one
 whose package computes flow on the whole frame), one after the other in the same run, so the
-two are compared on the same machine under the same load. The drift of each run on its test
+two are compared on the same machine under the same load. It must be the Python of that
+checkout's own environment (its own ``pip install -e``): the editable install maps
+``vocal_jax.configs`` to its checkout's ``configs/``, so an interpreter pointed at another
+checkout by ``PYTHONPATH`` alone still reads this checkout's configs. The drift of each run on its test
 drives comes from its ``eval/metrics.json``.
 
 Example::
