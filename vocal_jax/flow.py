@@ -6,7 +6,8 @@ pixels of the source image; then the centre 224×224 window (top-left at row (H 
 scales the vectors with the image. The window modes compute the flow on the window grown by
 :data:`FLOW_MARGIN` px on each side (snapped to the pyramid's grid, clipped to the frame:
 :meth:`FlowWindow.region`), not on the whole frame, optionally after a local contrast equalisation
-(:func:`equalize_contrast`). The second view for the contrastive loss is the flow plus N(0, σ²)
+(:func:`equalize_contrast`) and, for windows resized anyway, at a whole fraction of the frames'
+resolution (:func:`farneback_scaled`). The second view for the contrastive loss is the flow plus N(0, σ²)
 noise in the units the network sees, drawn on device. Frames of another camera than the one a
 model is trained for are resampled to it first (:class:`Camera`, :func:`needs_resampling`, :func:`to_camera`).
 """

@@ -229,12 +229,12 @@ def prepare(
 
 
 def _window_text(window: dict) -> str:
-    equalised = f", contrast equalised (CLAHE clip {window['equalize']:g})" if window.get("equalize") else ""
-    equalised += f", Farneback at 1/{window['scale']} resolution" if window.get("scale", 1) != 1 else ""
+    settings = f", contrast equalised (CLAHE clip {window['equalize']:g})" if window.get("equalize") else ""
+    settings += f", Farneback at 1/{window['scale']} resolution" if window.get("scale", 1) != 1 else ""
     if window["mode"] == "resize":
-        return f"whole frame resized to {window['size']}×{window['size']}{equalised}"
+        return f"whole frame resized to {window['size']}×{window['size']}{settings}"
     # Caches before version 3 have no margin: their flow was computed on the whole frame.
-    context = (f"flow on the crop + {window['margin']} px" if "margin" in window else "flow on the whole frame") + equalised
+    context = (f"flow on the crop + {window['margin']} px" if "margin" in window else "flow on the whole frame") + settings
     # (an old manifest's window has no rows below: the square)
     cut = FlowWindow(window["mode"], window["crop"], window["size"], below=window.get("below", 0))
     crop = f"centre {cut.describe()} crop" if not cut.below else f"{cut.describe()} window"
