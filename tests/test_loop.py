@@ -242,3 +242,107 @@ def test_a_batch_larger_than_the_training_pairs_is_refused_before_the_run_folder
     assert cli.main(argv) == 2
     one_line_error(capsys, "train.batch_size = 200 is larger than the 20 training pairs")
     assert not (tmp_path / "run" / "config.json").exists()
+
+
+def _tiny_programs(tmp_path: Path):
+    """The tiny config's step and prediction program, uncompiled, with what they are called on."""
+    from vocal_jax import lowering, state
+    from vocal_jax.inference import make_predict
+    from vocal_jax.parallel import make_mesh
+    from vocal_jax.train import make_train_step
+
+    cfg = tiny_config(tmp_path / "data", tmp_path / "cache", *SCHEDULE)
+    kernels, mesh = lowering.for_backend(), make_mesh()
+    model, _, tx = state.build_model(cfg, kernels)
+    window = config_lib.flow_window(cfg)
+    step_fn = make_train_step(mesh, model, tx, kernels=kernels, temperature=cfg.loss.temperature, weight=config_lib.loss_weights(cfg),
+                              sigma=cfg.loss.augment_sigma)
+    predict = make_predict(mesh, model, kernels=kernels)
+    return cfg, kernels, mesh, model, tx, window.shape, step_fn, predict
+
+
+def test_the_programs_compiled_ahead_are_the_ones_the_first_calls_run(tmp_path):
+    """The step and the prediction program compiled on the background thread while the data is
+    made (loop.CompileAhead) are what the first calls run: no second trace (the step raises
+    RetraceError on one) and no compile, nor even a compilation-cache read, at the call."""
+    import jax
+
+    from vocal_jax import state
+    from vocal_jax.parallel import global_batch
+
+    cfg, kernels, mesh, model, tx, shape, step_fn, predict = _tiny_programs(tmp_path)
+    batch, eval_batch = cfg.train.batch_size, cfg.eval.batch_size
+    ahead = loop.CompileAhead(step_fn, predict, state.abstract_train_state(model, tx, input_size=shape, mesh=mesh),
+                              mesh=mesh, batch_size=batch, eval_batch=eval_batch, input_shape=shape)
+    ahead.wait()
+    assert not loop.compiling()
+    train_state = state.create_train_state(jax.random.PRNGKey(0), model, tx, input_size=shape, mesh=mesh,
+                                           compiler_options=kernels.init_compiler_options)
+    rng = np.random.default_rng(0)
+    flow, label = global_batch(mesh, rng.normal(size=(batch, *shape, 2)).astype(np.float32), rng.normal(size=(batch, 6)).astype(np.float32))
+    (eval_flow,) = global_batch(mesh, rng.normal(size=(eval_batch, *shape, 2)).astype(np.float32))
+    compiles: list[str] = []
+    listener = lambda event, seconds, **kw: compiles.append(event) if event == "/jax/core/compile/backend_compile_duration" else None  # noqa: E731
+    jax.monitoring.register_event_duration_secs_listener(listener)
+    try:
+        train_state, metrics = step_fn(train_state, flow, label)
+        features, _ = predict({"params": train_state.params, "batch_stats": train_state.batch_stats}, eval_flow)
+        jax.block_until_ready((metrics, features))
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listener)
+    assert bool(metrics["finite"]) and features.shape[1] == eval_batch
+    assert compiles == []
+
+
+def test_compile_ahead_hands_the_compilers_error_to_the_run(tmp_path):
+    """A program that cannot be compiled (here: a state of the wrong shapes) fails in the run's
+    thread, at wait(), with the compiler's own error, not silently on the background thread."""
+    import jax
+
+    from vocal_jax import state
+
+    cfg, _, mesh, model, tx, shape, step_fn, predict = _tiny_programs(tmp_path)
+    wrong = state.abstract_train_state(model, tx, input_size=(shape[0] * 2, shape[1]), mesh=mesh)
+    wrong = wrong.replace(params=jax.tree.map(lambda x: jax.ShapeDtypeStruct((*x.shape, 1), x.dtype, sharding=x.sharding), wrong.params))
+    ahead = loop.CompileAhead(step_fn, predict, wrong, mesh=mesh, batch_size=cfg.train.batch_size, eval_batch=cfg.eval.batch_size, input_shape=shape)
+    with pytest.raises(Exception) as info:
+        ahead.wait()
+    assert not isinstance(info.value, loop.NonFiniteError) and str(info.value)
+    assert not loop.compiling()
+
+
+def test_a_train_stopped_while_the_step_compiles_exits_at_once(toy_root, tmp_path):
+    """`vocal-jax train` compiles its step on a thread while the flow is computed. Stopped then
+    (SIGTERM; Ctrl-C alike), it exits at once with the one line and status 130, rather than
+    wait for the compiler (made to take a minute here) or abort when the interpreter exits
+    under it."""
+    (tmp_path / "sitecustomize.py").write_text(textwrap.dedent("""
+        import time
+        import vocal_jax.data.cache as c
+        real_chunk = c._compute_chunk
+        def slow_chunk(*a):
+            time.sleep(60)
+            return real_chunk(*a)
+        c._compute_chunk = slow_chunk
+        if __import__("multiprocessing").parent_process() is None:  # the command, not its flow workers
+            import vocal_jax.loop as loop
+            real_compile = loop.CompileAhead._compile
+            def slow_compile(self, programs):
+                time.sleep(60)
+                real_compile(self, programs)
+            loop.CompileAhead._compile = slow_compile
+    """))
+    sets = [f"data.root={toy_root}", f"data.cache={tmp_path / 'cache'}", *TINY_SETS, *SCHEDULE, "data.val_sequences=01",
+            "data.test_sequences=01", "data.prepare_workers=1"]
+    cmd = [sys.executable, "-m", "vocal_jax.cli", "train", "--config", "synthetic:runlocal", "--no-progress", "--out", str(tmp_path / "run")]
+    env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=os.pathsep.join([str(tmp_path), str(REPO)]))
+    proc = subprocess.Popen(cmd + [a for s in sets for a in ("--set", s)], env=env, cwd=REPO, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 120
+    while time.time() < deadline and not (tmp_path / "cache").is_dir() and proc.poll() is None:
+        time.sleep(0.1)
+    time.sleep(2.0)  # into the (slow) flow, with the compile thread started
+    assert proc.poll() is None, proc.stderr.read()
+    os.kill(proc.pid, signal.SIGTERM)
+    assert proc.wait(timeout=20) == 130
+    err = proc.stderr.read()
+    assert err.strip() == "vocal-jax: interrupted (SIGTERM); stopped", err

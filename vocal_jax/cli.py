@@ -442,5 +442,22 @@ def main(argv: Sequence[str] | None = None) -> int:
     return 0
 
 
+def run() -> None:
+    """The console script: :func:`main`, then exit with its status.
+
+    A train stopped before its first step (Ctrl-C, an error) can leave XLA compiling the step on
+    a thread (:class:`vocal_jax.loop.CompileAhead`), which cannot be interrupted; the process
+    then ends at once instead of waiting for the compiler, its streams flushed (the run's own
+    clean-up, checkpoints and flow workers, has already run).
+    """
+    status = main()
+    loop = sys.modules.get("vocal_jax.loop")
+    if loop is not None and loop.compiling():
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(status)
+    sys.exit(status)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    run()

@@ -8,6 +8,7 @@ function of :mod:`vocal_jax.train`; the run folder is :mod:`vocal_jax.workdir`.
 from __future__ import annotations
 
 import math
+import threading
 from collections.abc import Callable
 from functools import partial
 from pathlib import Path
@@ -19,19 +20,20 @@ import ml_collections
 import numpy as np
 import optax
 import orbax.checkpoint as ocp
-from jax.sharding import Mesh
+from jax.sharding import Mesh, NamedSharding
+from jax.sharding import PartitionSpec as P
 
 from vocal_jax import DOF_NAMES, lowering
 from vocal_jax.config import ConfigError, check_devices, flow_window, loss_weights, parse_size, synthetic_worlds, to_json, validate
 from vocal_jax.data import cache, kitti, pipeline
 from vocal_jax.flow import Camera, FarnebackParams, FlowWindow
 from vocal_jax.inference import Predict, make_predict, predict_rows
-from vocal_jax.parallel import global_batch, make_mesh, sync_processes
+from vocal_jax.parallel import DATA_AXIS, global_batch, make_mesh, sync_processes
 from vocal_jax.progress import bar as progress_bar
 from vocal_jax.ranking import fit_principal_direction, rank_correlations
-from vocal_jax.state import build_model, create_train_state
+from vocal_jax.state import TrainState, abstract_train_state, build_model, create_train_state
 from vocal_jax.synth.dataset import RenderOptions, centred_window, ensure_rendered, kitti_intrinsics
-from vocal_jax.train import head_losses, make_train_step
+from vocal_jax.train import StepFn, head_losses, make_train_step
 from vocal_jax.workers import WorkerPool
 from vocal_jax.checkpoints import BEST_METRIC, Meta, abstract_like, finish, make_manager, restore_latest_intact, save
 from vocal_jax.workdir import MetricsLog, RunLock, check_run_dir, prepare_run_dir
@@ -91,6 +93,61 @@ def validate_model(
         out[f"val/mae_mean/{name}"] = float(np.abs(truth[:, h] - labels.mean[h]).mean())
         out[f"val/spearman/{name}"] = rank_correlations(rows["features"][h], truth[:, h], ranking[0][h], ranking[1][h])["spearman"]
     return out
+
+
+COMPILE_THREAD = "vocal-jax-compile"
+
+
+def compiling() -> bool:
+    """Whether a :class:`CompileAhead` thread is still compiling (a run stopped before its first step)."""
+    return any(t.name == COMPILE_THREAD and t.is_alive() for t in threading.enumerate())
+
+
+class CompileAhead:
+    """Compiles the training step and the prediction program on a background thread.
+
+    Started before the data is rendered and its flow computed (minutes on a first run, in
+    worker processes), so that XLA's half minute of compiling on 2 cores runs beside them
+    instead of before the first step (benchmarks/RESULTS.md, "First run"). Only compiles:
+    nothing runs on the devices, so the processes of a multi-host run stay in step. The jitted
+    functions keep what it compiled, and the step's first call finds it (no second trace).
+
+    Args:
+      step_fn: from :func:`vocal_jax.train.make_train_step`.
+      predict: from :func:`vocal_jax.inference.make_predict`.
+      state: the abstract train state (:func:`vocal_jax.state.abstract_train_state`).
+      mesh: the device mesh.
+      batch_size: the global training batch B: flow (B, S, S, 2), labels (B, 6).
+      eval_batch: the global batch of validation and ranking fits.
+      input_shape: (rows, columns) of the network input.
+    """
+
+    def __init__(
+        self, step_fn: StepFn, predict: Predict, state: TrainState, *, mesh: Mesh, batch_size: int, eval_batch: int, input_shape: tuple[int, int],
+    ) -> None:
+        self.error: BaseException | None = None
+        rows = NamedSharding(mesh, P(DATA_AXIS))
+        flow = lambda b: jax.ShapeDtypeStruct((b, *input_shape, 2), jnp.float32, sharding=rows)  # noqa: E731
+        label = jax.ShapeDtypeStruct((batch_size, len(DOF_NAMES)), jnp.float32, sharding=rows)
+        variables = {"params": state.params, "batch_stats": state.batch_stats}
+        programs = ((step_fn, (state, flow(batch_size), label)), (predict, (variables, flow(eval_batch))))
+        # Not a daemon: one cut off by the interpreter's exit inside XLA aborts the process. The
+        # console script does not wait for it after a run stopped early (cli.run).
+        self.thread = threading.Thread(target=self._compile, args=(programs,), name=COMPILE_THREAD)
+        self.thread.start()
+
+    def _compile(self, programs: tuple[tuple[Any, tuple], ...]) -> None:
+        try:
+            for fn, args in programs:
+                fn.lower(*args).compile()
+        except BaseException as e:  # handed to the main thread by wait()
+            self.error = e
+
+    def wait(self) -> None:
+        """Block until the programs are compiled; re-raise the compiler's error, if any."""
+        self.thread.join()
+        if self.error is not None:
+            raise self.error
 
 
 class StepMetrics:
@@ -251,6 +308,12 @@ def _train(config: ml_collections.ConfigDict, workdir: Path, mesh: Mesh, *, rest
     kernels = lowering.for_backend()
     model, schedule, tx = build_model(config, kernels)
     config_json = to_json(config)
+    step_fn = make_train_step(mesh, model, tx, kernels=kernels, temperature=temperature, weight=weight, sigma=sigma)
+    predict = make_predict(mesh, model, kernels=kernels)
+    ahead = CompileAhead(
+        step_fn, predict, abstract_train_state(model, tx, input_size=window.shape, mesh=mesh),
+        mesh=mesh, batch_size=batch_size, eval_batch=eval_batch, input_shape=window.shape,
+    )
 
     if primary:
         camera = trained_camera(root, train_names[0], synthetic)
@@ -281,8 +344,6 @@ def _train(config: ml_collections.ConfigDict, workdir: Path, mesh: Mesh, *, rest
         start, state, loader_state, _ = restored
         iterator.set_state(loader_state)
     log = MetricsLog(workdir, enabled=primary, start=start)
-    step_fn = make_train_step(mesh, model, tx, kernels=kernels, temperature=temperature, weight=weight, sigma=sigma)
-    predict = make_predict(mesh, model, kernels=kernels)
     fit_idx = pipeline.spread_indices(len(train_reader), fit_pairs)
     fit = partial(pipeline.fixed_batches, train_reader, fit_idx, batch_size=eval_batch)
     val = None
@@ -290,6 +351,7 @@ def _train(config: ml_collections.ConfigDict, workdir: Path, mesh: Mesh, *, rest
         val_reader = pipeline.PairReader(str(cache_dir), val_names)
         val = partial(pipeline.fixed_batches, val_reader, pipeline.spread_indices(len(val_reader), val_pairs), batch_size=eval_batch)
 
+    ahead.wait()
     bar = progress_bar(total=steps, initial=start, unit="step", desc="train", enabled=progress and primary)
     tracker = StepMetrics(log=log, bar=bar, manager=manager, workdir=workdir, steps=steps, log_every=log_every, batch_size=batch_size, schedule=schedule)
     failed = True
