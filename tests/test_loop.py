@@ -275,7 +275,7 @@ def test_the_programs_compiled_ahead_are_the_ones_the_first_calls_run(tmp_path):
     ahead = loop.CompileAhead(step_fn, predict, state.abstract_train_state(model, tx, input_size=shape, mesh=mesh),
                               mesh=mesh, batch_size=batch, eval_batch=eval_batch, input_shape=shape)
     ahead.wait()
-    assert not loop.compiling()
+    assert not ahead.thread.is_alive()
     train_state = state.create_train_state(jax.random.PRNGKey(0), model, tx, input_size=shape, mesh=mesh,
                                            compiler_options=kernels.init_compiler_options)
     rng = np.random.default_rng(0)
@@ -308,7 +308,7 @@ def test_compile_ahead_hands_the_compilers_error_to_the_run(tmp_path):
     with pytest.raises(Exception) as info:
         ahead.wait()
     assert not isinstance(info.value, loop.NonFiniteError) and str(info.value)
-    assert not loop.compiling()
+    assert not ahead.thread.is_alive()
 
 
 def test_a_train_stopped_while_the_step_compiles_exits_at_once(toy_root, tmp_path):

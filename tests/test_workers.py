@@ -8,6 +8,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import textwrap
 import time
 from functools import partial
 from pathlib import Path
@@ -49,9 +50,10 @@ def _alive(pid: int) -> bool:
         return False
 
 
-def _prepare_with_workers(toy_root: Path, tmp_path: Path) -> tuple[subprocess.Popen, list[int]]:
-    """`vocal-jax prepare --workers 2` on slow chunks; returns it once both workers run."""
-    (tmp_path / "sitecustomize.py").write_text(_SLOW_CHUNKS)
+def _prepare_with_workers(toy_root: Path, tmp_path: Path, site: str = _SLOW_CHUNKS) -> tuple[subprocess.Popen, list[int]]:
+    """`vocal-jax prepare --workers 2` on slow chunks (``site``: the sitecustomize that slows
+    them); returns it once both workers run."""
+    (tmp_path / "sitecustomize.py").write_text(site)
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(tmp_path), str(REPO)]))
     cmd = [sys.executable, "-m", "vocal_jax.cli", "prepare", "--data", str(toy_root), "--cache", str(tmp_path / "cache"),
            "--workers", "2", "--crop", "96", "--no-progress"]
@@ -91,6 +93,29 @@ def test_sigterm_stops_the_command_and_its_workers_in_one_line(toy_root, tmp_pat
     assert proc.wait(timeout=10) == 130
     err = proc.stderr.read()
     assert err.strip() == "vocal-jax: interrupted (SIGTERM); stopped", err
+    assert not _wait_gone(children), "workers left running"
+
+
+def test_a_second_sigterm_during_the_clean_up_stops_at_once_in_one_line(toy_root, tmp_path):
+    """Fault: a second Ctrl-C or SIGTERM while the first was being handled (the pool stopping,
+    a checkpoint finishing) printed a traceback from inside the clean-up. Now the second one
+    ends the process at once: status 130 and one line more, no traceback."""
+    slow_stop = _SLOW_CHUNKS + textwrap.dedent("""
+        import vocal_jax.workers as w
+        real_stop = w.WorkerPool.stop
+        def slow_stop(self):
+            time.sleep(30)
+            real_stop(self)
+        w.WorkerPool.stop = slow_stop
+    """)
+    proc, children = _prepare_with_workers(toy_root, tmp_path, slow_stop)
+    os.kill(proc.pid, signal.SIGTERM)
+    time.sleep(1.0)  # into the (slow) stop
+    assert proc.poll() is None
+    os.kill(proc.pid, signal.SIGTERM)
+    assert proc.wait(timeout=10) == 130
+    err = proc.stderr.read()
+    assert err.strip().splitlines() == ["vocal-jax: SIGTERM again; stopped at once"], err
     assert not _wait_gone(children), "workers left running"
 
 

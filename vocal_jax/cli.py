@@ -405,19 +405,35 @@ def _expected_errors() -> tuple[type[BaseException], ...]:
     return (ConfigError, KittiFormatError, CacheError, RunDirError, CheckpointError, WindowError, NonFiniteError, FileNotFoundError, FootageError, OverwriteError)
 
 
-def _raise_interrupt(signum: int, frame: object) -> None:
-    raise KeyboardInterrupt(signal.Signals(signum).name)
+class _Interrupts:
+    """SIGINT and SIGTERM for one :func:`main`: the first unwinds (KeyboardInterrupt), so the
+    ``finally`` blocks run; a second, while they run (a checkpoint being finished, workers
+    stopped), ends the process at once with one line instead of a traceback in the middle of
+    that clean-up."""
+
+    def __init__(self) -> None:
+        self.received = False
+
+    def __call__(self, signum: int, frame: object) -> None:
+        name = signal.Signals(signum).name
+        if self.received:
+            print(f"vocal-jax: {name} again; stopped at once", file=sys.stderr, flush=True)
+            os._exit(EXIT_INTERRUPTED)
+        self.received = True
+        raise KeyboardInterrupt(name)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``vocal-jax`` console script; returns the exit status.
 
     SIGTERM (``kill PID``, a scheduler's stop) unwinds like Ctrl-C: the ``finally`` blocks run
-    (checkpoints finish, flow workers stop) and the exit status is 130.
+    (checkpoints finish, flow workers stop) and the exit status is 130. A second Ctrl-C or
+    SIGTERM while they run ends the process at once, also with 130.
     """
     parser = build_parser()
     main_thread = threading.current_thread() is threading.main_thread()
-    previous = signal.signal(signal.SIGTERM, _raise_interrupt) if main_thread else None
+    handler = _Interrupts()
+    previous = {sig: signal.signal(sig, handler) for sig in (signal.SIGINT, signal.SIGTERM)} if main_thread else {}
     try:
         args = parser.parse_args(argv)
         if args.command is None:
@@ -437,8 +453,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"vocal-jax: error: {e}", file=sys.stderr)
         return EXIT_USAGE
     finally:
-        if main_thread:
-            signal.signal(signal.SIGTERM, signal.SIG_DFL if previous is None else previous)
+        for sig, before in previous.items():
+            signal.signal(sig, signal.SIG_DFL if before is None else before)
     return 0
 
 
@@ -450,6 +466,10 @@ def run() -> None:
     then ends at once instead of waiting for the compiler, its streams flushed (the run's own
     clean-up, checkpoints and flow workers, has already run).
     """
+    # Workers stopped mid-call leave their queues' semaphores to multiprocessing's resource
+    # tracker, which removes them and then warns about each; the command has already said
+    # that it stopped (the tracker takes its warning filters from these options).
+    sys.warnoptions.append("ignore::UserWarning:multiprocessing.resource_tracker")
     status = main()
     loop = sys.modules.get("vocal_jax.loop")
     if loop is not None and loop.compiling():
