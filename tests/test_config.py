@@ -102,16 +102,19 @@ def test_built_in_configs_and_their_runlocal_variants():
         assert small.train.steps < full.train.steps and small.model.input_size < full.model.input_size
         with pytest.raises(AttributeError):
             small.new_key = 1  # locked: a typo cannot add a key
-    # The default cuts the centre 352 window at half resolution; the narrow variant differs from it
-    # in its window (the centre 224 crop at full resolution) and its drives' name only (the
-    # training drives are rendered as the window): the rest is what its figures were measured with.
+    # The default cuts the centre 352 window at half resolution and trains 900 steps; the narrow
+    # variant differs from it in its window (the centre 224 crop at full resolution), its drives'
+    # name (the training drives are rendered as the window) and its 800 steps only: the rest is
+    # what its figures were measured with.
     assert (synthetic.data.crop, synthetic.model.input_size, config_lib.flow_window(synthetic).scale) == (352, 64, 2)
+    assert synthetic.train.steps == 900
     narrow = config_lib.load_config("synthetic:narrow")
     config_lib.validate(narrow)
-    assert (narrow.data.crop, narrow.model.input_size, narrow.data.synthetic.name) == (224, 64, "synthetic-v2-narrow")
+    assert (narrow.data.crop, narrow.model.input_size, narrow.data.synthetic.name, narrow.train.steps) == (224, 64, "synthetic-v2-narrow", 800)
     assert config_lib.flow_window(narrow).equalize == config_lib.flow_window(synthetic).equalize == 4.0
     assert config_lib.flow_window(narrow).scale == 1
     narrow.data.crop, narrow.data.synthetic.name, narrow.data.flow_scale = synthetic.data.crop, synthetic.data.synthetic.name, synthetic.data.flow_scale
+    narrow.train.steps = synthetic.train.steps
     assert narrow.to_dict() == synthetic.to_dict()
     worlds = config_lib.load_config("synthetic_worlds")  # measured with the 224 window at full resolution
     assert (worlds.data.crop, config_lib.flow_window(worlds).scale) == (224, 1)
