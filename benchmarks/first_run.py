@@ -16,8 +16,10 @@ whose package computes flow on the whole frame), one after the other in the same
 two are compared on the same machine under the same load. It must be the Python of that
 checkout's own environment (its own ``pip install -e``): the editable install maps
 ``vocal_jax.configs`` to its checkout's ``configs/``, so an interpreter pointed at another
-checkout by ``PYTHONPATH`` alone still reads this checkout's configs. The drift of each run on its test
-drives comes from its ``eval/metrics.json``.
+checkout by ``PYTHONPATH`` alone still reads this checkout's configs. ``--reference-first`` runs
+the reference before this checkout: the machine's speed can drift by a fifth within minutes, so
+a pair is best measured in both orders. The drift of each run on its test drives comes from its
+``eval/metrics.json``.
 
 Example::
 
@@ -96,7 +98,8 @@ def first_run(python: str, config: str | None, work: Path) -> dict[str, Any]:
 def run(args: argparse.Namespace) -> dict[str, Any]:
     machine = harness.machine_info()  # before the work loads the machine
     runs = {}
-    for name, python in (("this", sys.executable), ("reference", args.reference)):
+    order = (("this", sys.executable), ("reference", args.reference))
+    for name, python in reversed(order) if args.reference_first else order:
         if python is None:
             continue
         work = Path(tempfile.mkdtemp(prefix=f"vocal-jax-first-run-{name}-"))
@@ -132,6 +135,8 @@ def options() -> argparse.ArgumentParser:
     p = harness.parser(__doc__)
     p.add_argument("--config", default=None, help="config name or file (default: the built-in default)")
     p.add_argument("--reference", default=None, help="the Python interpreter of another checkout to run the same job with")
+    p.add_argument("--reference-first", action="store_true",
+                   help="run the reference job before this one (the machine's speed drifts: a second run in the other order tells it from the change)")
     p.add_argument("--keep", action="store_true", help="keep the temporary run and cache folders")
     return p
 

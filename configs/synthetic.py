@@ -15,11 +15,11 @@ Run::
     vocal-jax train --out runs/synthetic          # this config is the default
     vocal-jax eval runs/synthetic
 
-Expected on a 2-core CPU: the whole first run (rendering, flow, training, eval) in nine to ten
-minutes (9.2–10.5 measured on one 2-core AMD EPYC in a day whose machine speed moved by a
-fifth; in one run 602 s against 638 for the 224 window of ``synthetic:narrow``, and 584 against
-650 for this window at full resolution: benchmarks/RESULTS.md, "First run": "The wide window at
-half resolution"; 551 s once the step compiled during the rendering, "The step compiled while
+Expected on a 2-core CPU: the whole first run (rendering, flow, training, eval) in seven to ten
+minutes (403–590 s measured on one 2-core AMD EPYC in a day whose machine speed moved by a
+third: benchmarks/RESULTS.md, "First run": "900 training steps"; with 800 steps, in one run,
+602 s against 638 for the 224 window of ``synthetic:narrow``, "The wide window at half
+resolution", and 551 s once the step compiled during the rendering, "The step compiled while
 the data is made"). Both frames of a pair are contrast-equalised before the flow
 (``data.equalize``, docs/conventions.md §3), so Farneback follows faint asphalt and dark trees,
 real or rendered, and Farneback runs at half the frames' resolution (``data.flow_scale``): the
