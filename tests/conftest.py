@@ -73,6 +73,19 @@ def toy_data(tmp_path_factory) -> Path:
     return root
 
 
+SLOW_CHUNKS = """
+import time
+import vocal_jax.data.cache as c
+real = c._compute_chunk
+def slow(*a):
+    time.sleep(60)
+    return real(*a)
+c._compute_chunk = slow
+"""
+"""A ``sitecustomize.py`` whose flow chunks take a minute, in the workers too (spawned: they
+import sitecustomize): a command held in its flow stage, for the stop-and-kill tests."""
+
+
 TINY_SETS = (
     "data.synthetic.enabled=False", "data.train_sequences=00,01", "data.val_sequences=02", "data.test_sequences=02",
     "data.crop=96", "model.width=4", "model.stage_sizes=(1, 1)", "model.decoder=(8, 4)", "train.log_every=1",

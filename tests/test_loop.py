@@ -18,7 +18,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 import pytest
 
-from tests.conftest import RUN_SETS, TINY_SETS, logged_losses, one_line_error, tiny_config
+from tests.conftest import RUN_SETS, SLOW_CHUNKS, TINY_SETS, logged_losses, one_line_error, tiny_config
 from vocal_jax import DOF_NAMES, cli, loop
 from vocal_jax import config as config_lib
 from vocal_jax.checkpoints import CheckpointError
@@ -316,14 +316,7 @@ def test_a_train_stopped_while_the_step_compiles_exits_at_once(toy_root, tmp_pat
     (SIGTERM; Ctrl-C alike), it exits at once with the one line and status 130, rather than
     wait for the compiler (made to take a minute here) or abort when the interpreter exits
     under it."""
-    (tmp_path / "sitecustomize.py").write_text(textwrap.dedent("""
-        import time
-        import vocal_jax.data.cache as c
-        real_chunk = c._compute_chunk
-        def slow_chunk(*a):
-            time.sleep(60)
-            return real_chunk(*a)
-        c._compute_chunk = slow_chunk
+    (tmp_path / "sitecustomize.py").write_text(SLOW_CHUNKS + textwrap.dedent("""
         if __import__("multiprocessing").parent_process() is None:  # the command, not its flow workers
             import vocal_jax.loop as loop
             real_compile = loop.CompileAhead._compile

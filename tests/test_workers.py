@@ -13,20 +13,11 @@ import time
 from functools import partial
 from pathlib import Path
 
+from tests.conftest import SLOW_CHUNKS
 from vocal_jax.workers import WorkerPool
 
 REPO = Path(__file__).resolve().parents[1]
 
-# A flow chunk that takes a minute, in the workers too (spawned: they import sitecustomize).
-_SLOW_CHUNKS = """
-import time
-import vocal_jax.data.cache as c
-real = c._compute_chunk
-def slow(*a):
-    time.sleep(60)
-    return real(*a)
-c._compute_chunk = slow
-"""
 
 
 def _children(pid: int) -> list[int]:
@@ -50,7 +41,7 @@ def _alive(pid: int) -> bool:
         return False
 
 
-def _prepare_with_workers(toy_root: Path, tmp_path: Path, site: str = _SLOW_CHUNKS) -> tuple[subprocess.Popen, list[int]]:
+def _prepare_with_workers(toy_root: Path, tmp_path: Path, site: str = SLOW_CHUNKS) -> tuple[subprocess.Popen, list[int]]:
     """`vocal-jax prepare --workers 2` on slow chunks (``site``: the sitecustomize that slows
     them); returns it once both workers run."""
     (tmp_path / "sitecustomize.py").write_text(site)
@@ -100,7 +91,7 @@ def test_a_second_sigterm_during_the_clean_up_stops_at_once_in_one_line(toy_root
     """Fault: a second Ctrl-C or SIGTERM while the first was being handled (the pool stopping,
     a checkpoint finishing) printed a traceback from inside the clean-up. Now the second one
     ends the process at once: status 130 and one line more, no traceback."""
-    slow_stop = _SLOW_CHUNKS + textwrap.dedent("""
+    slow_stop = SLOW_CHUNKS + textwrap.dedent("""
         import vocal_jax.workers as w
         real_stop = w.WorkerPool.stop
         def slow_stop(self):
