@@ -31,6 +31,8 @@ import time
 from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
+from vocal_jax import process
+
 DEFAULT_REPEATS = 5
 DEFAULT_WARMUP = 1
 RSS_SAMPLE_INTERVAL_S = 0.001  # sampling period of the peak-RSS thread
@@ -234,6 +236,7 @@ def machine_info(packages: Sequence[str] = ("jax", "jaxlib", "numpy")) -> dict[s
         "cpu_cores_usable": len(os.sched_getaffinity(0)),
         "memory_gib": round(os.sysconf("SC_PHYS_PAGES") * _PAGE_BYTES / 2**30, 1),
         "load_average_1m": round(os.getloadavg()[0], 2),
+        "glibc_tunables": os.environ.get("GLIBC_TUNABLES"),  # glibc.malloc.hugetlb=1: huge pages (vocal_jax.process)
         "versions": {},
         "git_commit": _git_commit(),
     }
@@ -331,11 +334,16 @@ def main(
     """Parse ``argv``, measure with ``run``, print ``report`` of the figures, write ``--json``.
 
     The figures get a ``"machine"`` record (:func:`machine_info` of ``packages``) unless
-    ``run`` took its own, for example before its work loaded the machine.
+    ``run`` took its own, for example before its work loaded the machine. Run from the command
+    line (``argv`` None), the benchmark first starts again as ``vocal-jax`` does, with huge pages
+    for the host's buffers where they are offered (:func:`vocal_jax.process.exec_with_huge_pages`),
+    so what it measures in its own process is what the command runs.
 
     Returns:
       The figures, as written.
     """
+    if argv is None:
+        process.exec_with_huge_pages()
     args = options.parse_args(argv)
     payload = run(args)
     payload.setdefault("machine", machine_info(packages))

@@ -48,7 +48,7 @@ from benchmarks.train_step import forward_flops, jax_param_count  # noqa: E402
 from vocal_jax import lowering, models  # noqa: E402
 from vocal_jax import config as config_lib  # noqa: E402
 from vocal_jax.checkpoints import Meta, finish, make_manager, save  # noqa: E402
-from vocal_jax.cli import enable_compilation_cache  # noqa: E402
+from vocal_jax.process import enable_compilation_cache  # noqa: E402
 from vocal_jax.data import footage as footage_lib  # noqa: E402
 from vocal_jax.inference import predict_rows  # noqa: E402
 from vocal_jax.parallel import global_batch, make_mesh  # noqa: E402

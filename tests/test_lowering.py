@@ -34,13 +34,19 @@ def test_patches_conv_equals_xla_convolution_and_its_gradients(shape, kernel, st
         np.testing.assert_allclose(g_ours, g_ref, rtol=1e-4, atol=1e-4)
 
 
-def test_max_pool_equals_flax_max_pool_with_ties_in_the_gradient():
-    # Integers: many equal maxima in a window, so the tie rule of the gradient is exercised.
-    x = jnp.floor(jax.random.uniform(jax.random.key(0), (2, 9, 8, 3)) * 4)
-    ref = lambda x: nn.max_pool(x, (3, 3), strides=(2, 2), padding="SAME")
-    ours = lambda x: lowering.max_pool(x, (3, 3), (2, 2))
-    np.testing.assert_array_equal(lowering.xla_max_pool(x, (3, 3), (2, 2)), ref(x))
+@pytest.mark.parametrize(
+    "shape, window, strides",
+    [((2, 9, 8, 3), (3, 3), (2, 2)), ((1, 8, 9, 2), (3, 3), (2, 2)), ((1, 7, 6, 1), (2, 3), (2, 1)), ((1, 5, 5, 2), (3, 3), (1, 1))],
+)
+def test_max_pool_equals_flax_max_pool_with_ties_in_the_gradient(shape, window, strides):
+    # Integers: many equal maxima in a window, so the tie rule of the gradient is exercised;
+    # odd and even sides, so "SAME" pads at the end only or at both ends.
+    x = jnp.floor(jax.random.uniform(jax.random.key(0), shape) * 4)
+    ref = lambda x: nn.max_pool(x, window, strides=strides, padding="SAME")
+    ours = lambda x: lowering.max_pool(x, window, strides)
+    np.testing.assert_array_equal(lowering.xla_max_pool(x, window, strides), ref(x))
     np.testing.assert_array_equal(ours(x), ref(x))
+    np.testing.assert_array_equal(jax.jit(ours)(-x), ref(-x))
     g = jax.random.normal(jax.random.key(1), ref(x).shape)
     # Overlapping windows add their gradients in another order: equal up to float rounding; a
     # gradient routed to another of the tied maxima would differ by O(1).

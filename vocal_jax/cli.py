@@ -22,20 +22,18 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import logging
 import os
 import signal
 import sys
 import threading
-import warnings
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
-from vocal_jax.config import DEFAULT_CONFIG, ConfigError, apply_overrides, flow_window, load_config, parse_size, resolve_paths, user_cache, validate
+from vocal_jax.config import DEFAULT_CONFIG, ConfigError, apply_overrides, flow_window, load_config, parse_size, resolve_paths, validate
 from vocal_jax.flow import CROP_SIZE, FLOW_MODES
+from vocal_jax.process import EXIT_INTERRUPTED, Interrupts, enable_compilation_cache, exec_with_huge_pages, quiet_libraries
 
 EXIT_USAGE = 2
-EXIT_INTERRUPTED = 130  # the shell's 128 + SIGINT
 Handler = Callable[[argparse.Namespace], None]
 
 
@@ -369,29 +367,6 @@ def build_parser() -> argparse.ArgumentParser:
 # Running a command.
 
 
-def enable_compilation_cache() -> None:
-    """Keep compiled programs on disk, so a resumed or repeated run does not compile again.
-
-    ``JAX_COMPILATION_CACHE_DIR`` (JAX's own setting) wins; the default is the user cache.
-    """
-    import jax
-
-    if not jax.config.jax_compilation_cache_dir:
-        jax.config.update("jax_compilation_cache_dir", str(user_cache() / "xla"))
-
-
-def _quiet_libraries() -> None:
-    """Hide the libraries' informational chatter (orbax's read-only notes, absl warnings)."""
-    import absl.logging
-
-    # Above ERROR: orbax logs a traceback per thread for a failed save, which the one-line
-    # error already reports (with --verbose they are shown).
-    absl.logging.set_verbosity(absl.logging.FATAL)
-    for name in ("absl", "orbax", "jax", "grain"):
-        logging.getLogger(name).setLevel(logging.CRITICAL)
-    warnings.filterwarnings("ignore", module=r"orbax\..*")
-
-
 def _expected_errors() -> tuple[type[BaseException], ...]:
     """Failures that are the user's input, not the program's bugs: reported in one line."""
     from vocal_jax.data.cache import CacheError
@@ -405,24 +380,6 @@ def _expected_errors() -> tuple[type[BaseException], ...]:
     return (ConfigError, KittiFormatError, CacheError, RunDirError, CheckpointError, WindowError, NonFiniteError, FileNotFoundError, FootageError, OverwriteError)
 
 
-class _Interrupts:
-    """SIGINT and SIGTERM for one :func:`main`: the first unwinds (KeyboardInterrupt), so the
-    ``finally`` blocks run; a second, while they run (a checkpoint being finished, workers
-    stopped), ends the process at once with one line instead of a traceback in the middle of
-    that clean-up."""
-
-    def __init__(self) -> None:
-        self.received = False
-
-    def __call__(self, signum: int, frame: object) -> None:
-        name = signal.Signals(signum).name
-        if self.received:
-            print(f"vocal-jax: {name} again; stopped at once", file=sys.stderr, flush=True)
-            os._exit(EXIT_INTERRUPTED)
-        self.received = True
-        raise KeyboardInterrupt(name)
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``vocal-jax`` console script; returns the exit status.
 
@@ -432,7 +389,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     """
     parser = build_parser()
     main_thread = threading.current_thread() is threading.main_thread()
-    handler = _Interrupts()
+    handler = Interrupts()
     previous = {sig: signal.signal(sig, handler) for sig in (signal.SIGINT, signal.SIGTERM)} if main_thread else {}
     try:
         args = parser.parse_args(argv)
@@ -440,7 +397,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             parser.print_help()
             return EXIT_USAGE
         if not args.verbose:
-            _quiet_libraries()
+            quiet_libraries()
         if args.command in ("train", "eval", "sweep", "predict"):
             enable_compilation_cache()
         args.handler(args)
@@ -459,7 +416,9 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 def run() -> None:
-    """The console script: :func:`main`, then exit with its status.
+    """The console script: :func:`main` (in a process started again with huge pages for the
+    host's buffers where they are offered: :func:`vocal_jax.process.exec_with_huge_pages`),
+    then exit with its status.
 
     A train stopped before its first step (Ctrl-C, an error) can leave XLA compiling the step on
     a thread (:class:`vocal_jax.loop.CompileAhead`), which cannot be interrupted; the process
@@ -470,6 +429,7 @@ def run() -> None:
     # tracker, which removes them and then warns about each; the command has already said
     # that it stopped (the tracker takes its warning filters from these options).
     sys.warnoptions.append("ignore::UserWarning:multiprocessing.resource_tracker")
+    exec_with_huge_pages()
     status = main()
     loop = sys.modules.get("vocal_jax.loop")
     if loop is not None and loop.compiling():

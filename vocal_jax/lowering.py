@@ -26,10 +26,12 @@ and vmaps the six heads (grouped convolutions, which XLA's GPU backend runs well
     (8 in the default), which XLA:CPU runs at ~16 GFLOP/s; the six stems read the same flow,
     so one stem six times as wide computes the same channels in one convolution (six stems'
     forward and weight gradient at the default size: 58 ms against 20; the default's step
-    266 ms against 206: benchmarks/RESULTS.md, "First run").
+    266 ms against 206: benchmarks/RESULTS.md, "First run");
+(f) the max-pool's forward as one 3×3 window: over the six stems' wide output at the paper's
+    size it runs at a third of the speed of a 1×3 window followed by a 3×1 one.
 
 (a) and (b) become a product of the patch matrix and the kernel (:func:`patches_conv`), (c)
-compares strided taps with the output (:func:`max_pool`), (d) unrolls the heads and (e) fuses
+compares strided taps with the output and (f) pools columns, then rows (:func:`max_pool`), (d) unrolls the heads and (e) fuses
 their stems (``"fused_stem"``); and the convolutions run on XLA:CPU's own Eigen kernels rather
 than YNNPACK (:data:`CPU_YNN_FUSIONS`).
 """
@@ -140,9 +142,10 @@ def xla_max_pool(x: jax.Array, window: tuple[int, int], strides: tuple[int, int]
 def max_pool(x: jax.Array, window: tuple[int, int], strides: tuple[int, int]) -> jax.Array:
     """"SAME"-padded 2-D max pool of (N, H, W, C), with a gradient built from strided taps.
 
-    The forward is XLA's ``reduce_window``; the gradient is XLA's too (each window's upstream
-    gradient goes to its first maximum, in row-major window order), but computed by comparing
-    the kh·kw strided taps with the output and scattering with strided pads (case (c)).
+    The forward is XLA's ``reduce_window`` over the columns, then over the rows (the same
+    maxima, case (f)); the gradient is XLA's (each window's upstream gradient goes to its first
+    maximum, in row-major window order), but computed by comparing the kh·kw strided taps with
+    the output and scattering with strided pads (case (c)).
 
     Args:
       x: (N, H, W, C).
@@ -162,8 +165,13 @@ def max_pool(x: jax.Array, window: tuple[int, int], strides: tuple[int, int]) ->
 
 @partial(jax.custom_vjp, nondiff_argnums=(1, 2))
 def _max_pool(x: jax.Array, window: tuple[int, int], strides: tuple[int, int]) -> jax.Array:
-    pads = lax.padtype_to_pads(x.shape[1:3], window, strides, "SAME")
-    return lax.reduce_window(x, jnp.array(-jnp.inf, x.dtype), lax.max, (1, *window, 1), (1, *strides, 1), [(0, 0), *pads, (0, 0)])
+    # Columns, then rows: the same maxima (max is exact in any order) from two 1-D windows,
+    # 3 + 3 comparisons instead of 9; the stem's pool of the paper's six heads (16 × 112² ×
+    # 384 floats) takes 40 ms against 110–130 as one 3×3 window (case (f)).
+    (top, bottom), (left, right) = lax.padtype_to_pads(x.shape[1:3], window, strides, "SAME")
+    low = jnp.array(-jnp.inf, x.dtype)
+    x = lax.reduce_window(x, low, lax.max, (1, 1, window[1], 1), (1, 1, strides[1], 1), [(0, 0), (0, 0), (left, right), (0, 0)])
+    return lax.reduce_window(x, low, lax.max, (1, window[0], 1, 1), (1, strides[0], 1, 1), [(0, 0), (top, bottom), (0, 0), (0, 0)])
 
 
 def _max_pool_fwd(x: jax.Array, window: tuple[int, int], strides: tuple[int, int]) -> tuple[jax.Array, tuple[jax.Array, jax.Array]]:
