@@ -255,14 +255,23 @@ def machine_info(packages: Sequence[str] = ("jax", "jaxlib", "numpy")) -> dict[s
 
 
 def _cpu_model() -> str:
+    """``model name`` with the family, model and widest vector units: "AMD EPYC" names a Zen 3 and a Zen 5."""
+    fields: dict[str, str] = {}
     try:
         with open("/proc/cpuinfo") as f:
             for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
+                key, _, value = line.partition(":")
+                if not line.strip():
+                    break  # the first processor says it for all
+                fields[key.strip()] = value.strip()
     except OSError:
-        pass
-    return platform.processor() or "unknown"
+        return platform.processor() or "unknown"
+    flags = set(fields.get("flags", "").split())
+    vector = "amx_bf16" if "amx_bf16" in flags else "avx512f" if "avx512f" in flags else "avx2" if "avx2" in flags else None
+    detail = [f"family {fields['cpu family']} model {fields['model']}" if "cpu family" in fields and "model" in fields else None, vector]
+    detail = [d for d in detail if d]
+    name = fields.get("model name") or platform.processor() or "unknown"
+    return f"{name} ({', '.join(detail)})" if detail else name
 
 
 def _git_commit() -> str | None:

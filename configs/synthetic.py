@@ -16,8 +16,9 @@ Run::
     vocal-jax eval runs/synthetic
 
 Expected on a 2-core CPU: the whole first run (rendering, flow, training, eval) in seven to ten
-minutes (403–590 s measured on one 2-core AMD EPYC in a day whose machine speed moved by a
-third: benchmarks/RESULTS.md, "First run": "900 training steps"; with 800 steps, in one run,
+minutes (434–484 s with huge pages on a 2-core Zen 3 and a Zen 5 AMD EPYC: benchmarks/RESULTS.md,
+"Huge pages"; 403–590 s with 4 KiB pages on the Zen 5 in a day whose machine speed moved by a
+third: "First run": "900 training steps"; with 800 steps, in one run,
 602 s against 638 for the 224 window of ``synthetic:narrow``, "The wide window at half
 resolution", and 551 s once the step compiled during the rendering, "The step compiled while
 the data is made"). Both frames of a pair are contrast-equalised before the flow
@@ -25,8 +26,8 @@ the data is made"). Both frames of a pair are contrast-equalised before the flow
 real or rendered, and Farneback runs at half the frames' resolution (``data.flow_scale``): the
 window is resized from 352 to 64 px anyway, and the flow costs a quarter. With 900 training
 steps, over the four test drives t_rel is 5.0–5.6 % and r_rel 3.3–4.0 deg/100 m over three seeds
-(means 5.23 % / 3.72; 5.02 % / 3.29 with seed 0), under 3.7 % on three of the four drives and
-10–13 % on the suburb drive, whose two sharp turns show Farneback a facade's repeating windows and a flat sky (in the
+(means 5.23 % / 3.72; 5.02 % / 3.29 with seed 0, 5.99 % / 4.28 on a Zen 3, whose rounding
+differs), under 3.7 % on three of the four drives and 10–13 % on the suburb drive, whose two sharp turns show Farneback a facade's repeating windows and a flat sky (in the
 224 window its flow there points the wrong way and the drive drifts 22–27 %: benchmarks/RESULTS.md,
 "First run": "With the contrast equalisation"). The worlds' asphalt is as faint as real asphalt, with lane markings on it,
 their skies are as flat as real KITTI's (renderer 6's look), four manoeuvres in ten are ramps,
