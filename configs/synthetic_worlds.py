@@ -15,11 +15,12 @@ Run::
     # the variety study: 1, 2, 3 or 6 distinct training worlds at the pairs of one drive
     vocal-jax sweep --config synthetic_worlds --variety 1 2 3 6 --out runs/variety_sweep
 
-Expected on a 2-core CPU, in about 28 minutes from an empty cache (train 25, eval 3): t_rel
-7.1 % and r_rel 3.6 deg/100 m over the six test drives in the run measured, in-family 7.7 % and
-out-of-family 6.4 % (the classical baseline with the true scale: 8.1 % / 4.8); on the real
-residential clip of ``../shared/data/kitti-real`` a forward-speed error of about 4 % (path ratio
-1.03), on the real on-ramp about 25 %, read slow (its ``kitti`` drives take no ramps, so the
+Expected on a 2-core CPU, in 23–28 minutes from an empty cache (train 20–25, eval 3): t_rel
+7.1 % and r_rel 3.6 deg/100 m over the six test drives in the run measured on a Zen 5 EPYC,
+in-family 7.7 % and out-of-family 6.4 % (8.5 % / 4.0, 9.8 and 7.0 on a Zen 3, whose rounding
+trains another model; the classical baseline with the true scale: 8.1 % / 4.8); on the real
+residential clip of ``../shared/data/kitti-real`` a forward-speed error of 4–5 % (path ratio
+1.02–1.03), on the real on-ramp 25–27 %, read slow (its ``kitti`` drives take no ramps, so the
 on-ramp's sharp turns are beyond anything it trained on). Each measured run, with its times,
 machine and commit, is in benchmarks/RESULTS.md ("Synthetic worlds", "Real clips").
 
