@@ -260,16 +260,15 @@ def _cpu_model() -> str:
     try:
         with open("/proc/cpuinfo") as f:
             for line in f:
-                key, _, value = line.partition(":")
                 if not line.strip():
                     break  # the first processor says it for all
+                key, _, value = line.partition(":")
                 fields[key.strip()] = value.strip()
     except OSError:
         return platform.processor() or "unknown"
     flags = set(fields.get("flags", "").split())
-    vector = "amx_bf16" if "amx_bf16" in flags else "avx512f" if "avx512f" in flags else "avx2" if "avx2" in flags else None
-    detail = [f"family {fields['cpu family']} model {fields['model']}" if "cpu family" in fields and "model" in fields else None, vector]
-    detail = [d for d in detail if d]
+    detail = [f"family {fields['cpu family']} model {fields['model']}"] if {"cpu family", "model"} <= fields.keys() else []
+    detail += [unit for unit in ("amx_bf16", "avx512f", "avx2") if unit in flags][:1]  # the widest
     name = fields.get("model name") or platform.processor() or "unknown"
     return f"{name} ({', '.join(detail)})" if detail else name
 

@@ -34,10 +34,10 @@ def test_nothing_changes_where_huge_pages_would_not_come(glibc, thp):
 
 def test_the_process_starts_again_with_the_tunable_and_its_arguments():
     try:
-        offered = "[madvise]" in process.THP_SETTING.read_text() and process.huge_pages_environment({}, glibc=os.confstr("CS_GNU_LIBC_VERSION") or "", thp=MADVISE)
-    except OSError:
-        offered = False
-    if not offered:
+        offered = process.huge_pages_environment({}, glibc=os.confstr("CS_GNU_LIBC_VERSION") or "", thp=process.THP_SETTING.read_text())
+    except (OSError, ValueError):
+        offered = None
+    if offered is None:
         pytest.skip("this machine gives no huge pages on request (or its C library cannot ask): nothing to start again")
     script = textwrap.dedent(
         """

@@ -19,7 +19,6 @@ from vocal_jax.workers import WorkerPool
 REPO = Path(__file__).resolve().parents[1]
 
 
-
 def _children(pid: int) -> list[int]:
     """Live (not zombie) child processes of ``pid``, read from /proc."""
     out = []

@@ -31,9 +31,9 @@ and vmaps the six heads (grouped convolutions, which XLA's GPU backend runs well
     size it runs at a third of the speed of a 1×3 window followed by a 3×1 one.
 
 (a) and (b) become a product of the patch matrix and the kernel (:func:`patches_conv`), (c)
-compares strided taps with the output and (f) pools columns, then rows (:func:`max_pool`), (d) unrolls the heads and (e) fuses
-their stems (``"fused_stem"``); and the convolutions run on XLA:CPU's own Eigen kernels rather
-than YNNPACK (:data:`CPU_YNN_FUSIONS`).
+compares strided taps with the output and (f) pools columns, then rows (:func:`max_pool`), (d)
+unrolls the heads and (e) fuses their stems (``"fused_stem"``); and the convolutions run on
+XLA:CPU's own Eigen kernels rather than YNNPACK (:data:`CPU_YNN_FUSIONS`).
 """
 
 from __future__ import annotations
@@ -167,7 +167,7 @@ def max_pool(x: jax.Array, window: tuple[int, int], strides: tuple[int, int]) ->
 def _max_pool(x: jax.Array, window: tuple[int, int], strides: tuple[int, int]) -> jax.Array:
     # Columns, then rows: the same maxima (max is exact in any order) from two 1-D windows,
     # 3 + 3 comparisons instead of 9; the stem's pool of the paper's six heads (16 × 112² ×
-    # 384 floats) takes 40 ms against 110–130 as one 3×3 window (case (f)).
+    # 384 floats) takes 38–40 ms against 110–135 as one 3×3 window (case (f)).
     (top, bottom), (left, right) = lax.padtype_to_pads(x.shape[1:3], window, strides, "SAME")
     low = jnp.array(-jnp.inf, x.dtype)
     x = lax.reduce_window(x, low, lax.max, (1, 1, window[1], 1), (1, 1, strides[1], 1), [(0, 0), (0, 0), (left, right), (0, 0)])

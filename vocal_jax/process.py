@@ -9,9 +9,10 @@ call (the paper's stem output alone, 64 × 112² × 384 floats, is 1.2 GB), glib
 large to ``mmap``, and the kernel then faults them in 4 KiB at a time, each call again. Where
 transparent huge pages are offered on request (``/sys/kernel/mm/transparent_hugepage/enabled``
 is ``madvise``, the common default), glibc's tunable ``glibc.malloc.hugetlb=1`` asks for them,
-so a large buffer costs hundreds of faults instead of hundreds of thousands. On a 2-core AMD
-EPYC a ReLU over a 308 MB array took 23 ms with it against 97 without, the default's training
-step 133–155 ms against 196–216 (benchmarks/RESULTS.md, "Huge pages"). glibc reads its tunables only when
+so a large buffer costs hundreds of faults instead of hundreds of thousands. On a 2-core Zen 5
+AMD EPYC a ReLU over a 308 MB array took 23 ms with it against 97 without, the default's training
+step 133–155 ms against 196–216; on a Zen 3, whose convolutions are slower, the README's main
+job took 450–484 s against 553–589 (benchmarks/RESULTS.md, "Huge pages"). glibc reads its tunables only when
 a process starts, so :func:`exec_with_huge_pages` starts the command again, at once, with the
 tunable set (before any work: nothing is done twice). A ``GLIBC_TUNABLES`` that already names
 ``glibc.malloc.hugetlb`` is the user's choice and is kept (``glibc.malloc.hugetlb=0`` turns it
