@@ -44,6 +44,7 @@ import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
 from benchmarks import harness  # noqa: E402
+from vocal_jax import process  # noqa: E402
 from vocal_jax.data import cache, kitti  # noqa: E402
 from vocal_jax.flow import FLOW_MARGIN, FlowWindow, center_crop, farneback, pair_flow  # noqa: E402
 from vocal_jax.synth.dataset import synthesize  # noqa: E402
@@ -231,6 +232,8 @@ def summary_rows(payload: dict[str, Any], align: int = 1) -> list[dict[str, Any]
 
 
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
+    if argv is None:  # from the command line: as vocal-jax runs (huge pages), like harness.main
+        process.exec_with_huge_pages()
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--worlds", nargs="+", default=["street", "downtown", "suburb", "parking", "countryside"])
     p.add_argument("--frames", type=int, default=20, help="frames per rendered drive")
