@@ -99,6 +99,18 @@ def test_the_kept_classical_result_is_read_back_only_for_the_same_frames_and_set
     assert baselines.load_classical(path, key) is None
 
 
+def test_a_camera_matrix_cut_from_a_projection_matrix_gives_the_same_motion(drive: kitti.KittiSequence) -> None:
+    """``P[:, :3]`` of a KITTI ``calib.txt`` row is a strided view, which OpenCV 5's USAC
+    estimators misread (no model on any pair): the baseline must not depend on the layout."""
+    projection = np.hstack([drive.intrinsics, np.zeros((3, 1))])
+    view = projection[:, :3]
+    assert not view.flags["C_CONTIGUOUS"]
+    a, b = (kitti.read_image(p) for p in drive.images[:2])
+    from_view, from_copy = baselines.pair_motion(a, b, view), baselines.pair_motion(a, b, drive.intrinsics)
+    assert from_view.ok and from_copy.ok
+    np.testing.assert_array_equal(from_view.motion, from_copy.motion)
+
+
 def test_pair_motion_without_texture_fails_cleanly() -> None:
     flat = np.full((120, 200), 128, np.uint8)
     est = baselines.pair_motion(flat, flat, np.array([[100.0, 0, 100], [0, 100, 60], [0, 0, 1]]))

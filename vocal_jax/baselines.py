@@ -81,6 +81,9 @@ def pair_motion(prev: np.ndarray, nxt: np.ndarray, intrinsics: np.ndarray, *, me
       intrinsics: (3, 3) camera matrix.
       method: the robust estimator of ``cv2.findEssentialMat`` (USAC_MAGSAC by default).
     """
+    # OpenCV 5's USAC estimators find no model at all when the camera matrix is a strided view
+    # (``P[:, :3]`` of a KITTI projection), while plain RANSAC reads the same view correctly.
+    intrinsics = np.ascontiguousarray(intrinsics, dtype=np.float64)
     p0, p1 = track_corners(prev, nxt)
     if len(p0) < MIN_TRACKS:
         return PairMotion(np.eye(4), len(p0), 0, False)
