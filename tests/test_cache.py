@@ -301,4 +301,45 @@ def test_another_focal_length_is_resampled_to_the_models_camera(tmp_path, capsys
     np.testing.assert_allclose(flows("resampled", "03"), own, atol=0.05)
     manifests = {n: json.loads((tmp_path / "resampled" / n / "manifest.json").read_text())["camera"] for n in names}
     assert manifests["00"] is None and manifests["03"] is None
-    assert manifests["01"]["from"]["fx"] == 255.0 and manifests["01"]["to"] == {"fx": 300.0, "fy": 300.0, "cx": 159.5, "cy": 79.5, "width": 320, "height": 160}
+    assert manifests["01"]["from"]["fx"] == 255.0 and manifests["01"]["to"] == {"fx": 300.0, "fy": 300.0, "cx": 159.5, "cy": 79.5, "width": 320, "height": 160, "pitch": 0.0}
+
+
+def test_a_camera_looking_down_is_turned_to_the_models_mount(tmp_path, capsys):
+    """The drive of the test above seen by the model's camera and by the same camera mounted 2°
+    down (its optical axis turned about x; the car and its path the same): as it is, the tilted
+    camera's window sees the road nearer in every row and its flow is off by pixels; turned to the
+    model's mount (``pitch=``, docs/conventions.md §3) it is the model camera's own flow within a
+    fraction of a pixel (seen: median 1.62 px off as it is, 0.16 px turned). The manifest records the pitch and one line says so; the tilted camera's
+    motions are the level camera's in its axes (geometry.change_frame)."""
+    from vocal_jax.flow import Camera
+    from vocal_jax.synth import scene
+
+    size = (320, 160)
+    drive = geometry.chain(geometry.se3_from_6dof(np.tile([0.0, 0.0, 1.5, 0.0, 0.03, 0.0], (19, 1))))
+    world, poses = scene.build_world(drive, seed=2, family=scene.FAMILIES["textured"]), drive[10:14]
+    model_k = np.array([[300.0, 0, 159.5], [0, 300.0, 79.5], [0, 0, 1]])
+    tilt = np.radians(2.0)
+    down = np.eye(4)
+    down[:3, :3] = geometry.rotation_from_euler(np.array([-tilt, 0.0, 0.0]))  # the optical axis 2° below the level one
+    root = tmp_path / "data"
+    _render_drive(root, "00", model_k, size, poses, world)
+    _render_drive(root, "01", model_k, size, poses @ down, world)
+    model = Camera.from_matrix(model_k, size)
+    window = FlowWindow("crop", crop=128, size=128)
+    cache.prepare(root, tmp_path / "as_is", ["00", "01"], window=window, progress=False, camera=model)
+    assert capsys.readouterr().err == ""  # the same intrinsics: nothing to resample without the pitch
+    cache.prepare(root, tmp_path / "turned", ["01"], window=window, progress=False, camera=model, pitch=tilt)
+    note = capsys.readouterr().err.strip()
+    assert note.startswith("vocal-jax: note: 01: fx 300.00") and "looking 2.00° below its travel" in note and "resampled to the model's camera" in note
+    flows = lambda folder, name: cache.load_sequence(tmp_path / folder, name)[0].astype(np.float32)  # noqa: E731
+    own = flows("as_is", "00")
+    moving = np.linalg.norm(own, axis=-1) > 1.0
+    error = lambda f: float(np.median(np.linalg.norm(f - own, axis=-1)[moving]))  # noqa: E731
+    before, after = error(flows("as_is", "01")), error(flows("turned", "01"))
+    assert before > 0.5 and after < 0.3 and after < 0.3 * before, (before, after)
+    manifest = json.loads((tmp_path / "turned" / "01" / "manifest.json").read_text())["camera"]
+    assert manifest["from"]["pitch"] == pytest.approx(tilt) and manifest["to"]["pitch"] == 0.0
+    tilted = kitti.open_sequence(root, "01")
+    rotation = cache.sequence_camera(tilted, pitch=tilt).rotation_to(model)
+    level = geometry.relative_motions(kitti.open_sequence(root, "00").poses)
+    np.testing.assert_allclose(geometry.change_frame(level, rotation), geometry.relative_motions(tilted.poses), atol=1e-6)

@@ -100,6 +100,19 @@ def test_bad_shapes_raise():
         geometry.relative_6dof(np.zeros((3, 3, 3)))
 
 
+def test_change_frame_commutes_with_chaining_and_inverts():
+    """Motions of one camera in another's axes on the same rig: chaining them gives the poses in
+    those axes, and the inverse rotation brings them back."""
+    rng = np.random.default_rng(4)
+    steps = geometry.se3_from_6dof(np.column_stack([rng.normal(0, 0.1, (7, 2)), rng.uniform(0.5, 1.5, 7), rng.normal(0, 0.02, (7, 3))]))
+    r = geometry.rotation_from_euler(np.array([0.03, -0.01, 0.02]))
+    moved = geometry.change_frame(steps, r)
+    np.testing.assert_allclose(geometry.chain(moved), geometry.change_frame(geometry.chain(steps), r), atol=1e-12)
+    np.testing.assert_allclose(geometry.change_frame(moved, r.T), steps, atol=1e-12)
+    np.testing.assert_allclose(geometry.rotation_angle(moved[:, :3, :3]), geometry.rotation_angle(steps[:, :3, :3]), atol=1e-12)  # a turn is a turn
+    np.testing.assert_allclose(np.linalg.norm(moved[:, :3, 3], axis=1), np.linalg.norm(steps[:, :3, 3], axis=1), atol=1e-12)
+
+
 def test_mirror_changes_the_labels_as_the_matrices_say():
     """mirror_6dof(v) is the six numbers of M·T(v)·M, M = diag(−1, 1, 1, 1), for any motion."""
     rng = np.random.default_rng(7)

@@ -319,6 +319,30 @@ def test_eval_says_whether_it_averaged_with_the_mirror_or_took_the_temporal_medi
     assert "an odd number of pairs" in capsys.readouterr().err
 
 
+def test_eval_turns_a_camera_looking_down_to_the_models_mount_and_its_motions_back(run, tmp_path, capsys):
+    """`--camera-pitch DEG` (docs/conventions.md §3): the frames are turned to the model's mount
+    before the flow, and the model's motions come back in the footage camera's axes: turned by
+    the same rotation once more, the written motions are what the model reads from the turned
+    frames' flow. One line and the report say so; a pitch beyond ±30° is refused in one line."""
+    from vocal_jax.data import cache, pipeline
+    from vocal_jax.predict import load_run, predict_trajectory
+
+    run_dir, foreign = run
+    out = tmp_path / "pitched"
+    args = ["eval", str(run_dir), "--data", str(foreign), "--sequences", "02", "--out", str(out), "--no-progress", "--no-classical"]
+    assert cli.main([*args, "--camera-pitch", "1.5"]) == 0
+    assert "looking 1.50° below its travel" in capsys.readouterr().err
+    assert "looks 1.50° below its direction of travel" in (out / "report.md").read_text()
+    loaded = load_run(run_dir)
+    rotation = cache.sequence_camera(kitti.open_sequence(foreign, "02"), pitch=np.radians(1.5)).rotation_to(loaded.meta.camera)
+    read = predict_trajectory(loaded, pipeline.eval_batches(out / "flow_cache", "02", batch_size=loaded.batch_size)).motion
+    written = geometry.relative_motions(kitti.read_poses(out / "poses" / "02.txt"))
+    np.testing.assert_allclose(geometry.change_frame(written, rotation.T), geometry.se3_from_6dof(read), atol=2e-5)
+    assert not np.allclose(written, geometry.se3_from_6dof(read), atol=1e-4)  # the axes did change
+    assert cli.main(["eval", str(run_dir), "--camera-pitch", "45"]) == 2
+    assert "within ±30" in capsys.readouterr().err
+
+
 def test_the_temporal_median_drops_a_few_wrong_pairs_and_keeps_steady_motion():
     """docs/conventions.md §9: each number is the median of the K pairs centred on its pair,
     the window cut at the ends; a ramp (steady acceleration) passes unchanged away from them."""

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import math
 import os
 import signal
 import sys
@@ -91,6 +92,19 @@ def _odd_pairs(text: str) -> int:
     if k % 2 == 0:
         raise argparse.ArgumentTypeError(f"an odd number of pairs ≥ 1 (1: none), e.g. 9; got {text!r}")
     return k
+
+
+MAX_CAMERA_PITCH = 30.0  # degrees: beyond it the window's rows leave the road and the sky
+
+
+def _pitch_degrees(text: str) -> float:
+    try:
+        deg = float(text)
+    except ValueError:
+        deg = math.nan
+    if not abs(deg) <= MAX_CAMERA_PITCH:
+        raise argparse.ArgumentTypeError(f"degrees below the direction of travel, within ±{MAX_CAMERA_PITCH:g} (negative: looking up), e.g. 1.2; got {text!r}")
+    return deg
 
 
 # ---------------------------------------------------------------------------------------------
@@ -189,7 +203,8 @@ def _eval(args: argparse.Namespace) -> None:
         out = args.out or args.run_dir / "eval"
         check_output_dir(out, inputs=[args.data] if args.data else [])  # never over the data it reads
         res = evaluate_run(args.run_dir, data_root=args.data, cache_dir=args.cache, sequences=args.sequences, out=out, step=args.step,
-                           classical=not args.no_classical, mirror_average=args.mirror_average, median=args.median, progress=not args.no_progress)
+                           classical=not args.no_classical, mirror_average=args.mirror_average, median=args.median,
+                           pitch=math.radians(args.camera_pitch), progress=not args.no_progress)
     overall, pairs = res["kitti"]["all"], res["pairs"]["all"]
     if overall["segments"]:
         print(f"t_rel {overall['t_rel']:.2f} %  r_rel {overall['r_rel']:.2f} deg/100 m over {overall['segments']} segments")
@@ -251,7 +266,8 @@ def _predict(args: argparse.Namespace) -> None:
     run = load_run(args.run_dir, step=args.step, mirror_average=args.mirror_average, median=args.median)
     with WorkerPool(args.workers) as pool:  # one pool for every sequence of the command
         for source in footages:
-            done = predict_footage(run, source, args.out, workers=pool, resize=args.resize, progress=not args.no_progress)
+            done = predict_footage(run, source, args.out, workers=pool, resize=args.resize, pitch=math.radians(args.camera_pitch),
+                                   progress=not args.no_progress)
             print(f"{done['name']}: {done['frames']} poses, {done['length_m']:.1f} m → {args.out / (done['name'] + '.txt')} (.tum, _motion.csv, _trajectory.png)")
     if args.submission:
         names = [f.name for f in footages if f.name in KITTI_TEST_SEQUENCES]
@@ -266,6 +282,9 @@ def _test_time_options(p: argparse.ArgumentParser) -> None:
                    help="average each pair's motion with its mirrored flow window's, mirrored back (twice the model's work)")
     p.add_argument("--median", type=_odd_pairs, default=1, metavar="K",
                    help="each pair's motion the median of the K pairs centred on it, K odd (default 1: none)")
+    p.add_argument("--camera-pitch", type=_pitch_degrees, default=0.0, metavar="DEG",
+                   help="degrees the footage's camera looks below the direction of travel, relative to the model's camera "
+                        "(rendered drives: level; KITTI's looks about 1° down): frames turned to the model's mount, motions turned back (default 0)")
 
 
 # ---------------------------------------------------------------------------------------------

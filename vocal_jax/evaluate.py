@@ -52,6 +52,7 @@ def evaluate_run(
     classical: bool = True,
     mirror_average: bool = False,
     median: int = 1,
+    pitch: float = 0.0,
     progress: bool = True,
 ) -> dict[str, Any]:
     """Evaluate a trained run on its test sequences (or ``sequences``); see the module docstring.
@@ -70,6 +71,9 @@ def evaluate_run(
         §9; off: the paper's prediction).
       median: each pair's motion the median of this many pairs centred on it, an odd number
         (docs/conventions.md §9; 1: none, the paper's prediction).
+      pitch: radians the sequences' camera looks below the direction of travel, relative to
+        the model's camera (docs/conventions.md §3; 0: the same mount): their frames are turned
+        to the model's mount before the flow, and its motions turned back.
       progress: progress bars.
 
     Returns:
@@ -86,9 +90,9 @@ def evaluate_run(
     names = list(sequences or c.data.test_sequences)
     opened = {name: kitti.open_sequence(root, name) for name in names}  # checked before any work
     with WorkerPool(c.data.prepare_workers) as pool:
-        cache.prepare(root, cache_path, names, window=run.window, workers=pool, progress=progress, camera=run.meta.camera)
+        cache.prepare(root, cache_path, names, window=run.window, workers=pool, progress=progress, camera=run.meta.camera, pitch=pitch)
         vo = _classical(pool, opened, cache_path) if classical else None
-        results = _evaluate_sequences(run, run_dir, root, own_root, cache_path, opened, vo, step=step, out=out, progress=progress)
+        results = _evaluate_sequences(run, run_dir, root, own_root, cache_path, opened, vo, step=step, out=out, pitch=pitch, progress=progress)
     return results
 
 
@@ -119,7 +123,7 @@ def _classical(pool: WorkerPool, opened: dict[str, kitti.KittiSequence], cache_p
 
 def _evaluate_sequences(
     run: LoadedRun, run_dir: str | Path, root: Path, own_root: Path, cache_path: Path, opened: dict[str, kitti.KittiSequence],
-    vo: Iterator[tuple[np.ndarray, dict]] | None, *, step: str | int, out: Path, progress: bool,
+    vo: Iterator[tuple[np.ndarray, dict]] | None, *, step: str | int, out: Path, pitch: float, progress: bool,
 ) -> dict[str, Any]:
     """:func:`evaluate_run` once the flow is cached: ``vo`` yields the classical baseline of
     each sequence in turn (None: no classical baseline)."""
@@ -134,7 +138,9 @@ def _evaluate_sequences(
     sources: dict[str, dict[str, metrics.SegmentErrors]] = {v: {} for v in metrics.DRIFT_SOURCES}
     for name in progress_bar(names, desc="eval", unit="seq", enabled=progress):
         seq = opened[name]
-        trajectory = predict_trajectory(run, pipeline.eval_batches(cache_path, name, batch_size=run.batch_size))
+        # The frames were turned to the model's mount (cache.prepare); its motions come back in this camera's axes.
+        rotation = cache.sequence_camera(seq, pitch=pitch).rotation_to(meta.camera) if pitch != meta.camera.pitch else None
+        trajectory = predict_trajectory(run, pipeline.eval_batches(cache_path, name, batch_size=run.batch_size), rotation=rotation)
         times = seq.times if seq.times is not None else np.arange(len(seq)) / 10.0
         write_sequence(out / "poses", name, trajectory, times)
         estimates = _baselines(run, seq, trajectory, methods, vo)
@@ -176,6 +182,9 @@ def _evaluate_sequences(
         notes.append("Each pair's motion is the mean of the model's on its flow window and, mirrored back, on the mirrored window (mirror average).")
     if run.median > 1:
         notes.append(f"Each pair's motion is the median of the {run.median} pairs centred on it (temporal median).")
+    if pitch != meta.camera.pitch:
+        notes.append(f"The frames' camera looks {np.degrees(pitch):.2f}° below its direction of travel (as given), the model's "
+                     f"{np.degrees(meta.camera.pitch):.2f}°: frames turned to the model's mount before the flow, motions turned back.")
     if set(c.data.val_sequences) & set(names):
         notes.append(f"The checkpoint was selected on validation sequences {', '.join(c.data.val_sequences)}, which are also test sequences here.")
     notes.append(f"Feature-ranking principal directions: fitted on {meta.ranking_pairs} training pairs when the checkpoint was saved (stored in it).")

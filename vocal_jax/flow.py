@@ -187,11 +187,18 @@ class WindowError(ValueError):
 
 @dataclasses.dataclass(frozen=True)
 class Camera:
-    """A pinhole camera: focal lengths and principal point (pixels) and its frame size.
+    """A pinhole camera: focal lengths and principal point (pixels), its frame size, and how far
+    it looks below the direction the car travels.
 
     A model is trained for one camera (:class:`vocal_jax.checkpoints.Meta` stores it): a
-    camera with another focal length scales every translation flow, and one whose principal
-    point sits elsewhere in its frame shows the centre window other rays (docs/conventions.md §3).
+    camera with another focal length scales every translation flow, one whose principal
+    point sits elsewhere in its frame shows the centre window other rays, and one mounted
+    looking down sees the road nearer in every row, so a model trained level reads it fast
+    (about 10 % a degree; docs/conventions.md §3).
+
+    Attributes:
+      pitch: radians the optical axis looks below the direction of travel (the mount; the
+        renders' camera looks along it: 0). Positive: looking down.
     """
 
     fx: float
@@ -200,36 +207,49 @@ class Camera:
     cy: float
     width: int
     height: int
+    pitch: float = 0.0
 
     @classmethod
-    def from_matrix(cls, k: np.ndarray, size: tuple[int, int]) -> Camera:
-        """From a (3, 3) camera matrix and the (width, height) of its frames."""
+    def from_matrix(cls, k: np.ndarray, size: tuple[int, int], *, pitch: float = 0.0) -> Camera:
+        """From a (3, 3) camera matrix, the (width, height) of its frames and its mount's pitch (rad)."""
         k = np.asarray(k, np.float64)
-        return cls(float(k[0, 0]), float(k[1, 1]), float(k[0, 2]), float(k[1, 2]), int(size[0]), int(size[1]))
+        return cls(float(k[0, 0]), float(k[1, 1]), float(k[0, 2]), float(k[1, 2]), int(size[0]), int(size[1]), float(pitch))
 
     @property
     def matrix(self) -> np.ndarray:
         """The (3, 3) camera matrix."""
         return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
 
+    def rotation_to(self, target: Camera) -> np.ndarray:
+        """(3, 3) the rotation taking this camera's coordinates (x right, y down, z forward) to
+        ``target``'s, both on the same car: about x, by the difference of their pitches.
+
+        >>> Camera(500.0, 500.0, 0.0, 0.0, 10, 10, pitch=0.1).rotation_to(Camera(500.0, 500.0, 0.0, 0.0, 10, 10)).round(3)[1:].tolist()
+        [[0.0, 0.995, 0.1], [0.0, -0.1, 0.995]]
+        """
+        a = target.pitch - self.pitch
+        return np.array([[1.0, 0.0, 0.0], [0.0, np.cos(a), -np.sin(a)], [0.0, np.sin(a), np.cos(a)]])
+
     def window_rays(self, window: FlowWindow) -> tuple[float, ...]:
-        """What fixes the rays the network window sees: the focal lengths, and the window's
+        """What fixes the rays the network window sees: the focal lengths, the window's
         top-left corner relative to the principal point (the whole frame in ``"resize"``
-        mode, whose size then matters too)."""
+        mode, whose size then matters too), and the pitch (as pixels at the principal point)."""
+        turn = self.fy * self.pitch
         if window.mode == "resize":
-            return self.fx, self.fy, -self.cx, -self.cy, self.width, self.height
+            return self.fx, self.fy, -self.cx, -self.cy, self.width, self.height, turn
         top, left = window.corner(self.height, self.width)
-        return self.fx, self.fy, left - self.cx, top - self.cy
+        return self.fx, self.fy, left - self.cx, top - self.cy, turn
 
     def describe(self) -> str:
-        """One line: ``fx … fy … cx … cy … (W×H)``."""
-        return f"fx {self.fx:.2f} fy {self.fy:.2f} cx {self.cx:.2f} cy {self.cy:.2f} ({self.width}×{self.height})"
+        """One line: ``fx … fy … cx … cy … (W×H)``, and the pitch where the camera has one."""
+        pitch = f", looking {np.degrees(self.pitch):.2f}° below its travel" if self.pitch else ""
+        return f"fx {self.fx:.2f} fy {self.fy:.2f} cx {self.cx:.2f} cy {self.cy:.2f} ({self.width}×{self.height}){pitch}"
 
     def scaled(self, size: tuple[int, int]) -> Camera:
         """This camera's frames resized to ``size`` (width, height)."""
         sx, sy = size[0] / self.width, size[1] / self.height
         # Pixel centres: x' + 0.5 = (x + 0.5)·s (OpenCV's resize).
-        return Camera(self.fx * sx, self.fy * sy, (self.cx + 0.5) * sx - 0.5, (self.cy + 0.5) * sy - 0.5, int(size[0]), int(size[1]))
+        return Camera(self.fx * sx, self.fy * sy, (self.cx + 0.5) * sx - 0.5, (self.cy + 0.5) * sy - 0.5, int(size[0]), int(size[1]), self.pitch)
 
 
 CAMERA_TOL_PX = 0.01
@@ -258,10 +278,11 @@ def resampling_note(where: str, source: Camera, target: Camera) -> str:
 def to_camera(frame: np.ndarray, source: Camera, target: Camera) -> np.ndarray:
     """A frame of ``source`` as ``target`` would see it: (target.height, target.width) uint8.
 
-    Every target pixel looks along its ray into the source frame (``K_target · K_source⁻¹``,
-    bilinear); rays outside the source frame take its nearest edge pixel.
+    Every target pixel looks along its ray into the source frame (``K_target · R · K_source⁻¹``,
+    R the mounts' rotation :meth:`Camera.rotation_to`; bilinear); rays outside the source frame
+    take its nearest edge pixel.
     """
-    h = target.matrix @ np.linalg.inv(source.matrix)
+    h = target.matrix @ source.rotation_to(target) @ np.linalg.inv(source.matrix)
     return cv2.warpPerspective(frame, h, (target.width, target.height), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
 
 

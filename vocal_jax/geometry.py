@@ -177,6 +177,31 @@ MIRROR_SIGNS = np.array([-1.0, 1.0, 1.0, 1.0, -1.0, -1.0])
 """What the mirror does to the six numbers (docs/conventions.md §9)."""
 
 
+def change_frame(transforms: np.ndarray, rotation: np.ndarray) -> np.ndarray:
+    """Motions or poses of one camera expressed in another camera's axes on the same rig.
+
+    Args:
+      transforms: (..., 4, 4) motions (camera i+1 in camera i's frame) or poses relative to
+        the first frame, in the axes of camera B.
+      rotation: (3, 3) the rotation taking camera A's coordinates to camera B's
+        (:meth:`vocal_jax.flow.Camera.rotation_to`), both at the same place.
+
+    Returns:
+      (..., 4, 4) the same motions in camera A's axes: Rᵀ · T · R with R the rotation as a
+      4 × 4 transform. Chaining commutes with it, so motions and their poses stay consistent.
+
+    B looks along the travel, A 0.02 rad below it, so in A's axes the travel points up (y is down):
+
+    >>> r = rotation_from_euler(np.array([-0.02, 0.0, 0.0]))
+    >>> forward = se3_from_6dof(np.array([0.0, 0.0, 1.0, 0.0, 0.0, 0.0]))
+    >>> change_frame(forward, r)[:3, 3].round(4).tolist()
+    [0.0, -0.02, 0.9998]
+    """
+    r = np.eye(4)
+    r[:3, :3] = rotation
+    return r.T @ np.asarray(transforms, np.float64) @ r
+
+
 def mirror_6dof(v: np.ndarray) -> np.ndarray:
     """The motion of the left–right mirrored world: ``M · T · M`` with M = :data:`MIRROR`.
 

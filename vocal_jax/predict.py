@@ -151,7 +151,8 @@ class Trajectory:
     rows: dict[str, np.ndarray]
 
 
-def predict_trajectory(run: LoadedRun, batches: Iterable[tuple[Batch, int]], *, keep_features: bool = True) -> Trajectory:
+def predict_trajectory(run: LoadedRun, batches: Iterable[tuple[Batch, int]], *, keep_features: bool = True,
+                       rotation: np.ndarray | None = None) -> Trajectory:
     """Run the model over batches of flow windows and chain the motions into poses.
 
     Args:
@@ -159,6 +160,9 @@ def predict_trajectory(run: LoadedRun, batches: Iterable[tuple[Batch, int]], *, 
       batches: ``(batch, valid)`` pairs: from the cache (:func:`vocal_jax.data.pipeline.eval_batches`)
         or streamed (:func:`flow_batches`).
       keep_features: keep the (6, n, D) features (the ranking needs them; streaming does not).
+      rotation: (3, 3) from the footage camera's axes to the model camera's
+        (:meth:`vocal_jax.flow.Camera.rotation_to`) where the frames were turned to the model's
+        mount: the motions, read in the model camera's axes, are given back in the footage's.
     """
     rows = predict_rows(run.predict, run.variables, run.mesh, batches, mirror=run.mirror_average, keep_features=keep_features)
     if "predictions" not in rows:
@@ -168,7 +172,11 @@ def predict_trajectory(run: LoadedRun, batches: Iterable[tuple[Batch, int]], *, 
         motion = mirror_average(motion, run.meta.labels.to_metric(rows["mirror_predictions"]))
     if run.median > 1:
         motion = temporal_median(motion, run.median)
-    return Trajectory(motion=motion, poses=geometry.chain(geometry.se3_from_6dof(motion)), rows=rows)
+    steps = geometry.se3_from_6dof(motion)
+    if rotation is not None:
+        steps = geometry.change_frame(steps, rotation)
+        motion = geometry.sixdof_from_se3(steps)
+    return Trajectory(motion=motion, poses=geometry.chain(steps), rows=rows)
 
 
 def mirror_average(motion: np.ndarray, mirrored: np.ndarray) -> np.ndarray:
@@ -258,13 +266,17 @@ def write_submission(out: Path, names: list[str]) -> Path:
 # The command.
 
 
-def footage_resample(run: LoadedRun, footage: footage_lib.Footage, resize: tuple[int, int] | None) -> tuple[Camera, Camera] | None:
-    """(the footage's camera after ``resize``, the model's) when its frames must be resampled to
-    the model's camera (:func:`vocal_jax.flow.needs_resampling`); None when they need not be or
-    the footage's camera is unknown."""
+def footage_resample(run: LoadedRun, footage: footage_lib.Footage, resize: tuple[int, int] | None, pitch: float = 0.0) -> tuple[Camera, Camera] | None:
+    """(the footage's camera after ``resize``, mounted ``pitch`` rad below the travel, the
+    model's) when its frames must be resampled to the model's camera
+    (:func:`vocal_jax.flow.needs_resampling`); None when they need not be or the footage's
+    camera is unknown (a ``pitch`` then fails: it turns a known camera)."""
     if footage.camera is None:
+        if pitch:
+            raise footage_lib.FootageError(f"{footage.source}: --camera-pitch turns the footage's camera, which is unknown: give it (--calib, or --fx/--cx/--cy)")
         return None
     source = footage.camera if resize is None else footage.camera.scaled(resize)
+    source = dataclasses.replace(source, pitch=pitch)
     return (source, run.meta.camera) if needs_resampling(source, run.meta.camera, run.window) else None
 
 
@@ -289,15 +301,20 @@ def predict_footage(
     *,
     workers: int | WorkerPool = 1,
     resize: tuple[int, int] | None = None,
+    pitch: float = 0.0,
     progress: bool = True,
 ) -> dict[str, Any]:
     """Stream ``footage`` through the model and write its four outputs into ``out``.
+
+    ``pitch``: radians the footage's camera looks below the direction of travel, relative to
+    the model's camera (docs/conventions.md §3): its frames are turned to the model's mount and
+    the motions written back in the footage camera's axes.
 
     Returns:
       ``{"name", "frames", "pairs", "length_m", "files"}``.
     """
     out = Path(out)
-    resample = footage_resample(run, footage, resize)
+    resample = footage_resample(run, footage, resize, pitch)
     note = check_frames(run, footage, resize, resample)
     if note:
         print(f"vocal-jax: note: {note}", file=sys.stderr)
@@ -309,7 +326,8 @@ def predict_footage(
     in_flight = run.batch_size + footage_lib.PAIRS_PER_WORKER * pool_size
     flows = footage_lib.stream_flows(footage, window=run.window, workers=workers, resize=resize, resample=resample, times=stamps, in_flight=in_flight)
     flows = progress_bar(flows, total=max(footage.count - 1, 0) or None, desc=f"predict {footage.name}", unit="frame", enabled=progress)
-    trajectory = predict_trajectory(run, flow_batches(flows, run.batch_size), keep_features=False)
+    rotation = resample[0].rotation_to(resample[1]) if resample and resample[0].pitch != resample[1].pitch else None
+    trajectory = predict_trajectory(run, flow_batches(flows, run.batch_size), keep_features=False, rotation=rotation)
     if any(s is None for s in stamps):
         times = np.arange(len(stamps)) / footage.fps
     else:

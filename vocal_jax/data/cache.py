@@ -66,9 +66,10 @@ Resample = tuple[Camera, Camera]
 """(the frames' camera, the camera they are resampled to)."""
 
 
-def sequence_camera(seq: kitti.KittiSequence) -> Camera:
-    """A sequence's camera: its ``calib.txt`` intrinsics and its first frame's size."""
-    return Camera.from_matrix(seq.intrinsics, kitti.read_image(seq.images[0]).shape[::-1])
+def sequence_camera(seq: kitti.KittiSequence, *, pitch: float = 0.0) -> Camera:
+    """A sequence's camera: its ``calib.txt`` intrinsics, its first frame's size and the mount's
+    ``pitch`` (rad below the direction of travel, which ``calib.txt`` does not hold)."""
+    return Camera.from_matrix(seq.intrinsics, kitti.read_image(seq.images[0]).shape[::-1], pitch=pitch)
 
 
 def build_manifest(seq: kitti.KittiSequence, window: FlowWindow, params: FarnebackParams, resample: Resample | None = None) -> dict:
@@ -159,6 +160,7 @@ def prepare(
     chunk: int = CHUNK_PAIRS,
     progress: bool = True,
     camera: Camera | None = None,
+    pitch: float = 0.0,
 ) -> dict[str, str]:
     """Compute (or reuse) the flow cache of ``sequences``.
 
@@ -179,15 +181,20 @@ def prepare(
       camera: the camera the model is trained for; a sequence whose window sees other rays
         (:func:`vocal_jax.flow.needs_resampling`) is resampled to it, saying so in one line.
         None: every sequence as it is.
+      pitch: radians the sequences' camera looks below the direction of travel, relative to
+        ``camera``'s (:attr:`vocal_jax.flow.Camera.pitch`): their frames are turned to the
+        model's mount too. Needs ``camera``.
 
     Returns:
       ``{name: "cached" | "computed"}``.
     """
     data_root, cache_dir = Path(data_root), Path(cache_dir)
+    if pitch and camera is None:
+        raise ValueError("a camera pitch is relative to the model's camera: prepare needs camera= with pitch=")
     opened = [kitti.open_sequence(data_root, name) for name in sequences]
     resamples: list[Resample | None] = []
     for seq in opened:
-        source = sequence_camera(seq)
+        source = sequence_camera(seq, pitch=pitch)
         size = (source.width, source.height)
         resamples.append((source, camera) if camera is not None and needs_resampling(source, camera, window) else None)
         window.check_frames(size if resamples[-1] is None else (camera.width, camera.height), str(seq.images[0]))
