@@ -101,6 +101,7 @@ INVALID = [
     ("data.mirror=2.0", "data.mirror is a probability"),
     ("data.speed_scale=0.5", "data.speed_scale is a factor"),
     ("data.flow_dropout=-0.1", "data.flow_dropout is a probability"),
+    ("data.road_shortfall=1.5", "data.road_shortfall is a probability"),
     ("data.flow_mode=warp", "data.flow_mode must be one of"),
     ("data.flow_mode=crop", "model.input_size (32) must equal data.crop (112)"),
     ("model.dtype=float16", "model.dtype must be one of"),

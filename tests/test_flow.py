@@ -173,6 +173,23 @@ def test_dropped_flow_is_zero_on_smooth_blobs_of_the_share_asked():
     np.testing.assert_array_equal(flow.drop_flow(window, field, 0.0), window)
 
 
+def test_shortened_road_rows_fall_linearly_to_the_factor_and_never_lengthen():
+    """docs/conventions.md §9, the road shortfall: rows above the start untouched, then a factor
+    falling linearly from 1 to the bottom row's; every vector only shortened, its direction kept."""
+    rng = np.random.default_rng(3)
+    window = rng.normal(size=(64, 48, 2)).astype(np.float32)
+    for start, factor in ((0.6, 0.2), (0.8, 0.5), (0.95, 1.0)):
+        out = flow.shorten_road(window, start, factor)
+        first = int(np.ceil(start * 64))
+        np.testing.assert_array_equal(out[:first], window[:first])
+        ratio = out[first:, :, 0] / window[first:, :, 0]
+        np.testing.assert_allclose(ratio, np.broadcast_to(ratio[:, :1], ratio.shape), rtol=1e-6)  # one factor a row
+        np.testing.assert_allclose(ratio[-1], factor, rtol=1e-6)
+        assert np.all(np.diff(ratio[:, 0]) <= 1e-7) and np.all(ratio <= 1.0 + 1e-7)
+        np.testing.assert_allclose(np.diff(ratio[:, 0]), (factor - 1.0) / (64 - first), atol=1e-6)  # linear
+    np.testing.assert_array_equal(flow.shorten_road(window, 0.7, 1.0), window)
+
+
 @pytest.mark.parametrize("height, width, crop, margin", [(376, 1241, 224, 32), (376, 1241, 224, 100), (370, 1226, 224, 76), (201, 399, 96, 52), (200, 400, 96, 0), (120, 240, 96, 10_000)])
 def test_flow_region_holds_the_centre_window(height, width, crop, margin):
     """docs/conventions.md §3: the region is the centre window grown by the margin, its edges

@@ -188,6 +188,33 @@ def test_dropped_rows_keep_their_label_and_the_other_draws(cache_dir):
         pipeline.train_dataset(reader, batch_size=4, seed=1, flow_dropout=1.5)
 
 
+def test_shortened_rows_keep_their_label_and_the_other_draws(cache_dir):
+    """road_shortfall=p: a share p of the rows has its lowest window rows shortened
+    (flow.shorten_road), its label unchanged; drawn after the mirror, the speed factor and the
+    dropout, which stay as they were."""
+    from vocal_jax.flow import SHORTFALL_FACTOR, SHORTFALL_START
+
+    reader = pipeline.PairReader(str(cache_dir), ("00", "01"))
+    before = pipeline.train_dataset(reader, batch_size=4, seed=1, mirror=0.5, speed_scale=1.3, flow_dropout=0.3)
+    after = pipeline.train_dataset(reader, batch_size=4, seed=1, mirror=0.5, speed_scale=1.3, flow_dropout=0.3, road_shortfall=0.5)
+    shares = []
+    for k in range(20):
+        a, b = before[k], after[k]
+        for key in ("index", "mirrored", "scale", "dropped", "label"):
+            np.testing.assert_array_equal(b[key], a[key])
+        kept = b["shortfall"] == 1.0
+        np.testing.assert_array_equal(b["flow"][kept], a["flow"][kept])
+        rows = a["flow"].shape[1]
+        top = int(np.ceil(SHORTFALL_START[0] * rows))
+        np.testing.assert_array_equal(b["flow"][:, :top], a["flow"][:, :top])  # never above the band
+        assert np.all(np.abs(b["flow"]) <= np.abs(a["flow"]) + 1e-6)
+        assert np.all((b["shortfall"][~kept] >= SHORTFALL_FACTOR[0]) & (b["shortfall"][~kept] < SHORTFALL_FACTOR[1]))
+        shares.append(~kept)
+    assert 0.3 < np.concatenate(shares).mean() < 0.7
+    with pytest.raises(ValueError, match="road_shortfall"):
+        pipeline.train_dataset(reader, batch_size=4, seed=1, road_shortfall=-0.1)
+
+
 def test_label_scale_by_hand():
     rng = np.random.default_rng(1)
     p = rng.normal(size=(6, 5)).astype(np.float32)

@@ -70,6 +70,7 @@ def base_config() -> ml_collections.ConfigDict:
             mirror=0.0,  # probability of a left–right mirrored training pair (docs/conventions.md §9)
             speed_scale=1.0,  # r: each training pair's flow and motion × a factor in [1/r, r] (§9); 1: off
             flow_dropout=0.0,  # probability of a training pair's flow zeroed on random blobs (§9)
+            road_shortfall=0.0,  # probability of a training pair's lowest rows read short, as a real road's (§9)
             # worlds: "NN=family" entries (vocal_jax/synth/worlds.py; unlisted sequences: "street");
             # drives: the motion prior, "random" or "kitti" (vocal_jax/synth/paths.py).
             synthetic=ml_collections.ConfigDict(dict(enabled=False, name="", frames=0, size="1241x376", seed=0, worlds=(), drives="random")),
@@ -270,6 +271,8 @@ def validate(config: ml_collections.ConfigDict) -> None:
         raise ConfigError(f"data.speed_scale is a factor r in [1, {MAX_SPEED_SCALE}] (1: off); got {c.data.speed_scale}")
     if not 0.0 <= c.data.flow_dropout <= 1.0:
         raise ConfigError(f"data.flow_dropout is a probability in [0, 1]; got {c.data.flow_dropout}")
+    if not 0.0 <= c.data.road_shortfall <= 1.0:
+        raise ConfigError(f"data.road_shortfall is a probability in [0, 1]; got {c.data.road_shortfall}")
     if c.data.flow_mode not in FLOW_MODES:
         raise ConfigError(f"data.flow_mode must be one of {FLOW_MODES}; got {c.data.flow_mode!r}")
     if c.data.flow_mode == "crop" and c.model.input_size != c.data.crop:

@@ -452,6 +452,38 @@ def drop_flow(flow: np.ndarray, field: np.ndarray, area: float) -> np.ndarray:
     return out
 
 
+# The road shortfall augmentation (docs/conventions.md §9): Farneback reads the real road's
+# lowest rows short, never long (benchmarks/RESULTS.md, "Real clips": down to a quarter of the
+# plane's flow at the bottom of the window), where it reads ours true. The shortened band starts
+# in this share of the window's height and falls linearly to a factor drawn from this range.
+SHORTFALL_START = (0.6, 0.95)
+SHORTFALL_FACTOR = (0.2, 1.0)
+
+
+def shorten_road(flow: np.ndarray, start: float, factor: float) -> np.ndarray:
+    """The window with its rows below ``start`` (a share of its height) shortened: multiplied by
+    a factor falling linearly from 1 at that row to ``factor`` at the bottom row.
+
+    Args:
+      flow: (H, W, 2) one window.
+      start: in [0, 1): the first shortened row, as a share of H.
+      factor: the bottom row's factor (1: nothing changes).
+
+    Returns:
+      (H, W, 2) a copy.
+
+    >>> f = np.ones((4, 1, 2), np.float32)
+    >>> shorten_road(f, 0.5, 0.0)[:, 0, 0].tolist()
+    [1.0, 1.0, 0.5, 0.0]
+    """
+    rows = flow.shape[0]
+    first = int(np.ceil(start * rows))
+    ramp = np.ones(rows, np.float32)
+    if first < rows:
+        ramp[first:] = np.linspace(1.0, factor, rows - first + 1, dtype=np.float32)[1:]
+    return flow * ramp[:, None, None]
+
+
 def mirror_flow(flow: np.ndarray) -> np.ndarray:
     """The flow of the left–right mirrored world: columns reversed, dx negated.
 

@@ -331,6 +331,7 @@ def _train(config: ml_collections.ConfigDict, workdir: Path, mesh: Mesh, *, rest
         train_reader, batch_size=batch_size, seed=seed, fraction=fraction,
         process_index=jax.process_index(), process_count=jax.process_count(), mirror=float(config.data.mirror),
         speed_scale=float(config.data.speed_scale), flow_dropout=float(config.data.flow_dropout),
+        road_shortfall=float(config.data.road_shortfall),
     )
     state = create_train_state(
         jax.random.PRNGKey(seed), model, tx, input_size=window.shape, mesh=mesh, compiler_options=kernels.init_compiler_options

@@ -26,7 +26,7 @@ import grain
 import numpy as np
 
 from vocal_jax.data.cache import load_sequence
-from vocal_jax.flow import DROPOUT_GRID, DROPOUT_MAX_AREA, MAX_SPEED_SCALE, drop_flow, mirror_flow
+from vocal_jax.flow import DROPOUT_GRID, DROPOUT_MAX_AREA, MAX_SPEED_SCALE, SHORTFALL_FACTOR, SHORTFALL_START, drop_flow, mirror_flow, shorten_road
 from vocal_jax.geometry import mirror_6dof
 
 # The nested subsets of the data-scale study are drawn with this fixed seed, independent of
@@ -159,6 +159,7 @@ def train_dataset(
     mirror: float = 0.0,
     speed_scale: float = 1.0,
     flow_dropout: float = 0.0,
+    road_shortfall: float = 0.0,
 ) -> grain.MapDataset:
     """Shuffled training batches as a random-access grain ``MapDataset``.
 
@@ -182,6 +183,11 @@ def train_dataset(
         share of the window drawn from [0, :data:`vocal_jax.flow.DROPOUT_MAX_AREA`], as
         Farneback leaves textureless regions (:func:`vocal_jax.flow.drop_flow`, §9); its label
         unchanged; drawn after the speed factor.
+      road_shortfall: the probability of a row's lowest window rows read short, as Farneback
+        reads a real road (:func:`vocal_jax.flow.shorten_road`, §9): from a start row drawn in
+        :data:`vocal_jax.flow.SHORTFALL_START` of the height down, by a factor falling to one
+        drawn from :data:`vocal_jax.flow.SHORTFALL_FACTOR`; its label unchanged; drawn after the
+        dropout.
 
     Returns:
       A MapDataset whose item k is the process's share of global batch k.
@@ -197,11 +203,13 @@ def train_dataset(
         raise ValueError(f"speed_scale must be in [1, {MAX_SPEED_SCALE}]; got {speed_scale}")
     if not 0.0 <= flow_dropout <= 1.0:
         raise ValueError(f"flow_dropout must be a probability in [0, 1]; got {flow_dropout}")
+    if not 0.0 <= road_shortfall <= 1.0:
+        raise ValueError(f"road_shortfall must be a probability in [0, 1]; got {road_shortfall}")
     batches = grain.MapDataset.source(subset).shuffle(seed=seed).repeat(num_epochs).batch(batch_size, drop_remainder=True)
     local = functools.partial(_local_rows, process_index=process_index, process_count=process_count)
-    if mirror == 0.0 and speed_scale == 1.0 and flow_dropout == 0.0:
+    if mirror == 0.0 and speed_scale == 1.0 and flow_dropout == 0.0 and road_shortfall == 0.0:
         return batches.map(local).map(reader)
-    draw = functools.partial(_draw_augment, mirror=mirror, speed_scale=speed_scale, flow_dropout=flow_dropout)
+    draw = functools.partial(_draw_augment, mirror=mirror, speed_scale=speed_scale, flow_dropout=flow_dropout, road_shortfall=road_shortfall)
     return (
         batches.random_map(draw, seed=seed + AUGMENT_SEED_OFFSET)
         .map(functools.partial(_local_draws, process_index=process_index, process_count=process_count))
@@ -209,19 +217,20 @@ def train_dataset(
     )
 
 
-# The augmentation draws (mirror, speed factor, dropout) get their own stream, apart from the
-# shuffle's (same training seed).
+# The augmentation draws (mirror, speed factor, dropout, road shortfall) get their own stream,
+# apart from the shuffle's (same training seed).
 AUGMENT_SEED_OFFSET = 7919
-Draws = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+Draws = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
 
 
 def _local_draws(item: Draws, *, process_index: int, process_count: int) -> Draws:
     return tuple(_local_rows(a, process_index, process_count) for a in item)  # type: ignore[return-value]
 
 
-def _draw_augment(indices: np.ndarray, rng: np.random.Generator, *, mirror: float, speed_scale: float, flow_dropout: float) -> Draws:
-    """Per global row: mirrored or not, the speed factor, the dropped share and its field, in
-    that order (each augmentation's draws come after those of the ones before it, so adding
+def _draw_augment(indices: np.ndarray, rng: np.random.Generator, *, mirror: float, speed_scale: float, flow_dropout: float,
+                  road_shortfall: float) -> Draws:
+    """Per global row: mirrored or not, the speed factor, the dropped share and its field, the
+    shortfall's start and bottom factor (1: none), in that order (each augmentation's draws come after those of the ones before it, so adding
     one leaves the others' draws unchanged)."""
     n = len(indices)
     mirrored = rng.random(n) < mirror if mirror > 0.0 else np.zeros(n, bool)
@@ -231,11 +240,17 @@ def _draw_augment(indices: np.ndarray, rng: np.random.Generator, *, mirror: floa
     if flow_dropout > 0.0:
         area = np.where(rng.random(n) < flow_dropout, rng.uniform(0.0, DROPOUT_MAX_AREA, n), 0.0)
         field = rng.normal(size=(n, DROPOUT_GRID, DROPOUT_GRID))
-    return indices, mirrored, scale.astype(np.float32), area.astype(np.float32), field.astype(np.float32)
+    start, factor = np.ones(n), np.ones(n)
+    if road_shortfall > 0.0:
+        short = rng.random(n) < road_shortfall
+        start = np.where(short, rng.uniform(*SHORTFALL_START, n), 1.0)
+        factor = np.where(short, rng.uniform(*SHORTFALL_FACTOR, n), 1.0)
+    return (indices, mirrored, scale.astype(np.float32), area.astype(np.float32), field.astype(np.float32),
+            start.astype(np.float32), factor.astype(np.float32))
 
 
 def _read_augmented(item: Draws, *, reader: PairReader) -> Batch:
-    indices, mirrored, scale, area, field = item
+    indices, mirrored, scale, area, field, start, factor = item
     batch = reader(indices)
     if mirrored.any():
         batch["flow"][mirrored] = mirror_flow(batch["flow"][mirrored])
@@ -244,7 +259,9 @@ def _read_augmented(item: Draws, *, reader: PairReader) -> Batch:
     batch["label"] *= scale[:, None]
     for row in np.flatnonzero(area > 0):
         batch["flow"][row] = drop_flow(batch["flow"][row], field[row], float(area[row]))
-    batch["mirrored"], batch["scale"], batch["dropped"] = mirrored, scale, area
+    for row in np.flatnonzero(factor < 1.0):
+        batch["flow"][row] = shorten_road(batch["flow"][row], float(start[row]), float(factor[row]))
+    batch["mirrored"], batch["scale"], batch["dropped"], batch["shortfall"] = mirrored, scale, area, factor
     return batch
 
 
