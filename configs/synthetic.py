@@ -35,7 +35,10 @@ sharp curves at speed, and two of the drives are highways (verges, guard rails, 
 treelines). On the two real clips of ``../shared/data/kitti-real`` the forward speed is then off
 by 3.5–4.9 % (highway on-ramp, path ratio 0.96–0.99) and 8.7–10.6 % (residential street, read
 fast), the heading by 0.06–0.10° and 0.020–0.032° (the classical baseline's: 0.017° and
-0.010°), three seeds (benchmarks/RESULTS.md, "Real clips": "900 training steps"). Each measured run (stage times, drift, machine, commit) is in
+0.010°), three seeds (benchmarks/RESULTS.md, "Real clips": "900 training steps"). Seen from
+the renders' level mount (``eval --camera-pitch``: the clips' cameras look 0.86° and 1.22° below
+their travel) both are read slow, by 11 % and 6 % (three seeds on a Zen 3: "The mount, the road's
+shortfall"). Each measured run (stage times, drift, machine, commit) is in
 benchmarks/RESULTS.md, "First run"; ``configs/synthetic_worlds.py`` trains on more.
 
 ``--config synthetic:runlocal``: a seconds-long smoke variant (tiny data and network).
