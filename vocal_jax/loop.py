@@ -310,10 +310,8 @@ def _train(config: ml_collections.ConfigDict, workdir: Path, mesh: Mesh, *, rest
     config_json = to_json(config)
     step_fn = make_train_step(mesh, model, tx, kernels=kernels, temperature=temperature, weight=weight, sigma=sigma)
     predict = make_predict(mesh, model, kernels=kernels)
-    ahead = CompileAhead(
-        step_fn, predict, abstract_train_state(model, tx, input_size=window.shape, mesh=mesh),
-        mesh=mesh, batch_size=batch_size, eval_batch=eval_batch, input_shape=window.shape,
-    )
+    abstract = abstract_train_state(model, tx, input_size=window.shape, mesh=mesh)
+    ahead = CompileAhead(step_fn, predict, abstract, mesh=mesh, batch_size=batch_size, eval_batch=eval_batch, input_shape=window.shape)
 
     if primary:
         camera = trained_camera(root, train_names[0], synthetic)
@@ -334,7 +332,7 @@ def _train(config: ml_collections.ConfigDict, workdir: Path, mesh: Mesh, *, rest
         road_shortfall=float(config.data.road_shortfall),
     )
     state = create_train_state(
-        jax.random.PRNGKey(seed), model, tx, input_size=window.shape, mesh=mesh, compiler_options=kernels.init_compiler_options
+        jax.random.PRNGKey(seed), model, tx, input_size=window.shape, mesh=mesh, compiler_options=kernels.init_compiler_options, abstract=abstract
     )
     manager = make_manager(workdir, keep=config.train.keep_checkpoints)
     iterator = pipeline.train_iterator(dataset, workers=config.data.loader_workers)

@@ -122,14 +122,17 @@ def abstract_train_state(model: VocalHead, tx: optax.GradientTransformation, *, 
 
 
 def create_train_state(
-    key: jax.Array, model: VocalHead, tx: optax.GradientTransformation, *, input_size: int | tuple[int, int], mesh: Mesh, compiler_options: dict[str, str] | None = None
+    key: jax.Array, model: VocalHead, tx: optax.GradientTransformation, *, input_size: int | tuple[int, int], mesh: Mesh,
+    compiler_options: dict[str, str] | None = None, abstract: TrainState | None = None,
 ) -> TrainState:
     """Initialise the stacked model and optimizer, replicated over ``mesh``.
 
-    Shapes come from ``jax.eval_shape`` first, so the state is allocated once, already placed.
-    ``compiler_options`` go to the initialiser's ``jax.jit`` (the kernels' ``init_compiler_options``,
-    :class:`vocal_jax.lowering.Kernels`).
+    Shapes come from ``jax.eval_shape`` first (or ``abstract``, :func:`abstract_train_state` of
+    the same arguments, where the caller has it already), so the state is allocated once, already
+    placed. ``compiler_options`` go to the initialiser's ``jax.jit`` (the kernels'
+    ``init_compiler_options``, :class:`vocal_jax.lowering.Kernels`).
     """
-    abstract = abstract_train_state(model, tx, input_size=input_size, mesh=mesh)
+    if abstract is None:
+        abstract = abstract_train_state(model, tx, input_size=input_size, mesh=mesh)
     shardings = jax.tree.map(lambda x: x.sharding, abstract)
     return jax.jit(_initialiser(model, tx, input_size), out_shardings=shardings, compiler_options=compiler_options)(key)
