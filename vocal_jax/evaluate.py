@@ -139,7 +139,7 @@ def _evaluate_sequences(
     for name in progress_bar(names, desc="eval", unit="seq", enabled=progress):
         seq = opened[name]
         # The frames were turned to the model's mount (cache.prepare); its motions come back in this camera's axes.
-        rotation = cache.sequence_camera(seq, pitch=pitch).rotation_to(meta.camera) if pitch != meta.camera.pitch else None
+        rotation = cache.sequence_camera(seq, pitch=meta.camera.pitch + pitch).rotation_to(meta.camera) if pitch else None
         trajectory = predict_trajectory(run, pipeline.eval_batches(cache_path, name, batch_size=run.batch_size), rotation=rotation)
         times = seq.times if seq.times is not None else np.arange(len(seq)) / 10.0
         write_sequence(out / "poses", name, trajectory, times)
@@ -182,9 +182,9 @@ def _evaluate_sequences(
         notes.append("Each pair's motion is the mean of the model's on its flow window and, mirrored back, on the mirrored window (mirror average).")
     if run.median > 1:
         notes.append(f"Each pair's motion is the median of the {run.median} pairs centred on it (temporal median).")
-    if pitch != meta.camera.pitch:
-        notes.append(f"The frames' camera looks {np.degrees(pitch):.2f}° below its direction of travel (as given), the model's "
-                     f"{np.degrees(meta.camera.pitch):.2f}°: frames turned to the model's mount before the flow, motions turned back.")
+    if pitch:
+        notes.append(f"The frames' camera looks {np.degrees(pitch):.2f}° below its direction of travel, relative to the model's camera "
+                     "(as given): frames turned to the model's mount before the flow, motions turned back.")
     if set(c.data.val_sequences) & set(names):
         notes.append(f"The checkpoint was selected on validation sequences {', '.join(c.data.val_sequences)}, which are also test sequences here.")
     notes.append(f"Feature-ranking principal directions: fitted on {meta.ranking_pairs} training pairs when the checkpoint was saved (stored in it).")

@@ -276,7 +276,7 @@ def footage_resample(run: LoadedRun, footage: footage_lib.Footage, resize: tuple
             raise footage_lib.FootageError(f"{footage.source}: --camera-pitch turns the footage's camera, which is unknown: give it (--calib, or --fx/--cx/--cy)")
         return None
     source = footage.camera if resize is None else footage.camera.scaled(resize)
-    source = dataclasses.replace(source, pitch=pitch)
+    source = dataclasses.replace(source, pitch=run.meta.camera.pitch + pitch)
     return (source, run.meta.camera) if needs_resampling(source, run.meta.camera, run.window) else None
 
 
@@ -326,7 +326,7 @@ def predict_footage(
     in_flight = run.batch_size + footage_lib.PAIRS_PER_WORKER * pool_size
     flows = footage_lib.stream_flows(footage, window=run.window, workers=workers, resize=resize, resample=resample, times=stamps, in_flight=in_flight)
     flows = progress_bar(flows, total=max(footage.count - 1, 0) or None, desc=f"predict {footage.name}", unit="frame", enabled=progress)
-    rotation = resample[0].rotation_to(resample[1]) if resample and resample[0].pitch != resample[1].pitch else None
+    rotation = resample[0].rotation_to(resample[1]) if resample and pitch else None
     trajectory = predict_trajectory(run, flow_batches(flows, run.batch_size), keep_features=False, rotation=rotation)
     if any(s is None for s in stamps):
         times = np.arange(len(stamps)) / footage.fps

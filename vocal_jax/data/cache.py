@@ -194,7 +194,7 @@ def prepare(
     opened = [kitti.open_sequence(data_root, name) for name in sequences]
     resamples: list[Resample | None] = []
     for seq in opened:
-        source = sequence_camera(seq, pitch=pitch)
+        source = sequence_camera(seq, pitch=pitch + (camera.pitch if camera is not None else 0.0))
         size = (source.width, source.height)
         resamples.append((source, camera) if camera is not None and needs_resampling(source, camera, window) else None)
         window.check_frames(size if resamples[-1] is None else (camera.width, camera.height), str(seq.images[0]))
