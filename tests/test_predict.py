@@ -144,10 +144,18 @@ def _small(tmp_path: Path) -> list[str]:
     return ["--images", str(tmp_path / "small")]
 
 
+def _pitch_of_an_unknown_camera(tmp_path: Path) -> list[str]:
+    (tmp_path / "pitched").mkdir()
+    for k in range(3):
+        cv2.imwrite(str(tmp_path / "pitched" / f"{k}.png"), np.full((200, 320), 10 * k, np.uint8))
+    return ["--images", str(tmp_path / "pitched"), "--camera-pitch", "1.2"]
+
+
 @pytest.mark.parametrize(
     "make, message",
     [
         (_empty, "no images"),
+        (_pitch_of_an_unknown_camera, "--camera-pitch turns the footage's camera, which is unknown: give it (--calib, or --fx/--cx/--cy)"),
         (_bad_video, "OpenCV cannot read a frame"),
         (_one_frame, "1 frame(s); the flow needs at least two"),
         (_mixed_sizes, "frame size 250×120 differs from the first frame's 240×120"),
