@@ -22,11 +22,16 @@ every band of the model's window (the top, middle and bottom thirds of the centr
 Run::
 
     python benchmarks/heading_gap.py --run runs/synthetic --json benchmarks/results/heading_gap.json
+
+KITTI's camera looks a little below the direction of travel, the renders' along it: with
+``--camera-pitch DEG`` (01's is 0.8625, 06's 1.2217) the clip is first turned to the renders'
+mount, frames and poses, as ``vocal-jax eval --camera-pitch`` turns it (docs/conventions.md §3).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import pathlib
 import sys
 import tempfile
@@ -41,7 +46,8 @@ import harness  # noqa: E402
 
 from vocal_jax import geometry  # noqa: E402
 from vocal_jax.data import kitti  # noqa: E402
-from vocal_jax.flow import FlowWindow, cut_window, pair_flow  # noqa: E402
+from vocal_jax.data.cache import sequence_camera  # noqa: E402
+from vocal_jax.flow import FlowWindow, cut_window, pair_flow, to_camera  # noqa: E402
 from vocal_jax.predict import LoadedRun, flow_batches, load_run, predict_trajectory  # noqa: E402
 from vocal_jax.synth.dataset import synthesize  # noqa: E402
 
@@ -57,6 +63,22 @@ def rotation_flow_u(k: np.ndarray, rotation: np.ndarray, rows: np.ndarray, cols:
     ray = np.linalg.solve(k, np.stack([u.ravel(), v.ravel(), np.ones(u.size)]))
     q = k @ (rotation @ ray)
     return (q[0] / q[2] - u.ravel()).reshape(u.shape)
+
+
+def turned_sequence(seq: kitti.KittiSequence, pitch_deg: float, folder: pathlib.Path) -> kitti.KittiSequence:
+    """The clip as a camera on the same car mounted ``pitch_deg`` higher would see it, as ``eval
+    --camera-pitch`` sees it: every frame turned (``K·R·K⁻¹``, written under ``folder``) and the
+    poses put in the turned camera's axes, so the renders replay the motion a level camera makes."""
+    level = sequence_camera(seq)
+    source = sequence_camera(seq, pitch=np.radians(pitch_deg))
+    folder.mkdir(parents=True, exist_ok=True)
+    images = []
+    for path in seq.images:
+        images.append(folder / path.name)
+        cv2.imwrite(str(images[-1]), to_camera(kitti.read_image(path), source, level))
+    # change_frame's rotation takes its result's axes to its input's: level → source is rotation_toᵀ.
+    poses = geometry.change_frame(seq.poses, source.rotation_to(level).T)
+    return dataclasses.replace(seq, images=tuple(images), poses=poses)
 
 
 def window_flows(seq: kitti.KittiSequence, pairs: np.ndarray, window: FlowWindow) -> tuple[np.ndarray, np.ndarray]:
@@ -115,16 +137,18 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     window = model.window
     if window.mode == "resize":
         raise SystemExit(f"{args.run}: trained on the whole frame resized (flow_mode resize); this benchmark cuts the window's thirds of a centre crop")
-    real = kitti.open_sequence(args.kitti, args.sequence)
-    truth_all = geometry.relative_6dof(real.poses)
-    pairs = np.flatnonzero(np.abs(np.degrees(truth_all[:, PITCH])) >= args.min_turn)
-    if len(pairs) == 0:
-        raise SystemExit(f"{args.kitti}/sequences/{args.sequence}: no pair turns {args.min_turn}° or more")
-    truth = truth_all[pairs]
-    h, w = kitti.read_image(real.images[0]).shape
-    sources: dict[str, kitti.KittiSequence] = {"real": real}
     rows: list[dict[str, Any]] = []
     with tempfile.TemporaryDirectory(prefix="vocal-heading-gap-") as tmp:
+        real = kitti.open_sequence(args.kitti, args.sequence)
+        if args.camera_pitch:
+            real = turned_sequence(real, args.camera_pitch, pathlib.Path(tmp) / "turned")
+        truth_all = geometry.relative_6dof(real.poses)
+        pairs = np.flatnonzero(np.abs(np.degrees(truth_all[:, PITCH])) >= args.min_turn)
+        if len(pairs) == 0:
+            raise SystemExit(f"{args.kitti}/sequences/{args.sequence}: no pair turns {args.min_turn}° or more")
+        truth = truth_all[pairs]
+        h, w = kitti.read_image(real.images[0]).shape
+        sources: dict[str, kitti.KittiSequence] = {"real": real}
         for world in args.worlds:
             root = pathlib.Path(tmp) / world
             synthesize(root, [args.sequence], frames=None, poses=real.poses, seed=args.seed, size=(w, h), progress=False, worlds=world)
@@ -146,7 +170,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         x = net["real"].copy()
         x[:, sl] = 0.0
         rows.append({"source": "real", "flows": f"{band} zeroed", **reading(model, x, truth)})
-    config = {"run": str(args.run), "step": model.step, "kitti": str(args.kitti), "sequence": args.sequence, "min_turn_deg": args.min_turn}
+    config = {"run": str(args.run), "step": model.step, "kitti": str(args.kitti), "sequence": args.sequence, "min_turn_deg": args.min_turn,
+              "camera_pitch_deg": args.camera_pitch}
     return {"config": {**config, "worlds": args.worlds, "seed": args.seed, "pairs": len(pairs)}, "rows": rows}
 
 
@@ -159,7 +184,8 @@ COLUMNS = [
 
 def report(payload: dict[str, Any]) -> str:
     m, c = payload["machine"], payload["config"]
-    lines = [f"{m['cpu']} (commit {m.get('git_commit')}); {c['pairs']} pairs of {c['sequence']} turning ≥ {c['min_turn_deg']}°"]
+    turned = f", turned {c['camera_pitch_deg']}° to the renders' mount" if c.get("camera_pitch_deg") else ""
+    lines = [f"{m['cpu']} (commit {m.get('git_commit')}); {c['pairs']} pairs of {c['sequence']} turning ≥ {c['min_turn_deg']}°{turned}"]
     for row in payload["rows"]:
         if "bands" in row:
             bands = "  ".join(f"{b}: {v['rotation_ratio']:.2f} of the rotation, {v['dead_share']:.2f} dead" for b, v in row["bands"].items())
@@ -175,6 +201,8 @@ def options() -> argparse.ArgumentParser:
     p.add_argument("--worlds", nargs="+", default=["street", "suburb"], help="families to render the clip's motion in")
     p.add_argument("--min-turn", type=float, default=1.5, help="degrees of heading change a pair at least")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--camera-pitch", type=float, default=0.0, metavar="DEG",
+                   help="the clip's camera looks DEG below the renders' (eval --camera-pitch): its frames and poses are turned to the renders' level mount first")
     return p
 
 
