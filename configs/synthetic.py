@@ -38,7 +38,8 @@ fast), the heading by 0.06–0.10° and 0.020–0.032° (the classical baseline'
 0.010°), three seeds (benchmarks/RESULTS.md, "Real clips": "900 training steps"). Seen from
 the renders' level mount (``eval --camera-pitch``: the clips' cameras look 0.86° and 1.22° below
 their travel) both are read slow, by 11 % and 6 % (three seeds on a Zen 3: "The mount, the road's
-shortfall"). Each measured run (stage times, drift, machine, commit) is in
+shortfall"; 11 % and 4 % on a Zen 5: "The mount and the road's shortfall again"), the on-ramp
+because Farneback reads its gore area's chevrons, in the window's bottom third, short. Each measured run (stage times, drift, machine, commit) is in
 benchmarks/RESULTS.md, "First run"; ``configs/synthetic_worlds.py`` trains on more.
 
 ``--config synthetic:runlocal``: a seconds-long smoke variant (tiny data and network).
