@@ -70,7 +70,7 @@ def turned_sequence(seq: kitti.KittiSequence, pitch_deg: float, folder: pathlib.
     --camera-pitch`` sees it: every frame turned (``K·R·K⁻¹``, written under ``folder``) and the
     poses put in the turned camera's axes, so the renders replay the motion a level camera makes."""
     level = sequence_camera(seq)
-    source = sequence_camera(seq, pitch=np.radians(pitch_deg))
+    source = dataclasses.replace(level, pitch=float(np.radians(pitch_deg)))
     folder.mkdir(parents=True, exist_ok=True)
     images = []
     for path in seq.images:

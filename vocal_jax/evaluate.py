@@ -19,6 +19,7 @@ Both write ``OUT/metrics.json``, ``OUT/report.md`` and ``OUT/figures/*.png``
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 from collections.abc import Iterator
 from functools import partial
@@ -136,10 +137,12 @@ def _evaluate_sequences(
     segments: dict[str, list] = {"vocal": [], **{m: [] for m in methods}}
     pairs: dict[str, list[pair_errors.PairErrors]] = {method: [] for method in segments}
     sources: dict[str, dict[str, metrics.SegmentErrors]] = {v: {} for v in metrics.DRIFT_SOURCES}
+    # The frames were turned to the model's mount (cache.prepare); its motions come back in the
+    # sequences' camera axes. The rotation depends on the two mounts only, so it is one for all.
+    footage_mount = dataclasses.replace(meta.camera, pitch=meta.camera.pitch + pitch)
+    rotation = footage_mount.rotation_to(meta.camera) if pitch else None
     for name in progress_bar(names, desc="eval", unit="seq", enabled=progress):
         seq = opened[name]
-        # The frames were turned to the model's mount (cache.prepare); its motions come back in this camera's axes.
-        rotation = cache.sequence_camera(seq, pitch=meta.camera.pitch + pitch).rotation_to(meta.camera) if pitch else None
         trajectory = predict_trajectory(run, pipeline.eval_batches(cache_path, name, batch_size=run.batch_size), rotation=rotation)
         times = seq.times if seq.times is not None else np.arange(len(seq)) / 10.0
         write_sequence(out / "poses", name, trajectory, times)
