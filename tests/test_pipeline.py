@@ -102,9 +102,9 @@ def test_eval_batches_cover_the_sequence_in_order(cache_dir):
 
 def test_mirrored_rows_carry_the_mirrored_flow_and_label(cache_dir):
     """mirror=p: the same global batches, each row mirrored with probability p (flow by
-    flow.mirror_flow, label by geometry.mirror_6dof), drawn per global row: resumable and the
+    augmentations.mirror_flow, label by geometry.mirror_6dof), drawn per global row: resumable and the
     same on any number of processes."""
-    from vocal_jax.flow import mirror_flow
+    from vocal_jax.data.augmentations import mirror_flow
     from vocal_jax.geometry import mirror_6dof
 
     plain = pipeline.train_dataset(pipeline.PairReader(str(cache_dir), ("00", "01")), batch_size=4, seed=1)
@@ -165,9 +165,9 @@ def test_speed_scaled_rows_carry_one_factor_on_flow_and_label(cache_dir):
 
 
 def test_dropped_rows_keep_their_label_and_the_other_draws(cache_dir):
-    """flow_dropout=p: a share p of the rows has its flow zeroed on blobs (flow.drop_flow), its
+    """flow_dropout=p: a share p of the rows has its flow zeroed on blobs (augmentations.drop_flow), its
     label unchanged; drawn after the mirror and the speed factor, which stay as they were."""
-    from vocal_jax.flow import DROPOUT_MAX_AREA
+    from vocal_jax.data.augmentations import DROPOUT_MAX_AREA
 
     reader = pipeline.PairReader(str(cache_dir), ("00", "01"))
     before = pipeline.train_dataset(reader, batch_size=4, seed=1, mirror=0.5, speed_scale=1.3)
@@ -190,9 +190,9 @@ def test_dropped_rows_keep_their_label_and_the_other_draws(cache_dir):
 
 def test_shortened_rows_keep_their_label_and_the_other_draws(cache_dir):
     """road_shortfall=p: a share p of the rows has its lowest window rows shortened
-    (flow.shorten_road), its label unchanged; drawn after the mirror, the speed factor and the
+    (augmentations.shorten_road), its label unchanged; drawn after the mirror, the speed factor and the
     dropout, which stay as they were."""
-    from vocal_jax.flow import SHORTFALL_FACTOR, SHORTFALL_START
+    from vocal_jax.data.augmentations import SHORTFALL_FACTOR, SHORTFALL_START
 
     reader = pipeline.PairReader(str(cache_dir), ("00", "01"))
     before = pipeline.train_dataset(reader, batch_size=4, seed=1, mirror=0.5, speed_scale=1.3, flow_dropout=0.3)

@@ -276,10 +276,10 @@ def test_frames_of_another_camera_are_resampled_to_the_models(run, tmp_path, cap
 
 
 def test_the_mirror_average_gives_the_mirrored_motion_of_a_mirrored_window(run, session_trained_run):
-    """With the mirror average, a window and its mirror (flow.mirror_flow) get mirrored motions
+    """With the mirror average, a window and its mirror (augmentations.mirror_flow) get mirrored motions
     (geometry.mirror_6dof) exactly; the model alone does not: the average is what makes it so."""
     from vocal_jax.data import pipeline
-    from vocal_jax.flow import mirror_flow
+    from vocal_jax.data.augmentations import mirror_flow
     from vocal_jax.predict import load_run, predict_trajectory
 
     run_dir, _ = run

@@ -32,7 +32,8 @@ import ml_collections
 
 from vocal_jax import DOF_NAMES, paper
 from vocal_jax.data.kitti import KittiFormatError, split_skip
-from vocal_jax.flow import FLOW_MARGIN, FLOW_MODES, MAX_SPEED_SCALE, FlowWindow
+from vocal_jax.data.augmentations import MAX_SPEED_SCALE
+from vocal_jax.flow import FLOW_MARGIN, FLOW_MODES, FlowWindow
 from vocal_jax.synth.worlds import parse_worlds
 
 DEFAULT_CONFIG = "synthetic"

@@ -17,7 +17,7 @@ from jax.sharding import Mesh
 from jax.sharding import PartitionSpec as P
 
 from vocal_jax.data.pipeline import Batch
-from vocal_jax.flow import mirror_flow
+from vocal_jax.data.augmentations import mirror_flow
 from vocal_jax.lowering import Kernels
 from vocal_jax.models import VocalHead, apply_heads
 from vocal_jax.parallel import DATA_AXIS, global_batch, to_host
@@ -59,7 +59,7 @@ def predict_rows(
       batches: ``(batch, valid)`` pairs as :func:`vocal_jax.data.pipeline.fixed_batches` yields.
       noise: ``(seed, sigma)``: also predict on a noisy view of each flow (host-drawn, seeded),
         for a validation loss with the training loss's two-view structure.
-      mirror: also predict on each flow's left–right mirror (:func:`vocal_jax.flow.mirror_flow`),
+      mirror: also predict on each flow's left–right mirror (:func:`vocal_jax.data.augmentations.mirror_flow`),
         for the mirror average of docs/conventions.md §9 (its features are not kept).
       keep_features: False drops the features (footage of any length: memory stays small).
 

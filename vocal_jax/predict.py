@@ -184,7 +184,7 @@ def mirror_average(motion: np.ndarray, mirrored: np.ndarray) -> np.ndarray:
 
     Args:
       motion: (n, 6) the model's motion on the windows, metres and radians.
-      mirrored: (n, 6) its motion on the mirrored windows (:func:`vocal_jax.flow.mirror_flow`).
+      mirrored: (n, 6) its motion on the mirrored windows (:func:`vocal_jax.data.augmentations.mirror_flow`).
 
     Returns:
       (n, 6): the mirror of a window gives the mirrored result, exactly.

@@ -26,8 +26,7 @@ import grain
 import numpy as np
 
 from vocal_jax.data.cache import load_sequence
-from vocal_jax.flow import DROPOUT_GRID, DROPOUT_MAX_AREA, MAX_SPEED_SCALE, SHORTFALL_FACTOR, SHORTFALL_START, drop_flow, mirror_flow, shorten_road
-from vocal_jax.geometry import mirror_6dof
+from vocal_jax.data.augmentations import AUGMENT_SEED_OFFSET, Augmentations, Draws, apply
 
 # The nested subsets of the data-scale study are drawn with this fixed seed, independent of
 # the training seed, so that fraction 0.4 contains fraction 0.2 in every experiment.
@@ -171,23 +170,10 @@ def train_dataset(
       num_epochs: None repeats forever; otherwise the final partial batch is dropped.
       process_index: this JAX process.
       process_count: the number of JAX processes.
-      mirror: the probability of showing a pair left–right mirrored (its flow by
-        :func:`vocal_jax.flow.mirror_flow`, its label by :func:`vocal_jax.geometry.mirror_6dof`;
-        docs/conventions.md §9). Drawn per row of the GLOBAL batch, seeded by the batch's
-        index, so resumed runs and any number of processes draw the same rows.
-      speed_scale: r ≥ 1: each row's flow and its label (all six numbers) multiplied by one
-        factor drawn log-uniformly from [1/r, r], the first-order flow of the same scene under
-        a faster or slower motion (docs/conventions.md §9); drawn like the mirror, after it.
-        1.0: off.
-      flow_dropout: the probability of a row's flow set to zero on smooth blobs covering a
-        share of the window drawn from [0, :data:`vocal_jax.flow.DROPOUT_MAX_AREA`], as
-        Farneback leaves textureless regions (:func:`vocal_jax.flow.drop_flow`, §9); its label
-        unchanged; drawn after the speed factor.
-      road_shortfall: the probability of a row's lowest window rows read short, as Farneback
-        reads a real road (:func:`vocal_jax.flow.shorten_road`, §9): from a start row drawn in
-        :data:`vocal_jax.flow.SHORTFALL_START` of the height down, by a factor falling to one
-        drawn from :data:`vocal_jax.flow.SHORTFALL_FACTOR`; its label unchanged; drawn after the
-        dropout.
+      mirror, speed_scale, flow_dropout, road_shortfall: the training augmentations
+        (:class:`vocal_jax.data.augmentations.Augmentations`, docs/conventions.md §9), all off by
+        default. Drawn per row of the GLOBAL batch, seeded by the batch's index, so resumed runs
+        and any number of processes draw the same rows.
 
     Returns:
       A MapDataset whose item k is the process's share of global batch k.
@@ -197,72 +183,24 @@ def train_dataset(
     subset = nested_subset(len(reader), fraction)
     if len(subset) < batch_size:
         raise ValueError(f"{len(subset)} training pairs (fraction {fraction}) cannot fill one batch of {batch_size}")
-    if not 0.0 <= mirror <= 1.0:
-        raise ValueError(f"mirror must be a probability in [0, 1]; got {mirror}")
-    if not 1.0 <= speed_scale <= MAX_SPEED_SCALE:
-        raise ValueError(f"speed_scale must be in [1, {MAX_SPEED_SCALE}]; got {speed_scale}")
-    if not 0.0 <= flow_dropout <= 1.0:
-        raise ValueError(f"flow_dropout must be a probability in [0, 1]; got {flow_dropout}")
-    if not 0.0 <= road_shortfall <= 1.0:
-        raise ValueError(f"road_shortfall must be a probability in [0, 1]; got {road_shortfall}")
+    augment = Augmentations(mirror=mirror, speed_scale=speed_scale, flow_dropout=flow_dropout, road_shortfall=road_shortfall)
     batches = grain.MapDataset.source(subset).shuffle(seed=seed).repeat(num_epochs).batch(batch_size, drop_remainder=True)
     local = functools.partial(_local_rows, process_index=process_index, process_count=process_count)
-    if mirror == 0.0 and speed_scale == 1.0 and flow_dropout == 0.0 and road_shortfall == 0.0:
+    if not augment.any:
         return batches.map(local).map(reader)
-    draw = functools.partial(_draw_augment, mirror=mirror, speed_scale=speed_scale, flow_dropout=flow_dropout, road_shortfall=road_shortfall)
     return (
-        batches.random_map(draw, seed=seed + AUGMENT_SEED_OFFSET)
+        batches.random_map(augment.draw, seed=seed + AUGMENT_SEED_OFFSET)
         .map(functools.partial(_local_draws, process_index=process_index, process_count=process_count))
         .map(functools.partial(_read_augmented, reader=reader))
     )
-
-
-# The augmentation draws (mirror, speed factor, dropout, road shortfall) get their own stream,
-# apart from the shuffle's (same training seed).
-AUGMENT_SEED_OFFSET = 7919
-Draws = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
 
 
 def _local_draws(item: Draws, *, process_index: int, process_count: int) -> Draws:
     return tuple(_local_rows(a, process_index, process_count) for a in item)  # type: ignore[return-value]
 
 
-def _draw_augment(indices: np.ndarray, rng: np.random.Generator, *, mirror: float, speed_scale: float, flow_dropout: float,
-                  road_shortfall: float) -> Draws:
-    """Per global row: mirrored or not, the speed factor, the dropped share and its field, the
-    shortfall's start and bottom factor (1: none), in that order (each augmentation's draws come after those of the ones before it, so adding
-    one leaves the others' draws unchanged)."""
-    n = len(indices)
-    mirrored = rng.random(n) < mirror if mirror > 0.0 else np.zeros(n, bool)
-    bound = np.log(speed_scale)
-    scale = np.exp(rng.uniform(-bound, bound, n)) if speed_scale > 1.0 else np.ones(n)
-    area, field = np.zeros(n), np.zeros((n, DROPOUT_GRID, DROPOUT_GRID))
-    if flow_dropout > 0.0:
-        area = np.where(rng.random(n) < flow_dropout, rng.uniform(0.0, DROPOUT_MAX_AREA, n), 0.0)
-        field = rng.normal(size=(n, DROPOUT_GRID, DROPOUT_GRID))
-    start, factor = np.ones(n), np.ones(n)
-    if road_shortfall > 0.0:
-        short = rng.random(n) < road_shortfall
-        start = np.where(short, rng.uniform(*SHORTFALL_START, n), 1.0)
-        factor = np.where(short, rng.uniform(*SHORTFALL_FACTOR, n), 1.0)
-    return (indices, mirrored, scale.astype(np.float32), area.astype(np.float32), field.astype(np.float32),
-            start.astype(np.float32), factor.astype(np.float32))
-
-
 def _read_augmented(item: Draws, *, reader: PairReader) -> Batch:
-    indices, mirrored, scale, area, field, start, factor = item
-    batch = reader(indices)
-    if mirrored.any():
-        batch["flow"][mirrored] = mirror_flow(batch["flow"][mirrored])
-        batch["label"][mirrored] = mirror_6dof(batch["label"][mirrored]).astype(batch["label"].dtype)
-    batch["flow"] *= scale[:, None, None, None]
-    batch["label"] *= scale[:, None]
-    for row in np.flatnonzero(area > 0):
-        batch["flow"][row] = drop_flow(batch["flow"][row], field[row], float(area[row]))
-    for row in np.flatnonzero(factor < 1.0):
-        batch["flow"][row] = shorten_road(batch["flow"][row], float(start[row]), float(factor[row]))
-    batch["mirrored"], batch["scale"], batch["dropped"], batch["shortfall"] = mirrored, scale, area, factor
-    return batch
+    return apply(reader(item[0]), item)
 
 
 def train_iterator(dataset: grain.MapDataset, *, workers: int = 0, buffer: int = 4) -> grain.DatasetIterator:
