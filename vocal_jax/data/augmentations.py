@@ -4,7 +4,8 @@ window, and the per-row draws that pick them.
 Each works on the cached window the network reads, after the flow, so none needs a frame or a
 second Farneback run. The draws come per row of the GLOBAL batch from their own seeded stream
 (:data:`AUGMENT_SEED_OFFSET`), each augmentation's after those of the ones before it: a resumed
-run, any number of processes and a run that turns one more augmentation on draw the same rows.
+run and any number of processes draw the same rows, and turning one more augmentation on leaves
+the others' draws as they were.
 Only the mirror and the speed factor change a row's label; the dropout and the road shortfall
 imitate Farneback's failures on real frames, which leave the motion as it was.
 """
