@@ -116,8 +116,10 @@ def test_built_in_configs_and_their_runlocal_variants():
     narrow.data.crop, narrow.data.synthetic.name, narrow.data.flow_scale = synthetic.data.crop, synthetic.data.synthetic.name, synthetic.data.flow_scale
     narrow.train.steps = synthetic.train.steps
     assert narrow.to_dict() == synthetic.to_dict()
-    worlds = config_lib.load_config("synthetic_worlds")  # measured with the 224 window at full resolution
-    assert (worlds.data.crop, config_lib.flow_window(worlds).scale) == (224, 1)
+    worlds = config_lib.load_config("synthetic_worlds")  # the default's window and drives, its own larger data
+    config_lib.validate(worlds)
+    assert config_lib.flow_window(worlds) == config_lib.flow_window(synthetic)
+    assert (worlds.data.synthetic.drives, worlds.data.synthetic.frames, worlds.train.steps) == ("random", 800, 3000)
     with pytest.raises(config_lib.ConfigError, match=r"unknown variant 'fast' \(known: runlocal, narrow\)"):
         config_lib.load_config("synthetic:fast")
     with pytest.raises(config_lib.ConfigError, match="no built-in config named 'nope'"):
