@@ -17,10 +17,11 @@ def test_farneback_parameters():
 
 def test_non_default_farneback_params_reach_opencv():
     """Every FarnebackParams field is what OpenCV is called with: non-default values, compared
-    with cv2.calcOpticalFlowFarneback called directly (bit for bit)."""
+    with cv2.calcOpticalFlowFarneback called directly (bit for bit), on frames large enough for
+    every pyramid level asked for."""
     rng = np.random.default_rng(4)
-    a = smooth_texture(rng, 120, 160)
-    b = cv2.warpAffine(a, np.float32([[1, 0, 2.3], [0, 1, -1.1]]), (160, 120), borderMode=cv2.BORDER_REFLECT)
+    a = smooth_texture(rng, 256, 320)
+    b = cv2.warpAffine(a, np.float32([[1, 0, 2.3], [0, 1, -1.1]]), (320, 256), borderMode=cv2.BORDER_REFLECT)
     default = flow.farneback(a, b)
     for change in (dict(winsize=9), dict(pyr_scale=0.7), dict(levels=0), dict(iterations=6), dict(poly_n=7, poly_sigma=1.5), dict(flags=cv2.OPTFLOW_FARNEBACK_GAUSSIAN)):
         params = flow.FarnebackParams(**change)
@@ -30,8 +31,36 @@ def test_non_default_farneback_params_reach_opencv():
         got = flow.farneback(a, b, params)
         np.testing.assert_array_equal(got, direct, err_msg=str(change))
         assert not np.array_equal(got, default), f"{change} changes the flow"
-        window = flow.FlowWindow("crop_resize", crop=96, size=32)
+        window = flow.FlowWindow("crop_resize", crop=96, size=32, margin=10_000)  # the region: the whole frame
         np.testing.assert_array_equal(flow.pair_flow(a, b, window, params), flow.cut_window(direct, window), err_msg=str(change))
+
+
+def test_small_frames_get_every_pyramid_level():
+    """docs/conventions.md §3: on frames under flow.pyramid_side() px a side OpenCV would build
+    fewer levels than asked (levels 3 and 2 then agree bit for bit); farneback grows them by copies
+    of their edges (rows above, columns on both sides) first. So a displacement that only the
+    coarsest level reaches is found on a 188-row frame as on a frame tall enough, and the frame's
+    own rows and columns get exactly OpenCV's flow of the grown frames."""
+    rng = np.random.default_rng(7)
+    tall = smooth_texture(rng, 320, 320)
+    shift = np.float32([[1, 0, 16.0], [0, 1, 8.0]])  # 18 px: beyond a two-level pyramid's reach
+    moved = cv2.warpAffine(tall, shift, (320, 320), borderMode=cv2.BORDER_REFLECT)
+    a, b = tall[100:288, 40:280], moved[100:288, 40:280]  # 188 × 240: the default's half-resolution region
+    p3, p2 = flow.FarnebackParams(), flow.FarnebackParams(levels=2)
+    capped = [cv2.calcOpticalFlowFarneback(a, b, None, p.pyr_scale, p.levels, p.winsize, p.iterations, p.poly_n, p.poly_sigma, p.flags) for p in (p3, p2)]
+    np.testing.assert_array_equal(capped[0], capped[1])  # OpenCV alone: the third level is dropped
+    got = flow.farneback(a, b)
+    assert got.shape == (188, 240, 2) and got.dtype == np.float32
+    grown = [cv2.copyMakeBorder(f, 256 - 188, 0, 8, 8, cv2.BORDER_REPLICATE) for f in (a, b)]
+    direct = cv2.calcOpticalFlowFarneback(*grown, None, p3.pyr_scale, p3.levels, p3.winsize, p3.iterations, p3.poly_n, p3.poly_sigma, p3.flags)
+    np.testing.assert_array_equal(got, direct[256 - 188 :, 8:248])
+    inner = (slice(40, 150), slice(40, 200))
+    err_got = np.abs(got[inner] - [16.0, 8.0]).mean()
+    err_capped = np.abs(capped[0][inner] - [16.0, 8.0]).mean()
+    full = flow.farneback(tall, moved)[100:288, 40:280][inner]  # the frame tall enough, no growing needed
+    assert err_got < 0.05 and err_capped > 1.0, (err_got, err_capped)  # measured: 0.004 px against 2.96
+    assert err_got < 2.0 * np.abs(full - [16.0, 8.0]).mean() + 0.01, (err_got, np.abs(full - [16.0, 8.0]).mean())
+    np.testing.assert_array_equal(flow.farneback(tall, moved), cv2.calcOpticalFlowFarneback(tall, moved, None, 0.5, 3, 15, 3, 5, 1.2, 0))
 
 
 def test_farneback_recovers_a_known_shift():

@@ -15,6 +15,7 @@ model is trained for are resampled to it first (:class:`Camera`, :func:`needs_re
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import TYPE_CHECKING, Literal
 
 import cv2
@@ -307,8 +308,28 @@ def equalize_contrast(frame: np.ndarray, clip: float, tile: int = EQUALIZE_TILE)
     return cv2.createCLAHE(clipLimit=float(clip), tileGridSize=(-(-w // tile), -(-h // tile))).apply(frame)
 
 
+# OpenCV builds a pyramid level only while the frames, shrunk to it, are at least this many
+# pixels on both sides; on smaller frames it silently builds fewer levels than asked.
+OPENCV_MIN_LEVEL = 32
+
+
+def pyramid_side(params: FarnebackParams = FarnebackParams()) -> int:
+    """The smallest frame side (px) on which OpenCV builds every level ``params`` asks for (§3).
+
+    >>> pyramid_side()  # 32 / 0.5³
+    256
+    """
+    return math.ceil(OPENCV_MIN_LEVEL / params.pyr_scale**params.levels - 1e-9) if params.levels > 0 else 0
+
+
 def farneback(prev: np.ndarray, nxt: np.ndarray, params: FarnebackParams = FarnebackParams()) -> np.ndarray:
-    """Dense Farneback flow from frame ``prev`` to frame ``nxt``.
+    """Dense Farneback flow from frame ``prev`` to frame ``nxt``, with every pyramid level asked for.
+
+    Frames smaller than :func:`pyramid_side` on a side are first grown to it by copies of their
+    edge pixels, rows above them and columns on both sides, and the field is cut back to them
+    (docs/conventions.md §3): otherwise OpenCV drops the coarse levels, and with them the large
+    displacements (the road at speed). No row is added below: a copied bottom row would pull the
+    road's vertical flow there towards zero.
 
     Args:
       prev: (H, W) uint8 grey frame i.
@@ -326,9 +347,16 @@ def farneback(prev: np.ndarray, nxt: np.ndarray, params: FarnebackParams = Farne
     """
     if prev.shape != nxt.shape or prev.ndim != 2:
         raise ValueError(f"farneback needs two grey frames of the same (H, W) shape; got {prev.shape} and {nxt.shape}")
-    return cv2.calcOpticalFlowFarneback(
+    h, w = prev.shape
+    side = pyramid_side(params)
+    above, across = max(0, side - h), max(0, side - w)
+    if above or across:
+        left = across // 2
+        prev, nxt = (cv2.copyMakeBorder(f, above, 0, left, across - left, cv2.BORDER_REPLICATE) for f in (prev, nxt))
+    flow = cv2.calcOpticalFlowFarneback(
         prev, nxt, None, params.pyr_scale, params.levels, params.winsize, params.iterations, params.poly_n, params.poly_sigma, params.flags
     )
+    return flow if not (above or across) else np.ascontiguousarray(flow[above:, left : left + w])
 
 
 def farneback_scaled(prev: np.ndarray, nxt: np.ndarray, scale: int, params: FarnebackParams = FarnebackParams()) -> np.ndarray:

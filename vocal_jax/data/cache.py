@@ -44,9 +44,10 @@ from vocal_jax.flow import Camera, FarnebackParams, FlowWindow, needs_resampling
 from vocal_jax.progress import bar as progress_bar
 from vocal_jax.workers import WorkerPool
 
-CACHE_VERSION = 4  # 2: the manifest records the arrays' byte sizes; 3: flow on the window plus a margin
+CACHE_VERSION = 5  # 2: the manifest records the arrays' byte sizes; 3: flow on the window plus a margin
 # (FlowWindow.margin, in the manifest's window), not on the whole frame (docs/conventions.md §3);
-# 4: the manifest records the camera the frames were resampled to (or null)
+# 4: the manifest records the camera the frames were resampled to (or null); 5: Farneback gets
+# every pyramid level on regions under 256 px a side (flow.farneback)
 FLOW_DTYPE = np.float16
 # Pairs per work item: large enough to amortise process hand-off, small enough that an
 # interrupted run loses little and progress moves smoothly.
