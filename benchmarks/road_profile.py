@@ -2,8 +2,8 @@
 
 The road under a KITTI camera is a plane 1.65 m below it; moved by the clip's ground-truth motion
 it gives every road pixel's true flow (``real_gap.ground_depth``, ``geometry.rigid_flow``). For
-every ``--every``-th pair this benchmark runs Farneback as a config runs it (its equalisation and
-scale, full frames) and reports, per band of rows below the principal point (columns cx ± 176,
+every ``--every``-th pair this benchmark runs Farneback as a config runs it (on its window's
+region, with its equalisation and scale) and reports, per band of rows below the principal point (columns cx ± 176,
 the default window's width), the median over pairs of Farneback's length ÷ the plane's (ratios of
 medians over the band), of each component apart (dx, dy), and the plane's median length in
 pixels. It then fits the factor 1 / (1 + (m / h)²) of the flow's length m to the band ratios and
@@ -39,7 +39,7 @@ import real_gap  # noqa: E402
 from vocal_jax import geometry  # noqa: E402
 from vocal_jax.config import flow_window, load_config  # noqa: E402
 from vocal_jax.data import kitti  # noqa: E402
-from vocal_jax.flow import FarnebackParams, equalize_contrast, farneback_scaled  # noqa: E402
+from vocal_jax.flow import FarnebackParams, FlowWindow, equalize_contrast, farneback_scaled  # noqa: E402
 
 BANDS = ((25, 50), (50, 75), (75, 100), (100, 125), (125, 176))
 HALF_WIDTH = 176
@@ -54,7 +54,19 @@ def fit_half_length(lengths: np.ndarray, ratios: np.ndarray) -> tuple[float, flo
     return float(grid[best]), float(np.sqrt(err[best]))
 
 
-def profile(seq: kitti.KittiSequence, *, every: int, equalize: float, scale: int) -> list[dict[str, float]]:
+def region_flow(a: np.ndarray, b: np.ndarray, window: FlowWindow, params: FarnebackParams) -> np.ndarray:
+    """Farneback as :func:`vocal_jax.flow.pair_flow` runs it (on the window's region, equalised,
+    at its scale), before the window is cut: (H, W, 2) in frame pixels, NaN outside the region."""
+    top, bottom, left, right = window.region(*a.shape, params)
+    ra, rb = a[top:bottom, left:right], b[top:bottom, left:right]
+    if window.equalize:
+        ra, rb = equalize_contrast(ra, window.equalize), equalize_contrast(rb, window.equalize)
+    full = np.full((*a.shape, 2), np.nan)
+    full[top:bottom, left:right] = farneback_scaled(np.ascontiguousarray(ra), np.ascontiguousarray(rb), window.scale, params)
+    return full
+
+
+def profile(seq: kitti.KittiSequence, *, every: int, window: FlowWindow, params: FarnebackParams = FarnebackParams()) -> list[dict[str, float]]:
     """Per band of :data:`BANDS`: the medians over pairs of the length, dx and dy ratios, and the plane's length (px)."""
     k, motions = seq.intrinsics, geometry.relative_motions(seq.poses)
     first = kitti.read_image(seq.images[0])
@@ -65,9 +77,7 @@ def profile(seq: kitti.KittiSequence, *, every: int, equalize: float, scale: int
     reads: list[list[tuple[float, float, float, float]]] = [[] for _ in BANDS]
     for i in range(0, len(seq.images) - 1, every):
         a, b = kitti.read_image(seq.images[i]), kitti.read_image(seq.images[i + 1])
-        if equalize:
-            a, b = equalize_contrast(a, equalize), equalize_contrast(b, equalize)
-        est = farneback_scaled(a, b, scale, FarnebackParams()).astype(np.float64)
+        est = region_flow(a, b, window, params)
         truth = geometry.rigid_flow(depth, motions[i], k)[0]
         for band, m in zip(reads, masks):
             t, e = truth[m], est[m]
@@ -88,6 +98,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     ap.add_argument("--camera-pitch", type=float, default=None, help="degrees the clip's camera looks below the renders' (default: from the ground truth)")
     ap.add_argument("--config", default=None, help="the config whose flow settings Farneback runs with (default: the built-in default)")
     ap.add_argument("--every", type=int, default=2, help="every N-th pair")
+    ap.add_argument("--levels", type=int, default=FarnebackParams().levels, help="Farneback's pyramid levels (the paper's: 3)")
+    ap.add_argument("--winsize", type=int, default=FarnebackParams().winsize, help="Farneback's averaging window (the paper's: 15)")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
     window = flow_window(load_config(args.config))
@@ -96,15 +108,18 @@ def main(argv: Sequence[str] | None = None) -> None:
     with tempfile.TemporaryDirectory() as tmp:
         if pitch:
             seq = heading_gap.turned_sequence(seq, pitch, pathlib.Path(tmp) / "turned")
-        rows = profile(seq, every=args.every, equalize=window.equalize, scale=window.scale)
+        params = FarnebackParams(levels=args.levels, winsize=args.winsize)
+        rows = profile(seq, every=args.every, window=window, params=params)
     half, rms = fit_half_length(np.array([r["plane_px"] for r in rows]), np.array([r["length_ratio"] for r in rows]))
-    print(f"{args.sequence} seen {pitch:.4f}° higher; Farneback (equalise {window.equalize}, scale {window.scale}) against the ground plane, cx ± {HALF_WIDTH}:")
+    print(f"{args.sequence} seen {pitch:.4f}° higher; Farneback (equalise {window.equalize}, scale {window.scale}, levels {args.levels}, "
+          f"winsize {args.winsize}) against the ground plane, cx ± {HALF_WIDTH}:")
     print("rows below cy | length ratio | dx ratio | dy ratio | plane's flow px")
     for r in rows:
         print(f"{r['rows_below_cy'][0]}–{r['rows_below_cy'][1]} | {r['length_ratio']:.2f} | {r['dx_ratio']:.2f} | {r['dy_ratio']:.2f} | {r['plane_px']:.1f}")
     print(f"1 / (1 + (m / h)²) fitted: h = {half:.0f} px, {rms:.2f} of the ratio unexplained (rms)")
     if args.json:
         out = {"sequence": args.sequence, "camera_pitch_deg": pitch, "every": args.every, "equalize": window.equalize, "scale": window.scale,
+               "levels": args.levels, "winsize": args.winsize,
                "bands": rows, "fit": {"half_length_px": half, "rms": rms}}
         pathlib.Path(args.json).write_text(json.dumps(out, indent=1) + "\n")
 

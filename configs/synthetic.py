@@ -24,22 +24,22 @@ resolution", and 551 s once the step compiled during the rendering, "The step co
 the data is made"). Both frames of a pair are contrast-equalised before the flow
 (``data.equalize``, docs/conventions.md §3), so Farneback follows faint asphalt and dark trees,
 real or rendered, and Farneback runs at half the frames' resolution (``data.flow_scale``): the
-window is resized from 352 to 64 px anyway, and the flow costs a quarter. With 900 training
-steps, over the four test drives t_rel is 5.0–5.6 % and r_rel 3.3–4.0 deg/100 m over three seeds
-(means 5.23 % / 3.72; 5.02 % / 3.29 with seed 0, 5.99 % / 4.28 on a Zen 3, whose rounding
-differs), under 3.7 % on three of the four drives and 10–13 % on the suburb drive, whose two sharp turns show Farneback a facade's repeating windows and a flat sky (in the
-224 window its flow there points the wrong way and the drive drifts 22–27 %: benchmarks/RESULTS.md,
-"First run": "With the contrast equalisation"). The worlds' asphalt is as faint as real asphalt, with lane markings on it,
+window is resized from 352 to 64 px anyway, and the flow costs a quarter; the half-resolution
+region is grown so that OpenCV builds all three of Farneback's pyramid levels (docs/conventions.md
+§3; without it OpenCV ran two). With 900 training steps, over the four test drives t_rel is
+3.1–3.7 % and r_rel 2.3–2.8 deg/100 m over three seeds (means 3.34 % / 2.50; 3.10 % / 2.41 with
+seed 0, on a Zen 5 AMD EPYC), every drive within 2.3–4.8 %, the suburb drive's two sharp turns
+included (benchmarks/RESULTS.md, "Real clips": "Every pyramid level": with two levels the suburb
+drive drifted 10–13 %). The worlds' asphalt is as faint as real asphalt, with lane markings on it,
 their skies are as flat as real KITTI's (renderer 6's look), four manoeuvres in ten are ramps,
 sharp curves at speed, and two of the drives are highways (verges, guard rails, dark
 treelines). On the two real clips of ``../shared/data/kitti-real`` the forward speed is then off
-by 3.5–4.9 % (highway on-ramp, path ratio 0.96–0.99) and 8.7–10.6 % (residential street, read
-fast), the heading by 0.06–0.10° and 0.020–0.032° (the classical baseline's: 0.017° and
-0.010°), three seeds (benchmarks/RESULTS.md, "Real clips": "900 training steps"). Seen from
-the renders' level mount (``eval --camera-pitch``: the clips' cameras look 0.86° and 1.22° below
-their travel) both are read slow, by 11 % and 6 % (three seeds on a Zen 3: "The mount, the road's
-shortfall"; 11 % and 4 % on a Zen 5: "The mount and the road's shortfall again"), the on-ramp
-because Farneback reads its gore area's chevrons, in the window's bottom third, short. Each measured run (stage times, drift, machine, commit) is in
+by 6.9–8.3 % (highway on-ramp, path ratio 0.95–1.01) and 6.0–7.5 % (residential street, read
+fast, path 1.04–1.08), the heading by 0.07–0.10° and 0.025–0.034° (the classical baseline's:
+0.017° and 0.010°), three seeds. Seen from the renders' level mount (``eval --camera-pitch``: the
+clips' cameras look 0.86° and 1.22° below their travel) both are read slow, by 11 % and 6 %,
+the on-ramp because Farneback reads the road nearest the car short in its sharp turn (0.56 of
+the ground plane's flow in the window's bottom rows, 0.26 with two pyramid levels). Each measured run (stage times, drift, machine, commit) is in
 benchmarks/RESULTS.md, "First run"; ``configs/synthetic_worlds.py`` trains on more.
 
 ``--config synthetic:runlocal``: a seconds-long smoke variant (tiny data and network).
@@ -98,6 +98,8 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
         # seeds every figure within the seeds' spread of the full resolution's: own drift 6.40 %
         # against 6.21, the on-ramp 4.9 % against 4.7, the residential street 11.3 % against 10.7
         # (benchmarks/RESULTS.md, "Real clips": "Farneback at half resolution in the wide window").
+        # Then it ran two pyramid levels, not three; with all three the own drift falls to 3.34 %
+        # ("Every pyramid level").
         flow_scale=2,
         prepare_workers=2,
         loader_workers=0,
