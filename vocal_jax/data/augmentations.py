@@ -64,9 +64,10 @@ def drop_flow(flow: np.ndarray, field: np.ndarray, area: float) -> np.ndarray:
 # The road shortfall augmentation (docs/conventions.md §9): Farneback reads the real road's
 # lowest rows short, never long, where it reads ours true. On the real on-ramp, turned to the
 # renders' mount, both components fall short together from about 0.55 of the window's height,
-# to a fifth at the bottom (benchmarks/RESULTS.md, "Real clips": "What the turned on-ramp's bottom
-# rows read"): the shortened band starts in this share of the window's height and falls linearly
-# to a factor drawn from this range, which reaches that deep.
+# to a fifth at the bottom with two pyramid levels (benchmarks/RESULTS.md, "Real clips": "What the
+# turned on-ramp's bottom rows read"; 0.56 with all three, "Every pyramid level"): the shortened
+# band starts in this share of the window's height and falls linearly to a factor drawn from this
+# range, which reaches that deep.
 SHORTFALL_START = (0.5, 0.8)
 SHORTFALL_FACTOR = (0.0, 0.6)
 
