@@ -16,7 +16,9 @@ Run::
     vocal-jax eval runs/synthetic
 
 Expected on a 2-core CPU: the whole first run (rendering, flow, training, eval) in seven to ten
-minutes (434–484 s with huge pages on a 2-core Zen 3 and a Zen 5 AMD EPYC: benchmarks/RESULTS.md,
+minutes (407 s on a Zen 5 AMD EPYC with every pyramid level, rendering done at 186 s and the flow
+at 227: benchmarks/RESULTS.md, "First run": "Every pyramid level"; before it, 434–484 s with huge
+pages on a 2-core Zen 3 and a Zen 5 AMD EPYC: benchmarks/RESULTS.md,
 "Huge pages"; 403–590 s with 4 KiB pages on the Zen 5 in a day whose machine speed moved by a
 third: "First run": "900 training steps"; with 800 steps, in one run,
 602 s against 638 for the 224 window of ``synthetic:narrow``, "The wide window at half
