@@ -15,16 +15,16 @@ Run::
     # the variety study: 1, 2, 3 or 6 distinct training worlds at the pairs of one drive
     vocal-jax sweep --config synthetic_worlds --variety 1 2 3 6 --out runs/variety_sweep
 
-Expected on a 2-core CPU (a Zen 5 AMD EPYC, seed 0): 18 minutes from an empty cache for the
-training command (rendering, flow, 3,000 steps), 3.5 for the eval; t_rel 5.32 % and r_rel
-2.65 deg/100 m over the six test drives, in-family 5.48 % and out-of-family 5.16 % (the
-classical baseline with the true scale: 9.30 % and 6.62 %); on the real clips of
-``../shared/data/kitti-real`` a forward-speed error of 6.3 % on the highway on-ramp (path ratio
-1.043, heading 0.099°) and 6.1 % on the residential street (path ratio 1.053, heading 0.033°),
-both read fast (benchmarks/RESULTS.md, "Real clips": "The larger sibling with the default's
-window and drives"). Until 2026-12-25 it cut the paper's 224 window at full resolution and drove
-at KITTI's training speeds without ramps (``data.synthetic.drives = "kitti"``); it then read the
-on-ramp 25–27 % slow. Each measured run, with its times, machine and commit, is in
+Expected on a 2-core CPU (a Zen 5 AMD EPYC, seed 0): about 18 minutes from an empty cache for
+the training command (rendering, flow, 3,000 steps; 9.9 of them the flow and the steps), 3.5 for
+the eval; t_rel 5.08 % and r_rel 2.63 deg/100 m over the six test drives, in-family 5.13 % and
+out-of-family 5.03 % (the classical baseline with the true scale: 9.30 % and 6.62 %); on the
+real clips of ``../shared/data/kitti-real`` a forward-speed error of 3.8 % on the highway on-ramp
+(path ratio 0.988, heading 0.119°) and 5.2 % on the residential street (path ratio 1.037,
+heading 0.031°), both read a little fast, and 9 % slow seen from their mount (benchmarks/RESULTS.md,
+"Real clips": "The larger sibling with the default's window and drives"). Until 2026-12-25 it cut
+the paper's 224 window at full resolution and drove at KITTI's training speeds without ramps
+(``data.synthetic.drives = "kitti"``); it then read the on-ramp 25–27 % slow. Each measured run, with its times, machine and commit, is in
 benchmarks/RESULTS.md ("Synthetic worlds", "Real clips").
 
 ``--config synthetic_worlds:runlocal``: a seconds-long smoke variant.
