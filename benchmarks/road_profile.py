@@ -39,7 +39,7 @@ import real_gap  # noqa: E402
 from vocal_jax import geometry  # noqa: E402
 from vocal_jax.config import flow_window, load_config  # noqa: E402
 from vocal_jax.data import kitti  # noqa: E402
-from vocal_jax.flow import FarnebackParams, FlowWindow, equalize_contrast, farneback_scaled  # noqa: E402
+from vocal_jax.flow import FarnebackParams, FlowWindow, region_flow  # noqa: E402
 
 BANDS = ((25, 50), (50, 75), (75, 100), (100, 125), (125, 176))
 HALF_WIDTH = 176
@@ -54,15 +54,12 @@ def fit_half_length(lengths: np.ndarray, ratios: np.ndarray) -> tuple[float, flo
     return float(grid[best]), float(np.sqrt(err[best]))
 
 
-def region_flow(a: np.ndarray, b: np.ndarray, window: FlowWindow, params: FarnebackParams) -> np.ndarray:
-    """Farneback as :func:`vocal_jax.flow.pair_flow` runs it (on the window's region, equalised,
-    at its scale), before the window is cut: (H, W, 2) in frame pixels, NaN outside the region."""
-    top, bottom, left, right = window.region(*a.shape, params)
-    ra, rb = a[top:bottom, left:right], b[top:bottom, left:right]
-    if window.equalize:
-        ra, rb = equalize_contrast(ra, window.equalize), equalize_contrast(rb, window.equalize)
+def framed_flow(a: np.ndarray, b: np.ndarray, window: FlowWindow, params: FarnebackParams) -> np.ndarray:
+    """Farneback as ``eval`` runs it (:func:`vocal_jax.flow.region_flow`), in the frames' place:
+    (H, W, 2) in frame pixels, NaN outside the region."""
+    flow, (top, bottom, left, right) = region_flow(a, b, window, params)
     full = np.full((*a.shape, 2), np.nan)
-    full[top:bottom, left:right] = farneback_scaled(np.ascontiguousarray(ra), np.ascontiguousarray(rb), window.scale, params)
+    full[top:bottom, left:right] = flow
     return full
 
 
@@ -77,7 +74,7 @@ def profile(seq: kitti.KittiSequence, *, every: int, window: FlowWindow, params:
     reads: list[list[tuple[float, float, float, float]]] = [[] for _ in BANDS]
     for i in range(0, len(seq.images) - 1, every):
         a, b = kitti.read_image(seq.images[i]), kitti.read_image(seq.images[i + 1])
-        est = region_flow(a, b, window, params)
+        est = framed_flow(a, b, window, params)
         truth = geometry.rigid_flow(depth, motions[i], k)[0]
         for band, m in zip(reads, masks):
             t, e = truth[m], est[m]

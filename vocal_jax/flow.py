@@ -440,28 +440,44 @@ def _to_input(piece: np.ndarray, window: FlowWindow) -> np.ndarray:
     return np.ascontiguousarray(piece, dtype=np.float32)
 
 
-def pair_flow(prev: np.ndarray, nxt: np.ndarray, window: FlowWindow = FlowWindow(), params: FarnebackParams = FarnebackParams()) -> np.ndarray:
-    """The network window of the flow from grey frame ``prev`` to ``nxt``: (*window.shape, 2) float32.
+def region_flow(
+    prev: np.ndarray, nxt: np.ndarray, window: FlowWindow = FlowWindow(), params: FarnebackParams = FarnebackParams()
+) -> tuple[np.ndarray, tuple[int, int, int, int]]:
+    """Farneback as :func:`pair_flow` runs it, before the window is cut: the flow on the region.
 
     Farneback runs on ``window.region`` of the frames (the window plus ``window.margin`` in the window
-    modes, the whole frame in ``"resize"`` mode; docs/conventions.md §3), each first equalised by
-    :func:`equalize_contrast` where ``window.equalize`` is set, at 1/``window.scale`` of their
-    resolution (:func:`farneback_scaled`), then :func:`cut_window`.
+    modes, the whole frame in ``"resize"`` mode, or where the window does not fit; docs/conventions.md
+    §3), each first equalised by :func:`equalize_contrast` where ``window.equalize`` is set, at
+    1/``window.scale`` of their resolution (:func:`farneback_scaled`).
+
+    Returns:
+      ``(flow, (top, bottom, left, right))``: the region's (bottom − top, right − left, 2) float32
+      flow in frame pixels, and the region in the frames.
     """
     if prev.shape != nxt.shape or prev.ndim != 2:
-        raise ValueError(f"pair_flow needs two grey frames of the same (H, W) shape; got {prev.shape} and {nxt.shape}")
+        raise ValueError(f"the flow of a pair needs two grey frames of the same (H, W) shape; got {prev.shape} and {nxt.shape}")
     h, w = prev.shape
-    top, bottom, left, right = window.region(h, w, params)
-    whole = (top, bottom, left, right) == (0, h, 0, w) or not window.fits(h, w)  # (too small: cut_window's error)
-    if not whole:
+    region = window.region(h, w, params)
+    if region != (0, h, 0, w) and not window.fits(h, w):  # too small: cut_window's error, on the whole frame
+        region = (0, h, 0, w)
+    top, bottom, left, right = region
+    if region != (0, h, 0, w):
         prev, nxt = np.ascontiguousarray(prev[top:bottom, left:right]), np.ascontiguousarray(nxt[top:bottom, left:right])
     if window.equalize:
         prev, nxt = equalize_contrast(prev, window.equalize), equalize_contrast(nxt, window.equalize)
-    f = farneback_scaled(prev, nxt, window.scale, params)
-    if whole:
+    return farneback_scaled(prev, nxt, window.scale, params), region
+
+
+def pair_flow(prev: np.ndarray, nxt: np.ndarray, window: FlowWindow = FlowWindow(), params: FarnebackParams = FarnebackParams()) -> np.ndarray:
+    """The network window of the flow from grey frame ``prev`` to ``nxt``: (*window.shape, 2) float32.
+
+    :func:`region_flow`, then :func:`cut_window`.
+    """
+    f, (top, bottom, left, right) = region_flow(prev, nxt, window, params)
+    if (top, bottom, left, right) == (0, prev.shape[0], 0, prev.shape[1]):
         return cut_window(f, window)
     # The frame's window, in the region's coordinates (the snapping may put it off-centre).
-    row, col = window.corner(h, w)
+    row, col = window.corner(*prev.shape)
     row, col = row - top, col - left
     return _to_input(f[row : row + window.rows, col : col + window.crop], window)
 

@@ -26,14 +26,13 @@ import grain
 import numpy as np
 
 from vocal_jax.data.cache import load_sequence
-from vocal_jax.data.augmentations import AUGMENT_SEED_OFFSET, Augmentations, Draws, apply
+from vocal_jax.data.augmentations import AUGMENT_SEED_OFFSET, Augmentations, Batch, Draws, apply
 
 # The nested subsets of the data-scale study are drawn with this fixed seed, independent of
 # the training seed, so that fraction 0.4 contains fraction 0.2 in every experiment.
 FRACTION_SEED = 20260
 # Below this a DoF's spread is treated as zero (tiny data sets) rather than divided by.
 LABEL_STD_FLOOR = 1e-6
-Batch = dict[str, np.ndarray]
 
 
 def nested_subset(n: int, fraction: float, *, seed: int = FRACTION_SEED) -> np.ndarray:
